@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# One-shot, idempotent setup for torchrl_oes.
+#
+#   bash scripts/setup.sh            # creates .venv at the repo root and installs everything
+#
+# What it does, in order (each step is skipped when already satisfied):
+#   1. creates .venv (python3 -m venv) at the repository root;
+#   2. installs the project with its `dev` extra into it. torch is pinned to 2.13.0: on a machine
+#      without a GPU that resolves to a CPU wheel (no multi-GB CUDA download); on Linux with an
+#      NVIDIA GPU the same pin takes PyPI's CUDA build. Override with TORCH_SPEC="torch==X".
+#   3. checks that SAPIEN can open a Vulkan device (it needs one even for state observations).
+#      If not, on Debian 12 it installs Mesa 25 lavapipe (CPU Vulkan) from bookworm-backports;
+#      on other Debian/Ubuntu systems it installs libvulkan1 + mesa-vulkan-drivers. Then checks again.
+set -euo pipefail
+
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$ROOT"
+PY="${PYTHON:-python3}"
+VENV="$ROOT/.venv"
+TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
+
+log() { printf '[setup] %s\n' "$*"; }
+
+as_root() {
+  if [ "$(id -u)" = 0 ]; then "$@"; elif command -v sudo >/dev/null; then sudo "$@"; else
+    log "need root to run: $*  (re-run as root or install it yourself)"; return 1; fi
+}
+
+# ---------------------------------------------------------------- 1. virtual environment
+if [ ! -x "$VENV/bin/python" ]; then
+  log "creating $VENV"
+  "$PY" -m venv "$VENV"
+fi
+VPY="$VENV/bin/python"
+
+# ---------------------------------------------------------------- 2. python packages
+stamp="$VENV/.torchrl_oes-installed"
+want="$(cat pyproject.toml | sha1sum | cut -c1-16)-$TORCH_SPEC"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  log "installing python packages (torch spec: $TORCH_SPEC)"
+  "$VPY" -m pip install --quiet --upgrade pip
+  # torch first and pinned, so nothing later pulls a different (CUDA) build on a CPU machine.
+  "$VPY" -m pip install --quiet "$TORCH_SPEC"
+  "$VPY" -m pip install --quiet -e ".[dev]" "$TORCH_SPEC"
+  echo "$want" > "$stamp"
+else
+  log "python packages up to date"
+fi
+
+# ---------------------------------------------------------------- 3. Vulkan for SAPIEN
+vulkan_ok() {
+  "$VPY" - <<'PYEOF' >/dev/null 2>&1
+import sapien
+sapien.render.RenderSystem()  # raises when no usable Vulkan device exists
+PYEOF
+}
+
+if vulkan_ok; then
+  log "SAPIEN found a usable Vulkan device"
+else
+  log "SAPIEN found no usable Vulkan device; installing a CPU Vulkan driver (Mesa lavapipe)"
+  if ! command -v apt-get >/dev/null; then
+    log "not a Debian/Ubuntu system: install a Vulkan loader and driver (libvulkan1 + mesa or NVIDIA) yourself"; exit 1
+  fi
+  codename="$(. /etc/os-release && echo "${VERSION_CODENAME:-}")"
+  distro="$(. /etc/os-release && echo "${ID:-}")"
+  if [ "$distro" = debian ] && [ "$codename" = bookworm ]; then
+    # Debian 12's own Mesa 22 lavapipe is rejected by SAPIEN; Mesa 25 from backports works.
+    list=/etc/apt/sources.list.d/bookworm-backports.list
+    if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+      echo "deb http://deb.debian.org/debian bookworm-backports main" | as_root tee "$list" >/dev/null
+    fi
+    as_root apt-get update -qq
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports \
+      mesa-vulkan-drivers libvulkan1 >/dev/null
+  else
+    as_root apt-get update -qq
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+  fi
+  if vulkan_ok; then log "Vulkan OK"; else
+    log "SAPIEN still cannot open a Vulkan device; see README 'Troubleshooting'"; exit 1; fi
+fi
+log "done: activate with 'source .venv/bin/activate'"

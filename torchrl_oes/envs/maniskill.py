@@ -1,0 +1,653 @@
+"""ManiSkill3 environments for TorchRL.
+
+:class:`ManiSkillWrapper` wraps an env built with ``gymnasium.make`` from ManiSkill;
+:class:`ManiSkillEnv` builds one from its id. Both follow TorchRL's GPU-sim wrappers
+(``torchrl.envs.libs.mjlab`` / ``isaac_lab``): batch size ``[num_envs]`` on the simulator's device,
+explicit device / batch-size validation, tensors kept on the device (no numpy in the step), and
+resets driven by TorchRL's ``"_reset"`` mask (ManiSkill's own auto-reset is never used, so there
+is no double reset).
+
+:func:`make_maniskill_env` is the one-liner most users want: it picks the GPU sim (one batched env)
+or the CPU sim (one env per process, vectorised with :class:`~torchrl.envs.ParallelEnv` or
+:class:`~torchrl.envs.SerialEnv`) and optionally executes action chunks with TorchRL's
+:class:`~torchrl.envs.transforms.MultiAction`.
+"""
+from __future__ import annotations
+
+import difflib
+import functools
+import importlib.util
+from collections.abc import Mapping
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data.tensor_specs import Bounded, Categorical, Composite, TensorSpec, Unbounded
+from torchrl.data.utils import DEVICE_TYPING
+from torchrl.envs.common import _EnvWrapper
+from torchrl.envs.utils import _classproperty
+
+from torchrl_oes.envs.scenes import SceneConfig, SceneScheduler
+
+_has_maniskill = importlib.util.find_spec("mani_skill") is not None
+
+__all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_maniskill_env"]
+
+
+def _space_to_spec(space: Any, batch_size: torch.Size, device: torch.device) -> TensorSpec:
+    """A TorchRL spec for one (per-env, unbatched) gymnasium space, with the env batch prepended."""
+    import gymnasium as gym
+
+    if isinstance(space, gym.spaces.Dict):
+        return Composite(
+            {k: _space_to_spec(s, batch_size, device) for k, s in space.spaces.items()},
+            shape=batch_size,
+            device=device,
+        )
+    if not isinstance(space, gym.spaces.Box):
+        raise TypeError(f"Unsupported ManiSkill space {space!r}: only Box and Dict are mapped.")
+    shape = (*batch_size, *space.shape)
+    dtype = torch.from_numpy(space.low.reshape(-1)[:0]).dtype
+    if dtype == torch.bool:
+        return Categorical(n=2, shape=shape, dtype=torch.bool, device=device)
+    low = torch.as_tensor(space.low)
+    high = torch.as_tensor(space.high)
+    if torch.isfinite(low.float()).all() and torch.isfinite(high.float()).all():
+        return Bounded(
+            low=low.to(device).expand(shape),
+            high=high.to(device).expand(shape),
+            shape=shape,
+            dtype=dtype,
+            device=device,
+        )
+    return Unbounded(shape=shape, dtype=dtype, device=device)
+
+
+def _registered_envs() -> dict:
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    return REGISTERED_ENVS
+
+
+def _check_env_id(env_id: str) -> None:
+    envs = _registered_envs()
+    if env_id not in envs:
+        close = difflib.get_close_matches(env_id, list(envs), n=5)
+        hint = f" Did you mean {close}?" if close else ""
+        raise ValueError(
+            f"Unknown ManiSkill env id {env_id!r}.{hint} "
+            f"See ManiSkillEnv.available_envs for the {len(envs)} registered ids."
+        )
+
+
+def _flat_bool(value: Any, n: int, device: torch.device) -> torch.Tensor:
+    return torch.as_tensor(value, device=device).to(torch.bool).reshape(n, 1)
+
+
+def _map_obs(obs: Any) -> dict:
+    if isinstance(obs, Mapping):
+        return {k: _map_obs(v) for k, v in obs.items()}
+    return obs
+
+
+def _index_state(state: Any, idx) -> Any:
+    if isinstance(state, Mapping):
+        return {k: _index_state(v, idx) for k, v in state.items()}
+    return state[idx]
+
+
+class ManiSkillWrapper(_EnvWrapper):
+    """TorchRL wrapper for a ManiSkill3 env built with ``gymnasium.make``.
+
+    Args:
+        env: the ManiSkill env (``gym.make("PickCube-v1", ...)``, optionally wrapped by
+            ManiSkill's own gymnasium wrappers such as its time limit). Not a
+            ``ManiSkillVectorEnv``: its auto-reset would fight TorchRL's resets.
+
+    Keyword Args:
+        device: must match the simulator's device (``cuda:N`` for ``physx_cuda``, ``cpu`` for the
+            CPU sim); a mismatch raises instead of copying tensors in the hot path. Defaults to the
+            env's device.
+        batch_size: must be ``[num_envs]``; defaults to it.
+        scenes (SceneConfig, dict, str or int): which scene each reset starts from (see
+            :class:`~torchrl_oes.envs.SceneConfig`): ``"random"`` (default, a fresh scene drawn from
+            the env's seeded RNG), ``"fixed"`` / an int seed (the same scene every reset), or a pool
+            of K scenes cycled or drawn at random. The output carries ``"scene_id"`` (index in the
+            pool, -1 for random scenes) and ``"scene_seed"``.
+        scene_reset: how a scene is restored. ``"seed"`` resets ManiSkill with the scene's seed
+            (exact on the CPU sim); ``"state"`` captures each scene's initial state once and
+            restores it with ManiSkill's ``reset_to_env_states`` (needed on the GPU sim, where
+            ManiSkill draws a batch's placements from the first seed only). ``"auto"`` (default)
+            picks ``"seed"`` for ``num_envs == 1`` and ``"state"`` otherwise.
+        ignore_terminations: if ``True``, episodes run to the time limit whatever happens
+            (``terminated`` is always ``False``), and the output carries ``"success_once"`` (the
+            episode succeeded at some step so far) and ``"success_at_end"`` (it is successful now),
+            as ManiSkill's evaluation reports them. Defaults to ``False``: an episode terminates on
+            success or failure.
+        validate_actions: check the action's shape and finiteness each step (one clear error
+            instead of a simulator crash). Defaults to ``True``.
+        worker_index / num_workers: position of this env among the workers of a
+            :class:`~torchrl.envs.ParallelEnv` (CPU sim), so that cycled scene pools are spread
+            evenly across workers. Defaults to ``0`` / ``1``.
+        allow_done_after_reset: passed to :class:`~torchrl.envs.EnvBase`.
+
+    Output entries (besides the observation): ``"reward"``, ``"done"``, ``"terminated"``,
+    ``"truncated"``, ``"success"``, ``"fail"`` (when the task defines it), ``"scene_id"``,
+    ``"scene_seed"``, and with ``ignore_terminations`` ``"success_once"`` / ``"success_at_end"``.
+    State observations go to ``"observation"``; dict observations (``rgb``, ``depth``,
+    ``state_dict``, ...) keep ManiSkill's nesting (e.g. ``("sensor_data", "base_camera", "rgb")``).
+
+    Partial steps: when TorchRL passes a ``"_step"`` mask (e.g. :class:`MultiAction` stopping
+    the envs whose episode ended mid-chunk), the rows outside the mask keep their previous outputs
+    and receive a zero action.
+
+    Examples:
+        >>> import gymnasium as gym, mani_skill.envs
+        >>> from torchrl_oes.envs import ManiSkillWrapper
+        >>> env = ManiSkillWrapper(gym.make("PushCube-v1", sim_backend="cpu"), scenes=0)
+        >>> td = env.rollout(3)
+        >>> td["next", "success"].shape
+        torch.Size([3, 1, 1])
+    """
+
+    git_url = "https://github.com/haosulab/ManiSkill"
+    libname = "mani_skill"
+    _lib = None
+
+    @_classproperty
+    def lib(cls):
+        if cls._lib is not None:
+            return cls._lib
+        import mani_skill
+
+        cls._lib = mani_skill
+        return mani_skill
+
+    @_classproperty
+    def available_envs(cls) -> list[str]:
+        if not _has_maniskill:
+            return []
+        return sorted(_registered_envs())
+
+    def __init__(
+        self,
+        env: Any = None,
+        *,
+        device: DEVICE_TYPING | None = None,
+        batch_size: torch.Size | list[int] | tuple[int, ...] | None = None,
+        scenes: SceneConfig | dict | str | int | None = None,
+        scene_reset: Literal["auto", "seed", "state"] = "auto",
+        ignore_terminations: bool = False,
+        validate_actions: bool = True,
+        worker_index: int = 0,
+        num_workers: int = 1,
+        allow_done_after_reset: bool = False,
+        **kwargs,
+    ) -> None:
+        if env is None:
+            raise TypeError("ManiSkillWrapper requires a ManiSkill env built with gymnasium.make.")
+        if type(env).__name__ == "ManiSkillVectorEnv":
+            raise TypeError(
+                "ManiSkillWrapper expects the env returned by gymnasium.make, not a "
+                "ManiSkillVectorEnv: TorchRL drives (partial) resets itself and the vector env's "
+                "auto-reset would reset episodes twice. Pass vec_env._env instead."
+            )
+        unwrapped = env.unwrapped
+        env_device = torch.device(unwrapped.device)
+        if env_device.type == "cuda" and env_device.index is None:
+            env_device = torch.device("cuda", torch.cuda.current_device())
+        if device is None:
+            device = env_device
+        else:
+            device = torch.device(device)
+            if device.type == "cuda" and device.index is None:
+                device = torch.device("cuda", torch.cuda.current_device())
+            if device != env_device:
+                raise ValueError(
+                    f"device={device} does not match the ManiSkill simulator's device {env_device}. "
+                    "Build the env with sim_backend='physx_cuda' for a CUDA device or omit device."
+                )
+        num_envs = int(unwrapped.num_envs)
+        if batch_size is None:
+            batch_size = torch.Size([num_envs])
+        batch_size = torch.Size(batch_size)
+        # batch_size=[] (a single, unbatched env) is allowed for num_envs=1: that is what
+        # SerialEnv / ParallelEnv workers use, so N CPU workers make a [N] batch, not [N, 1].
+        if batch_size != torch.Size([num_envs]) and not (num_envs == 1 and batch_size == ()):
+            raise ValueError(
+                f"batch_size={tuple(batch_size)} does not match the ManiSkill env's "
+                f"num_envs={num_envs}: pass batch_size=[{num_envs}] or omit it."
+            )
+        self._squeeze = batch_size == ()
+        if scene_reset not in ("auto", "seed", "state"):
+            raise ValueError(f"scene_reset must be 'auto', 'seed' or 'state', got {scene_reset!r}.")
+        if scene_reset == "auto":
+            scene_reset = "seed" if num_envs == 1 else "state"
+        self._scene_config = SceneConfig.from_any(scenes)
+        self._scene_reset = scene_reset
+        self._ignore_terminations = bool(ignore_terminations)
+        self._validate_actions = bool(validate_actions)
+        self._worker_index = int(worker_index)
+        self._num_workers = int(num_workers)
+        if not 0 <= self._worker_index < max(self._num_workers, 1):
+            raise ValueError(
+                f"worker_index={worker_index} must lie in [0, num_workers={num_workers})."
+            )
+        super().__init__(
+            env=env,
+            device=device,
+            batch_size=batch_size,
+            allow_done_after_reset=allow_done_after_reset,
+            **kwargs,
+        )
+
+    # ------------------------------------------------------------------ construction
+    def _check_kwargs(self, kwargs: dict) -> None:
+        env = kwargs.get("env")
+        if env is None or not hasattr(env, "unwrapped"):
+            raise TypeError("Expected an 'env' keyword argument holding a ManiSkill gymnasium env.")
+        base = env.unwrapped
+        for attr in ("num_envs", "device", "single_action_space", "single_observation_space"):
+            if not hasattr(base, attr):
+                raise TypeError(
+                    f"env.unwrapped has no attribute {attr!r}: expected a ManiSkill3 BaseEnv."
+                )
+
+    def _build_env(self, env: Any, **kwargs) -> Any:
+        if kwargs:
+            raise ValueError(f"Unsupported ManiSkillWrapper kwargs: {sorted(kwargs)}")
+        return env
+
+    def _init_env(self) -> None:
+        n = self._num_rows
+        total_rows = n * self._num_workers
+        self._scheduler = SceneScheduler(
+            self._scene_config,
+            n,
+            row_offset=self._worker_index * n,
+            row_stride=total_rows,
+        )
+        self._scene_states: dict[int, Any] = {}
+        self._scene_id = torch.full((n, 1), -1, dtype=torch.long, device=self.device)
+        self._scene_seed = torch.full((n, 1), -1, dtype=torch.long, device=self.device)
+        self._success_once = torch.zeros((n, 1), dtype=torch.bool, device=self.device)
+        self._last_next: TensorDictBase | None = None
+
+    @property
+    def _num_rows(self) -> int:
+        return 1 if self._squeeze else self.batch_size[0]
+
+    def _make_specs(self, env: Any) -> None:
+        base = env.unwrapped
+        n = self.batch_size
+        obs_space = base.single_observation_space
+        obs_spec = _space_to_spec(obs_space, n, self.device)
+        if not isinstance(obs_spec, Composite):
+            obs_spec = Composite(observation=obs_spec, shape=n, device=self.device)
+        self._dict_obs = not isinstance(obs_spec.get("observation", None), TensorSpec) or (
+            len(obs_spec.keys()) > 1
+        )
+        bool_spec = Categorical(n=2, shape=(*n, 1), dtype=torch.bool, device=self.device)
+        self._row_batch = torch.Size([self._num_rows])
+        info = base.get_info()
+        self._has_fail = "fail" in info
+        obs_spec["success"] = bool_spec.clone()
+        if self._has_fail:
+            obs_spec["fail"] = bool_spec.clone()
+        if self._ignore_terminations:
+            obs_spec["success_once"] = bool_spec.clone()
+            obs_spec["success_at_end"] = bool_spec.clone()
+        obs_spec["scene_id"] = Unbounded(shape=(*n, 1), dtype=torch.long, device=self.device)
+        obs_spec["scene_seed"] = Unbounded(shape=(*n, 1), dtype=torch.long, device=self.device)
+        self.observation_spec = obs_spec
+        action_spec = _space_to_spec(base.single_action_space, n, self.device)
+        self.action_spec = action_spec
+        self._action_shape = tuple(action_spec.shape)
+        self.reward_spec = Unbounded(shape=(*n, 1), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(
+            done=bool_spec.clone(),
+            terminated=bool_spec.clone(),
+            truncated=bool_spec.clone(),
+            shape=n,
+            device=self.device,
+        )
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def scene_config(self) -> SceneConfig:
+        return self._scene_config
+
+    def _obs_dict(self, obs: Any) -> dict:
+        if isinstance(obs, Mapping):
+            return _map_obs(obs)
+        return {"observation": obs}
+
+    def _scene_state(self, seed: int) -> Any:
+        """The initial sim state of the scene with this seed (captured once, on all rows)."""
+        state = self._scene_states.get(seed)
+        if state is None:
+            self._env.reset(seed=int(seed))
+            state = _index_state(self._env.unwrapped.get_state_dict(), slice(0, 1))
+            self._scene_states[seed] = state
+        return state
+
+    def _reset_rows(self, rows: torch.Tensor, seeds: torch.Tensor) -> Any:
+        n = self._num_rows
+        full = rows.numel() == n
+        options: dict = {} if full else {"env_idx": rows.to(self.device)}
+        cfg = self._scene_config
+        if self._scene_reset == "seed" or cfg.mode == "random":
+            if not full and cfg.mode != "random":
+                raise RuntimeError(
+                    "scene_reset='seed' cannot restore per-row scenes in a partial reset of a "
+                    "batched env; use scene_reset='state'."
+                )
+            # one seed per reset call: exact per-scene on a single env; on a batched env in
+            # "random" mode it makes the draw reproducible (ManiSkill seeds a batch's placements
+            # from one seed).
+            obs, _ = self._env.reset(seed=int(seeds[0]), options=options)
+            return obs
+        # state mode: capture the scenes first (this resets all rows, so do it before restoring)
+        unique = [int(s) for s in torch.unique(seeds)]
+        states = {s: self._scene_state(s) for s in unique}
+        per_row = [states[int(s)] for s in seeds]
+        stacked = _stack_states(per_row)
+        options["reset_to_env_states"] = {"env_states": stacked}
+        if full:
+            options["env_idx"] = torch.arange(n, device=self.device)
+        obs, _ = self._env.reset(options=options)
+        return obs
+
+    # ------------------------------------------------------------------ reset / step
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        n = self._num_rows
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        if reset is not None:
+            reset = reset.reshape(n).to(torch.bool)
+            if not reset.any():
+                return tensordict.exclude("_reset")
+            rows = reset.nonzero().squeeze(-1)
+        else:
+            rows = torch.arange(n, device=self.device)
+        ids, seeds = self._scheduler.next(rows.cpu())
+        if self._scene_reset == "state" and self._scene_config.mode != "random":
+            # capture missing scenes before restoring anything: capturing resets every row
+            missing = [int(s) for s in torch.unique(seeds) if int(s) not in self._scene_states]
+            if missing and rows.numel() < n:
+                raise RuntimeError(
+                    f"scene(s) {missing} were not captured before a partial reset; "
+                    "this is a bug: scenes of a pool are captured at the first full reset."
+                )
+            if missing or not self._scene_states:
+                for s in self._scene_config.pool:
+                    self._scene_state(s)
+        obs = self._reset_rows(rows, seeds)
+        rows_d = rows.to(self.device)
+        # new tensors rather than in-place writes: step outputs share them without a copy
+        self._scene_id = self._scene_id.index_put((rows_d,), ids.to(self.device).view(-1, 1))
+        self._scene_seed = self._scene_seed.index_put((rows_d,), seeds.to(self.device).view(-1, 1))
+        self._success_once = self._success_once.index_put(
+            (rows_d,), torch.zeros((), dtype=torch.bool, device=self.device)
+        )
+        info = self._env.unwrapped.get_info()
+        td = self._make_output(obs, info)
+        self._last_next = None
+        return td
+
+    def _make_output(self, obs: Any, info: Mapping) -> TensorDictBase:
+        n = self._num_rows
+        source = self._obs_dict(obs)
+        success = _flat_bool(info["success"], n, self.device)
+        source["success"] = success
+        if self._has_fail:
+            source["fail"] = _flat_bool(info["fail"], n, self.device)
+        if self._ignore_terminations:
+            source["success_once"] = self._success_once | success
+            source["success_at_end"] = success
+        source["scene_id"] = self._scene_id
+        source["scene_seed"] = self._scene_seed
+        td = TensorDict(source, batch_size=self._row_batch, device=self.device)
+        return td.squeeze(0) if self._squeeze else td
+
+    def _check_action(self, action: torch.Tensor) -> torch.Tensor:
+        if tuple(action.shape) != self._action_shape:
+            hint = ""
+            if action.ndim == len(self._action_shape) + 1 and action.shape[-1] == self._action_shape[-1]:
+                hint = (
+                    " It looks like an action chunk [*batch, H, action_dim]: execute chunks with "
+                    "make_maniskill_env(..., chunk_size=H) or the ChunkedAction transform."
+                )
+            raise ValueError(
+                f"ManiSkill action has shape {tuple(action.shape)}, expected "
+                f"{self._action_shape} ([num_envs, action_dim]).{hint}"
+            )
+        if not torch.isfinite(action).all():
+            bad = (~torch.isfinite(action)).reshape(action.shape[0], -1).any(-1)
+            rows = bad.nonzero().squeeze(-1).tolist()
+            raise ValueError(f"ManiSkill action contains NaN or inf (env rows {rows}).")
+        return action
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key)
+        if action.device != self.device:
+            action = action.to(self.device)
+        if self._validate_actions:
+            action = self._check_action(action)
+        if self._squeeze:
+            action = action.unsqueeze(0)
+        active = tensordict.get("_step", None)
+        if active is not None:
+            active = active.reshape(-1).to(self.device, torch.bool)
+            action = torch.where(active.unsqueeze(-1), action, torch.zeros_like(action))
+        obs, reward, terminated, truncated, info = self._env.step(action)
+        n = self._num_rows
+        success = _flat_bool(info["success"], n, self.device)
+        truncated = _flat_bool(truncated, n, self.device)
+        if self._ignore_terminations:
+            terminated = torch.zeros_like(truncated)
+        else:
+            terminated = _flat_bool(terminated, n, self.device)
+        td = self._make_output(obs, info)
+        self._success_once = self._success_once | success
+        shape = self.done_spec["done"].shape
+        td.set("reward", torch.as_tensor(reward, device=self.device).to(torch.float32).reshape(shape))
+        td.set("terminated", terminated.reshape(shape))
+        td.set("truncated", truncated.reshape(shape))
+        td.set("done", (terminated | truncated).reshape(shape))
+        if active is not None and self._last_next is not None and not active.all():
+            td = _masked_merge(td, self._last_next, active)
+        self._last_next = td
+        return td
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is None:
+            return
+        self._scheduler.manual_seed(int(seed) + self._worker_index)
+
+    def render(self, *args, **kwargs):
+        """ManiSkill's ``render()`` (set ``render_mode`` when building the env)."""
+        return self._env.render(*args, **kwargs)
+
+    def __repr__(self) -> str:
+        base = self._env.unwrapped
+        return (
+            f"{type(self).__name__}(env_id={base.spec.id if base.spec else None!r}, "
+            f"num_envs={self.batch_size[0]}, device={self.device}, "
+            f"scenes={self._scene_config.mode!r}, ignore_terminations={self._ignore_terminations})"
+        )
+
+
+def _stack_states(states: list) -> Any:
+    first = states[0]
+    if isinstance(first, Mapping):
+        return {k: _stack_states([s[k] for s in states]) for k in first}
+    return torch.cat(states, 0)
+
+
+def _masked_merge(new: TensorDictBase, old: TensorDictBase, active: torch.Tensor) -> TensorDictBase:
+    """Rows in ``active`` from ``new``, the others from ``old``."""
+
+    def pick(a, b):
+        mask = active.view(active.shape[0], *([1] * (a.ndim - 1)))
+        return torch.where(mask, a, b)
+
+    return new.apply(pick, old)
+
+
+class ManiSkillEnv(ManiSkillWrapper):
+    """Build a ManiSkill3 env from its id and wrap it for TorchRL.
+
+    Args:
+        env_id: a registered ManiSkill id, e.g. ``"PickCube-v1"``.
+
+    Keyword Args:
+        num_envs: parallel envs in the simulator. The CPU sim runs one env per process: use
+            ``num_envs=1`` and vectorise with :func:`make_maniskill_env` (``num_workers``) or
+            :class:`~torchrl.envs.ParallelEnv`. Defaults to 1.
+        obs_mode: ManiSkill observation mode (``"state"`` default, ``"state_dict"``, ``"rgb"``,
+            ``"depth"``, ``"rgbd"``, ...).
+        control_mode: ManiSkill controller (e.g. ``"pd_ee_delta_pos"``, ``"pd_joint_pos"``);
+            defaults to the task's.
+        sim_backend: ``"auto"`` (default: ``physx_cuda`` when CUDA is available, else ``cpu``),
+            ``"cpu"`` / ``"physx_cpu"`` or ``"gpu"`` / ``"physx_cuda"``.
+        reward_mode: ManiSkill reward mode (``"sparse"``, ``"dense"``, ``"normalized_dense"``);
+            defaults to the task's.
+        max_episode_steps: the time limit; defaults to the task's (50 for PickCube-v1 — shorter
+            than many motion-planning demos).
+        render_mode: ManiSkill render mode (e.g. ``"rgb_array"``).
+        gym_kwargs: extra keyword arguments for ``gymnasium.make``.
+        **kwargs: :class:`ManiSkillWrapper` options (``scenes``, ``scene_reset``,
+            ``ignore_terminations``, ``device``, ...).
+
+    Examples:
+        >>> from torchrl_oes.envs import ManiSkillEnv
+        >>> env = ManiSkillEnv("PushCube-v1", sim_backend="cpu", scenes={"mode": "pool", "num_scenes": 5})
+        >>> env.reset()["scene_id"]
+        tensor([[0]])
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        *,
+        num_envs: int = 1,
+        obs_mode: str = "state",
+        control_mode: str | None = None,
+        sim_backend: str = "auto",
+        reward_mode: str | None = None,
+        max_episode_steps: int | None = None,
+        render_mode: str | None = None,
+        gym_kwargs: dict | None = None,
+        **kwargs,
+    ) -> None:
+        if not _has_maniskill:
+            raise ImportError("mani_skill is not installed: pip install mani-skill")
+        import gymnasium as gym
+
+        _check_env_id(env_id)
+        num_envs = int(num_envs)
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+        sim_backend = _resolve_backend(sim_backend)
+        if sim_backend == "physx_cpu" and num_envs != 1:
+            raise ValueError(
+                f"num_envs={num_envs} on ManiSkill's CPU sim: the CPU sim runs one env per "
+                "process. Use num_envs=1 and vectorise with make_maniskill_env(..., "
+                "num_workers=N) (TorchRL ParallelEnv / SerialEnv), or use sim_backend='physx_cuda' "
+                "on a GPU."
+            )
+        make_kwargs = dict(gym_kwargs or {})
+        make_kwargs.update(num_envs=num_envs, obs_mode=obs_mode, sim_backend=sim_backend)
+        for key, value in (
+            ("control_mode", control_mode),
+            ("reward_mode", reward_mode),
+            ("max_episode_steps", max_episode_steps),
+            ("render_mode", render_mode),
+        ):
+            if value is not None:
+                make_kwargs[key] = value
+        self._env_id = env_id
+        env = gym.make(env_id, **make_kwargs)
+        super().__init__(env=env, **kwargs)
+
+    @property
+    def env_id(self) -> str:
+        return self._env_id
+
+
+def _resolve_backend(sim_backend: str) -> str:
+    aliases = {"cpu": "physx_cpu", "physx_cpu": "physx_cpu", "gpu": "physx_cuda",
+               "cuda": "physx_cuda", "physx_cuda": "physx_cuda"}
+    if sim_backend == "auto":
+        return "physx_cuda" if torch.cuda.is_available() else "physx_cpu"
+    if sim_backend not in aliases:
+        raise ValueError(
+            f"sim_backend must be 'auto', 'cpu' or 'physx_cuda', got {sim_backend!r}."
+        )
+    resolved = aliases[sim_backend]
+    if resolved == "physx_cuda" and not torch.cuda.is_available():
+        raise ValueError("sim_backend='physx_cuda' needs CUDA, and torch.cuda.is_available() is False.")
+    return resolved
+
+
+def _make_worker(env_id: str, worker_index: int, num_workers: int, kwargs: dict) -> ManiSkillEnv:
+    # unbatched workers: the batched env stacks them into [num_workers]
+    return ManiSkillEnv(
+        env_id, worker_index=worker_index, num_workers=num_workers, batch_size=[], **kwargs
+    )
+
+
+def make_maniskill_env(
+    env_id: str,
+    *,
+    num_envs: int = 1,
+    sim_backend: str = "auto",
+    chunk_size: int | None = None,
+    parallel: bool = True,
+    seed: int | None = None,
+    mp_start_method: str | None = None,
+    **kwargs,
+):
+    """A ready-to-collect ManiSkill env: GPU-batched or CPU-vectorised, optionally chunked.
+
+    Args:
+        env_id: the ManiSkill task id.
+
+    Keyword Args:
+        num_envs: number of parallel envs. On the GPU sim one :class:`ManiSkillEnv` batches them;
+            on the CPU sim they are ``num_envs`` single-env workers in a
+            :class:`~torchrl.envs.ParallelEnv` (``parallel=True``) or
+            :class:`~torchrl.envs.SerialEnv`. Either way the batch size is ``[num_envs]``.
+        sim_backend: see :class:`ManiSkillEnv`.
+        chunk_size: when set, one step executes an action chunk ``[num_envs, H, action_dim]``
+            through TorchRL's :class:`~torchrl.envs.transforms.MultiAction`; an env whose episode
+            ends mid-chunk stops executing it (no action runs into the next episode) and reports
+            that step's ``success`` / ``done``. Rewards are summed over the executed steps.
+        parallel: ``ParallelEnv`` (default) or ``SerialEnv`` for the CPU sim with several envs.
+        seed: seeds the env (scene draws) when given.
+        **kwargs: forwarded to :class:`ManiSkillEnv`.
+    """
+    from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+
+    from torchrl_oes.envs.chunking import ChunkedAction
+
+    backend = _resolve_backend(sim_backend)
+    if backend == "physx_cuda" or num_envs == 1:
+        env = ManiSkillEnv(env_id, num_envs=num_envs, sim_backend=backend, **kwargs)
+    else:
+        _check_env_id(env_id)
+        fns = [
+            functools.partial(_make_worker, env_id, i, num_envs, dict(kwargs, sim_backend=backend))
+            for i in range(num_envs)
+        ]
+        if parallel:
+            penv_kwargs = {} if mp_start_method is None else {"mp_start_method": mp_start_method}
+            env = ParallelEnv(num_envs, fns, **penv_kwargs)
+        else:
+            env = SerialEnv(num_envs, fns)
+    if chunk_size is not None:
+        env = TransformedEnv(env, ChunkedAction(chunk_size))
+    if seed is not None:
+        env.set_seed(seed)
+    return env
