@@ -1,0 +1,4 @@
+"""Losses: supervised flow-matching BC (SFT) and Online-ES adaptation."""
+from __future__ import annotations
+
+from torchrl_oes.objectives.flow_matching_bc import FlowMatchingBCLoss
