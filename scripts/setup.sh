@@ -38,10 +38,14 @@ stamp="$VENV/.torchrl_oes-installed"
 want="$(cat pyproject.toml | sha1sum | cut -c1-16)-$TORCH_SPEC"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   log "installing python packages (torch spec: $TORCH_SPEC)"
-  "$VPY" -m pip install --quiet --upgrade pip
+  pipq() { "$VPY" -m pip install --quiet --disable-pip-version-check "$@" 2>&1 \
+      | grep -v -e "^WARNING: Location" -e "BuildBackendWarning" || true; }
+  pipq --upgrade pip
   # torch first and pinned, so nothing later pulls a different (CUDA) build on a CPU machine.
-  "$VPY" -m pip install --quiet "$TORCH_SPEC"
-  "$VPY" -m pip install --quiet -e ".[dev]" "$TORCH_SPEC"
+  pipq "$TORCH_SPEC"
+  pipq -e ".[dev]" "$TORCH_SPEC"
+  "$VPY" -c "import torch, torchrl, tensordict, mani_skill, sapien, hydra" \
+    || { log "python packages failed to install (see above)"; exit 1; }
   echo "$want" > "$stamp"
 else
   log "python packages up to date"
