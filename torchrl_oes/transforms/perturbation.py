@@ -1,0 +1,593 @@
+"""Trajectory perturbation ``τ̂ = τ + ε`` on the env side (Online-ES, step 1 of the update)."""
+from __future__ import annotations
+
+import contextlib
+import math
+from collections.abc import Callable, Iterator
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.utils import expand_as_right, NestedKey, unravel_key
+from torchrl.data.tensor_specs import Composite, TensorSpec, Unbounded
+from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms.utils import _get_reset
+
+__all__ = ["LinearSigma", "TrajectoryPerturbation"]
+
+
+def _next(key: NestedKey) -> tuple[str, ...]:
+    key = unravel_key(key)
+    return ("next",) + (key if isinstance(key, tuple) else (key,))
+
+
+class LinearSigma:
+    """Linear σ annealing: ``σ(k) = start · (1 - f) + end · f`` with ``f = min(k / num_updates, 1)``.
+
+    The paper's multi-task setting anneals ``σ`` from ``0.3`` to ``0.03`` over the first 2,500
+    updates and keeps it at ``0.03`` afterwards: ``LinearSigma(0.3, 0.03, 2500)``.
+
+    Args:
+        start (float): ``σ`` at update ``0``. Must be ``> 0``.
+        end (float): ``σ`` from update ``num_updates`` on. Must be ``> 0``.
+        num_updates (int): length of the ramp, in optimizer updates. Must be ``>= 1``.
+
+    Examples:
+        >>> from torchrl_oes.transforms import LinearSigma
+        >>> schedule = LinearSigma(0.3, 0.03, 2500)
+        >>> schedule(0), round(schedule(1250), 3), schedule(2500), schedule(10_000)
+        (0.3, 0.165, 0.03, 0.03)
+    """
+
+    def __init__(self, start: float, end: float, num_updates: int) -> None:
+        if not (start > 0 and end > 0):
+            raise ValueError(
+                f"LinearSigma: start and end must be > 0, got start={start}, end={end}."
+            )
+        if isinstance(num_updates, bool) or int(num_updates) != num_updates or num_updates < 1:
+            raise ValueError(f"LinearSigma: num_updates must be an int >= 1, got {num_updates!r}.")
+        self.start = float(start)
+        self.end = float(end)
+        self.num_updates = int(num_updates)
+
+    def __call__(self, update_idx: int) -> float:
+        frac = min(max(int(update_idx), 0) / self.num_updates, 1.0)
+        return self.start * (1.0 - frac) + self.end * frac
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(start={self.start}, end={self.end}, "
+            f"num_updates={self.num_updates})"
+        )
+
+
+class TrajectoryPerturbation(Transform):
+    r"""Executes a Gaussian-perturbed action chunk ``τ̂ = τ + ε``, ``ε ~ N(0, σ² I)``, and records it.
+
+    Online-ES (see ``docs/method.md``) perturbs every chunk ``τ`` the policy generates and lets the
+    robot execute ``τ̂``. This transform sits on the env side (outermost, i.e. last in the
+    ``Compose``), in the policy's **normalized** action space::
+
+        TransformedEnv(base, Compose(ActionScaling(loc=..., scale=...), TrajectoryPerturbation(sigma=0.03)))
+
+    Its inverse (policy -> env) path reads ``τ`` from ``action_key``, draws ``ε``, forms
+    ``τ + ε``, optionally refits it along the chunk dim (``smoothing``) and clips it to
+    ``[low, high]``; that *executed* chunk is what goes down to the env. The root ``action_key``
+    of the collected data stays ``τ`` (the policy's output). Through the ``"next"`` sub-tensordict
+    of the inverse -- which :class:`~torchrl.envs.TransformedEnv` merges into the step output --
+    the transform records, per step:
+
+    * ``("next", noise_key)``: ``ε`` (zeros when disabled);
+    * ``("next", perturbed_key)``: ``τ + ε`` before refit / clipping;
+    * ``("next", executed_key)``: what actually ran (``clip(refit(τ + ε))``).
+
+    The three keys are declared as observations (``Unbounded``, the chunk's shape), so
+    ``check_env_specs`` passes and the root copies are zero right after a reset (like
+    :class:`~torchrl.envs.transforms.LastAction`). :class:`~torchrl_oes.objectives.OnlineESLoss`
+    reads ``("next", executed_key)``: the feedback ``J`` was earned by the executed motion, so
+    ``τ̂ - τ`` must be the perturbation that was actually evaluated (clipping / refit included);
+    regressing onto the unclipped ``τ + ε`` would pull the policy toward chunks that never ran.
+
+    Args:
+        sigma (float, optional): constant noise std in normalized action units. Exactly one of
+            ``sigma`` / ``sigma_schedule`` must be given. Must be ``> 0`` (to run without noise,
+            use ``enabled=False`` / :meth:`set_enabled` / :meth:`disabled`).
+
+    Keyword Args:
+        sigma_schedule (callable, optional): ``update_idx -> σ``, e.g. :class:`LinearSigma`.
+            ``σ = sigma_schedule(0)`` at construction; :meth:`step_schedule` (called by the training
+            loop after each optimizer update) advances ``update_idx`` and refreshes ``σ``.
+        low (float or torch.Tensor, optional): lower bound of the executed chunk (normalized
+            units, broadcast against ``[H, A]``). Defaults to ``-1.0``.
+        high (float or torch.Tensor, optional): upper bound. Defaults to ``1.0``.
+        smoothing (str, optional): ``None`` (default), ``"poly"`` -- least-squares refit of the
+            perturbed chunk along ``H`` by a polynomial of degree ``degree`` -- or ``"spline"`` --
+            least-squares refit by a natural cubic spline with ``num_knots`` evenly spaced knots.
+            The refit is a fixed linear projection computed with :func:`torch.linalg.lstsq` on the
+            chunk's device.
+        degree (int, optional): polynomial degree for ``smoothing="poly"``, ``< H``.
+            Defaults to ``3``.
+        num_knots (int, optional): knots of ``smoothing="spline"`` (``2 <= num_knots <= H``).
+            Defaults to ``4``.
+        noise (str, optional): ``"iid"`` (default): independent ``N(0, σ²)`` entries; ``"smooth"``:
+            temporally correlated along ``H`` with a Gaussian kernel of ``noise_length_scale``
+            steps, normalized so that every entry still has std ``σ``.
+        noise_length_scale (float, optional): correlation length of ``noise="smooth"``, in chunk
+            steps. Defaults to ``2.0``.
+        mirrored (bool, optional): antithetic sampling: batch rows ``2i`` and ``2i + 1`` (of the
+            flattened env batch) get ``ε`` and ``-ε``. Requires an even batch. The transform then
+            also writes ``pair_key`` (int64 ``[*B, 1]``), equal for rows ``2i`` / ``2i + 1`` iff
+            they were reset together -- :class:`~torchrl_oes.data.SuccessRatioSampler` uses it to
+            keep mirrored pairs together. Defaults to ``False``.
+        enabled (bool, optional): if ``False`` the chunk runs unperturbed (``ε = 0`` is recorded,
+            no refit, only clipping). Defaults to ``True``.
+        generator (torch.Generator, optional): RNG for ``ε`` (on the chunk's device).
+        seed (int, optional): seeds a private generator (see :meth:`set_seed`).
+        action_key (NestedKey, optional): the chunk ``τ``. Defaults to ``"action"``.
+        noise_key (NestedKey, optional): defaults to ``"action_noise"``.
+        perturbed_key (NestedKey, optional): defaults to ``"action_perturbed"``.
+        executed_key (NestedKey, optional): defaults to ``"action_executed"``.
+        pair_key (NestedKey, optional): mirrored-pair id. Defaults to ``"mirror_pair_id"``.
+        reset_key (NestedKey, optional): partial-reset key; defaults to the parent's only one.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import Compose, TransformedEnv
+        >>> from torchrl.envs.transforms import ActionScaling
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
+        >>> from torchrl_oes.transforms import LinearSigma, TrajectoryPerturbation
+        >>> perturbation = TrajectoryPerturbation(
+        ...     sigma_schedule=LinearSigma(0.3, 0.03, 2500), seed=0
+        ... )
+        >>> env = TransformedEnv(
+        ...     ToyChunkEnv(batch_size=[4]),
+        ...     Compose(ActionScaling(loc=0.0, scale=1.0), perturbation),
+        ... )
+        >>> check_env_specs(env)
+        >>> rollout = env.rollout(3, ToyChunkPolicy(2, 4, 2), break_when_any_done=False)
+        >>> tau, eps = rollout["action"], rollout["next", "action_noise"]
+        >>> torch.allclose(rollout["next", "action_executed"], (tau + eps).clamp(-1, 1))
+        True
+        >>> perturbation.step_schedule()  # after each optimizer update
+        0.29989200830459595
+        >>> with perturbation.disabled():  # evaluation: no noise
+        ...     rollout = env.rollout(3, ToyChunkPolicy(2, 4, 2), break_when_any_done=False)
+        >>> bool((rollout["next", "action_noise"] == 0).all())
+        True
+    """
+
+    _SMOOTHING = (None, "poly", "spline")
+    _NOISE = ("iid", "smooth")
+
+    def __init__(
+        self,
+        sigma: float | None = None,
+        *,
+        sigma_schedule: Callable[[int], float] | None = None,
+        low: float | torch.Tensor = -1.0,
+        high: float | torch.Tensor = 1.0,
+        smoothing: Literal["poly", "spline"] | None = None,
+        degree: int = 3,
+        num_knots: int = 4,
+        noise: Literal["iid", "smooth"] = "iid",
+        noise_length_scale: float = 2.0,
+        mirrored: bool = False,
+        enabled: bool = True,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        action_key: NestedKey = "action",
+        noise_key: NestedKey = "action_noise",
+        perturbed_key: NestedKey = "action_perturbed",
+        executed_key: NestedKey = "action_executed",
+        pair_key: NestedKey = "mirror_pair_id",
+        reset_key: NestedKey | None = None,
+    ) -> None:
+        action_key = unravel_key(action_key)
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
+        if (sigma is None) == (sigma_schedule is None):
+            raise ValueError(
+                "TrajectoryPerturbation: pass exactly one of sigma (constant, e.g. sigma=0.03 as in "
+                "the paper's single-task runs) or sigma_schedule (e.g. LinearSigma(0.3, 0.03, 2500))."
+            )
+        if sigma_schedule is not None and not callable(sigma_schedule):
+            raise TypeError(
+                f"sigma_schedule must be callable (update_idx -> sigma), got {sigma_schedule!r}."
+            )
+        if smoothing not in self._SMOOTHING:
+            raise ValueError(f"smoothing must be one of {self._SMOOTHING}, got {smoothing!r}.")
+        if noise not in self._NOISE:
+            raise ValueError(f"noise must be one of {self._NOISE}, got {noise!r}.")
+        if isinstance(degree, bool) or int(degree) != degree or degree < 0:
+            raise ValueError(f"degree must be an int >= 0, got {degree!r}.")
+        if isinstance(num_knots, bool) or int(num_knots) != num_knots or num_knots < 2:
+            raise ValueError(f"num_knots must be an int >= 2, got {num_knots!r}.")
+        if not noise_length_scale > 0:
+            raise ValueError(f"noise_length_scale must be > 0, got {noise_length_scale!r}.")
+        if generator is not None and seed is not None:
+            raise ValueError("Pass either generator or seed, not both.")
+        self.sigma_schedule = sigma_schedule
+        self.smoothing = smoothing
+        self.degree = int(degree)
+        self.num_knots = int(num_knots)
+        self.noise = noise
+        self.noise_length_scale = float(noise_length_scale)
+        self.mirrored = bool(mirrored)
+        self._enabled = bool(enabled)
+        self.action_key = action_key
+        self.noise_key = unravel_key(noise_key)
+        self.perturbed_key = unravel_key(perturbed_key)
+        self.executed_key = unravel_key(executed_key)
+        self.pair_key = unravel_key(pair_key)
+        self._reset_key = None if reset_key is None else unravel_key(reset_key)
+
+        low = torch.as_tensor(low, dtype=torch.get_default_dtype())
+        high = torch.as_tensor(high, dtype=torch.get_default_dtype())
+        if not (low < high).all():
+            raise ValueError(f"low must be < high everywhere, got low={low}, high={high}.")
+        self.register_buffer("low", low)
+        self.register_buffer("high", high)
+        self.register_buffer("update_idx", torch.zeros((), dtype=torch.long))
+        self.register_buffer("sigma", torch.zeros(()))
+        self.register_buffer("_pair_counter", torch.zeros((), dtype=torch.long))
+        first = sigma if sigma is not None else sigma_schedule(0)
+        self._set_sigma(first)
+
+        self.generator = generator
+        self._seed = seed
+        self._projections: dict = {}
+        self._kernels: dict = {}
+
+    # ------------------------------------------------------------------ sigma
+    @staticmethod
+    def _check_sigma(value) -> float:
+        value = float(value)
+        if not (value > 0) or math.isinf(value):
+            raise ValueError(
+                f"TrajectoryPerturbation: sigma must be a finite float > 0, got {value}. To run "
+                "without noise (evaluation), use enabled=False, set_enabled(False) or "
+                "`with transform.disabled(): ...`."
+            )
+        return value
+
+    def _set_sigma(self, value) -> None:
+        self._buffers["sigma"].fill_(self._check_sigma(value))
+
+    def __setattr__(self, name, value):
+        if name == "sigma" and "_buffers" in self.__dict__ and "sigma" in self._buffers:
+            if isinstance(value, torch.Tensor):
+                value = value.item()
+            self._set_sigma(value)
+            return
+        super().__setattr__(name, value)
+
+    def step_schedule(self) -> float:
+        """Advances the σ schedule by one optimizer update and returns the new ``σ``.
+
+        Call it once after every optimizer step. With a constant ``sigma`` only ``update_idx``
+        moves. ``update_idx`` and ``sigma`` are buffers, so a checkpoint resumes the schedule.
+        """
+        self.update_idx += 1
+        if self.sigma_schedule is not None:
+            self._set_sigma(self.sigma_schedule(int(self.update_idx)))
+        return float(self.sigma)
+
+    # ------------------------------------------------------------------ enable / seed
+    @property
+    def enabled(self) -> bool:
+        """Whether chunks are perturbed (``False``: ``ε = 0``, for evaluation)."""
+        return self._enabled
+
+    def set_enabled(self, enabled: bool = True) -> TrajectoryPerturbation:
+        """Turns the perturbation on or off (off: the chunk runs as is, ``ε = 0`` recorded)."""
+        self._enabled = bool(enabled)
+        return self
+
+    @contextlib.contextmanager
+    def disabled(self) -> Iterator[TrajectoryPerturbation]:
+        """Context manager that disables the perturbation (evaluation rollouts)."""
+        previous = self._enabled
+        self._enabled = False
+        try:
+            yield self
+        finally:
+            self._enabled = previous
+
+    def set_seed(self, seed: int) -> None:
+        """Seeds the noise generator (created on the chunk's device at the next step)."""
+        self._seed = int(seed)
+        self.generator = None
+
+    def _get_generator(self, device: torch.device) -> torch.Generator | None:
+        if self.generator is None and self._seed is not None:
+            self.generator = torch.Generator(device=device)
+            self.generator.manual_seed(self._seed)
+        if self.generator is not None and torch.device(self.generator.device) != torch.device(
+            device
+        ):
+            if torch.device(device).type != torch.device(self.generator.device).type:
+                raise RuntimeError(
+                    f"TrajectoryPerturbation: generator is on {self.generator.device} but the "
+                    f"action chunk is on {device}; pass a generator on the env device or use "
+                    "set_seed()."
+                )
+        return self.generator
+
+    # ------------------------------------------------------------------ noise / refit
+    def _kernel(self, H: int, device, dtype) -> torch.Tensor:
+        key = (H, device, dtype)
+        K = self._kernels.get(key)
+        if K is None:
+            t = torch.arange(H, dtype=torch.float64, device=device)
+            K = torch.exp(-((t[:, None] - t[None, :]) ** 2) / (2 * self.noise_length_scale**2))
+            K = K / K.norm(dim=-1, keepdim=True)  # unit row norm: each entry keeps std sigma
+            K = K.to(dtype)
+            self._kernels[key] = K
+        return K
+
+    def draw_noise(self, shape: torch.Size, batch_dims: int, device, dtype) -> torch.Tensor:
+        """Draws ``ε`` of ``shape`` = ``[*B, H, A]`` (``batch_dims = len(B)``), std ``σ``.
+
+        Honors ``noise`` (iid / smooth along ``H``) and ``mirrored`` (rows ``2i`` / ``2i + 1`` of
+        the flattened batch get ``ε`` / ``-ε``).
+        """
+        batch_shape, event_shape = shape[:batch_dims], shape[batch_dims:]
+        n = batch_shape.numel()
+        if self.mirrored and n % 2:
+            raise ValueError(
+                "TrajectoryPerturbation(mirrored=True) pairs batch rows (2i, 2i+1) with ε / -ε and "
+                f"needs an even env batch, got batch_size={tuple(batch_shape)} ({n} rows)."
+            )
+        rows = n // 2 if self.mirrored else n
+        z = torch.randn(
+            (rows, *event_shape),
+            generator=self._get_generator(device),
+            device=device,
+            dtype=dtype,
+        )
+        if self.noise == "smooth":
+            z = self._kernel(z.shape[-2], device, dtype) @ z
+        if self.mirrored:
+            z = torch.stack([z, -z], 1).reshape(n, *event_shape)
+        return (z * self.sigma.to(device=device, dtype=dtype)).reshape(shape)
+
+    def projection(self, H: int, device=None, dtype=torch.float32) -> torch.Tensor | None:
+        """The ``[H, H]`` least-squares refit matrix of ``smoothing`` (``None`` without smoothing).
+
+        ``refit(x) = P @ x`` along the chunk dim, ``P = B (BᵀB)⁻¹ Bᵀ`` for the polynomial or
+        natural-cubic-spline basis ``B`` (obtained with :func:`torch.linalg.lstsq`).
+        """
+        if self.smoothing is None:
+            return None
+        key = (H, torch.device(device) if device is not None else None, dtype)
+        P = self._projections.get(key)
+        if P is not None:
+            return P
+        if self.smoothing == "poly":
+            if self.degree > H - 1:
+                raise ValueError(
+                    f"smoothing='poly' with degree={self.degree} needs a chunk of more than "
+                    f"{self.degree} steps, got H={H}."
+                )
+            t = torch.linspace(-1.0, 1.0, H, dtype=torch.float64, device=device)
+            basis = torch.stack([t**k for k in range(self.degree + 1)], -1)
+        else:
+            if self.num_knots > H:
+                raise ValueError(
+                    f"smoothing='spline' with num_knots={self.num_knots} needs H >= num_knots, "
+                    f"got H={H}."
+                )
+            basis = _natural_cubic_spline_basis(H, self.num_knots, device=device)
+        eye = torch.eye(H, dtype=torch.float64, device=device)
+        # least squares coefficients of each unit vector: P = basis @ pinv(basis)
+        coeffs = torch.linalg.lstsq(basis, eye).solution
+        P = (basis @ coeffs).to(dtype)
+        self._projections[key] = P
+        return P
+
+    def perturb(
+        self, action: torch.Tensor, batch_dims: int
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Returns ``(ε, τ + ε, executed)`` for a chunk ``action`` of shape ``[*B, H, A]``."""
+        if action.ndim < batch_dims + 2:
+            raise ValueError(
+                f"TrajectoryPerturbation expects a chunk {self.action_key!r} of shape "
+                f"[*B, H, A] (batch_dims={batch_dims}), got {tuple(action.shape)}."
+            )
+        if not torch.is_floating_point(action):
+            raise TypeError(f"TrajectoryPerturbation needs a float chunk, got {action.dtype}.")
+        low = self.low.to(device=action.device, dtype=action.dtype)
+        high = self.high.to(device=action.device, dtype=action.dtype)
+        if not self._enabled:
+            noise = torch.zeros_like(action)
+            return noise, action.clone(), torch.clamp(action, low, high)
+        noise = self.draw_noise(action.shape, batch_dims, action.device, action.dtype)
+        perturbed = action + noise
+        executed = perturbed
+        P = self.projection(action.shape[-2], action.device, action.dtype)
+        if P is not None:
+            executed = P @ executed
+        return noise, perturbed, torch.clamp(executed, low, high)
+
+    # ------------------------------------------------------------------ Transform API
+    @property
+    def reset_key(self) -> NestedKey:
+        if self._reset_key is not None:
+            return self._reset_key
+        parent = self.parent
+        if parent is None:
+            return "_reset"
+        reset_keys = parent.reset_keys
+        if len(reset_keys) != 1:
+            raise RuntimeError(
+                f"{type(self).__name__}: the env has {len(reset_keys)} reset keys; pass reset_key."
+            )
+        self._reset_key = reset_keys[0]
+        return self._reset_key
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.action_key, None)
+        if action is None:
+            raise KeyError(
+                f"{type(self).__name__}: the chunk {self.action_key!r} is missing from the input "
+                f"tensordict (keys: {list(tensordict.keys(True, True))})."
+            )
+        noise, perturbed, executed = self.perturb(action, tensordict.batch_dims)
+        tensordict.set(self.action_key, executed)
+        tensordict.set(_next(self.noise_key), noise)
+        tensordict.set(_next(self.perturbed_key), perturbed)
+        tensordict.set(_next(self.executed_key), executed)
+        if self.mirrored:
+            pair = tensordict.get(self.pair_key, None)
+            if pair is None:
+                pair = self._new_pair_ids(tensordict.batch_size, None, None, action.device)
+            tensordict.set(_next(self.pair_key), pair)
+        return tensordict
+
+    def _new_pair_ids(self, batch_size, reset, existing, device) -> torch.Tensor:
+        n = batch_size.numel()
+        if n % 2:
+            raise ValueError(
+                "TrajectoryPerturbation(mirrored=True) needs an even env batch, got "
+                f"batch_size={tuple(batch_size)}."
+            )
+        start = int(self._pair_counter)
+        ids = torch.arange(start, start + n, dtype=torch.long, device=device).view(n // 2, 2)
+        if reset is None:
+            reset = torch.ones(n, dtype=torch.bool, device=device)
+        reset = reset.reshape(n // 2, 2)
+        both = reset.all(-1)
+        ids[both, 1] = ids[both, 0]  # rows reset together share the pair id
+        ids = ids.reshape(*batch_size, 1)
+        self._pair_counter += n
+        if existing is None:
+            return ids
+        return torch.where(reset.reshape(*batch_size, 1), ids, existing.reshape(ids.shape))
+
+    def _reset(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
+    ) -> TensorDictBase:
+        _reset = _get_reset(self.reset_key, tensordict)
+        for key, spec in self._chunk_specs().items():
+            shape = (*tensordict_reset.batch_size, *spec.shape[self.parent.batch_dims :])
+            fill = torch.zeros(shape, dtype=spec.dtype, device=tensordict_reset.device)
+            existing = tensordict.get(key, None)
+            if existing is not None:
+                fill = torch.where(expand_as_right(_reset, existing), fill, existing)
+            tensordict_reset.set(key, fill)
+        if self.mirrored:
+            existing = tensordict.get(self.pair_key, None)
+            tensordict_reset.set(
+                self.pair_key,
+                self._new_pair_ids(
+                    tensordict_reset.batch_size,
+                    _reset.reshape(tensordict_reset.batch_size),
+                    existing,
+                    tensordict_reset.device,
+                ),
+            )
+        return tensordict_reset
+
+    def _reset_on_native_autoreset(self, tensordict, tensordict_reset):
+        return self._reset(tensordict, tensordict_reset)
+
+    def _chunk_specs(self) -> dict:
+        parent = self.parent
+        if parent is None:
+            raise RuntimeError(
+                f"{type(self).__name__} must be attached to an env (TransformedEnv) to build specs."
+            )
+        try:
+            leaf = parent.full_action_spec[self.action_key]
+        except KeyError:
+            raise KeyError(
+                f"{type(self).__name__}: action {self.action_key!r} is not in the parent action "
+                f"spec {list(parent.full_action_spec.keys(True, True))}."
+            ) from None
+        if any(d < 0 for d in leaf.shape):
+            raise ValueError(
+                f"{type(self).__name__} needs a fixed chunk shape, got action spec shape "
+                f"{tuple(leaf.shape)} (a dynamic dim, e.g. from MultiAction). Use "
+                "torchrl_oes.envs.ChunkedAction(H) or an env with a fixed chunk_size."
+            )
+        if len(leaf.shape) < parent.batch_dims + 2:
+            raise ValueError(
+                f"{type(self).__name__} expects a chunked action [*B, H, A]; the action spec "
+                f"{self.action_key!r} has shape {tuple(leaf.shape)} with batch "
+                f"{tuple(parent.batch_size)}. Chunk the env first (ChunkedAction / chunk_size)."
+            )
+        spec = Unbounded(shape=leaf.shape, dtype=leaf.dtype, device=leaf.device)
+        return {
+            self.noise_key: spec,
+            self.perturbed_key: spec.clone(),
+            self.executed_key: spec.clone(),
+        }
+
+    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
+        parent = self.parent
+        if not isinstance(observation_spec, Composite):
+            observation_spec = Composite(observation=observation_spec, shape=parent.batch_size)
+        for key, spec in self._chunk_specs().items():
+            observation_spec[key] = spec
+        if self.mirrored:
+            observation_spec[self.pair_key] = Unbounded(
+                shape=(*parent.batch_size, 1), dtype=torch.long, device=observation_spec.device
+            )
+        return observation_spec
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        # Nothing to do on the forward (env -> policy / replay-buffer sample) path.
+        return tensordict
+
+    def __repr__(self) -> str:
+        sched = f", sigma_schedule={self.sigma_schedule!r}" if self.sigma_schedule else ""
+        return (
+            f"{type(self).__name__}(sigma={float(self.sigma):.4g}{sched}, "
+            f"update_idx={int(self.update_idx)}, smoothing={self.smoothing}, noise={self.noise}, "
+            f"mirrored={self.mirrored}, enabled={self._enabled})"
+        )
+
+
+def _natural_cubic_spline_basis(H: int, num_knots: int, device=None) -> torch.Tensor:
+    """``[H, K]`` basis: column ``j`` is the natural cubic spline through ``e_j`` at the knots.
+
+    Knots are evenly spaced over the chunk steps ``0 .. H-1`` (first and last step included);
+    natural boundary conditions (zero second derivative at the end knots).
+    """
+    K = num_knots
+    dtype = torch.float64
+    knots = torch.linspace(0.0, H - 1.0, K, dtype=dtype, device=device)
+    h = knots[1:] - knots[:-1]  # [K-1]
+    values = torch.eye(K, dtype=dtype, device=device)  # column j: knot values e_j
+    # second derivatives M (K x K, one column per basis function); M_0 = M_{K-1} = 0
+    M = torch.zeros(K, K, dtype=dtype, device=device)
+    if K > 2:
+        A = torch.zeros(K - 2, K - 2, dtype=dtype, device=device)
+        rhs = torch.zeros(K - 2, K, dtype=dtype, device=device)
+        for i in range(1, K - 1):
+            r = i - 1
+            A[r, r] = 2 * (h[i - 1] + h[i])
+            if r > 0:
+                A[r, r - 1] = h[i - 1]
+            if r < K - 3:
+                A[r, r + 1] = h[i]
+            rhs[r] = 6 * (
+                (values[i + 1] - values[i]) / h[i] - (values[i] - values[i - 1]) / h[i - 1]
+            )
+        M[1:-1] = torch.linalg.solve(A, rhs)
+    t = torch.arange(H, dtype=dtype, device=device)
+    seg = torch.clamp(torch.searchsorted(knots, t, right=True) - 1, 0, K - 2)
+    x0, x1, hs = knots[seg], knots[seg + 1], h[seg]
+    a = (x1 - t)[:, None]
+    b = (t - x0)[:, None]
+    hs = hs[:, None]
+    y0, y1, m0, m1 = values[seg], values[seg + 1], M[seg], M[seg + 1]
+    return (
+        m0 * a**3 / (6 * hs)
+        + m1 * b**3 / (6 * hs)
+        + (y0 / hs - m0 * hs / 6) * a
+        + (y1 / hs - m1 * hs / 6) * b
+    )
