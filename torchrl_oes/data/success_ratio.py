@@ -1,0 +1,647 @@
+"""Ω: whole-trajectory, success-dominated, on-policy sampling from a TorchRL replay buffer."""
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import is_tensor_collection
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.data.replay_buffers.storages import Storage, TensorStorage
+
+__all__ = ["OmegaFillTimeout", "OmegaNotReady", "SuccessRatioSampler"]
+
+
+class OmegaNotReady(RuntimeError):
+    """Ω cannot be filled yet: keep collecting (not a bug).
+
+    Attributes:
+        num_successes (int): complete, fresh successful trajectories available.
+        num_failures (int): complete, fresh failed trajectories available.
+        num_incomplete (int): trajectories still running (no ``done`` yet).
+        needed_successes (int): successes required with the failures at hand.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        num_successes: int = 0,
+        num_failures: int = 0,
+        num_incomplete: int = 0,
+        needed_successes: int = 0,
+    ) -> None:
+        super().__init__(message)
+        self.num_successes = num_successes
+        self.num_failures = num_failures
+        self.num_incomplete = num_incomplete
+        self.needed_successes = needed_successes
+
+
+class OmegaFillTimeout(RuntimeError):
+    """Too many episodes completed without Ω ever filling (successes never came)."""
+
+
+class SuccessRatioSampler(Sampler):
+    r"""Samples the Online-ES buffer Ω: whole, complete, fresh trajectories with ``|S| > 2|F|``.
+
+    Use it in a plain TorchRL replay buffer over a 1-D storage of chunks (one collector step
+    = one chunk); ``batch_size`` counts **trajectories** and must equal ``num_trajectories``::
+
+        rb = ReplayBuffer(storage=LazyTensorStorage(N), sampler=SuccessRatioSampler(), batch_size=10)
+        rb.extend(collector_batch.reshape(-1))
+        if rb.can_sample():
+            omega = rb.sample()   # every chunk of the selected trajectories, with "feedback"
+
+    **Trajectories.** Chunks are grouped by ``traj_key`` (``("collector", "traj_ids")``, written by
+    TorchRL collectors) and ordered by write order. A trajectory is *complete* when its last
+    stored chunk has ``done_key`` set; its outcome is ``success_key`` at that chunk. Trajectories
+    may span several ``extend`` calls; incomplete ones are never returned. A trajectory whose first
+    chunks were overwritten by the (circular) storage while it was waiting is dropped -- size the
+    storage for ``num_envs × max_chunks_per_episode × (max_staleness + 2)`` chunks or more.
+
+    **Ratio.** ``num_trajectories = n`` and ``success_fraction`` give the target counts
+    ``n_S = round(n · success_fraction)``, ``n_F = n - n_S``; ``n_S > 2 n_F`` (the paper's hard
+    constraint ``|S| > 2|F|``) is checked at construction. Ω takes the most recent ``n_F``
+    failures (fewer if fewer exist) and fills the rest with the most recent successes, so
+    ``|S| > 2|F|`` always holds and successes stand in for missing failures (a strong policy gives
+    ``10:0``), never the other way round. "Most recent" is the write order of a trajectory's last
+    chunk (ties within one ``extend`` broken by storage position).
+
+    **On-policy.** Returned trajectories are consumed (never returned again). Each chunk carries a
+    policy version: read from ``version_key`` when given (e.g. ``"policy_version"`` written by
+    TorchRL's :class:`~torchrl.envs.transforms.PolicyVersion` / ``Collector(track_policy_version=True)``),
+    else stamped at ``extend`` time with :attr:`policy_version`, which the training loop bumps with
+    :meth:`update_policy_version` after every optimizer step. A complete trajectory whose oldest
+    chunk is more than ``max_staleness`` versions old is dropped. The default ``1`` keeps
+    episodes that were in flight across one update (their first chunks come from the previous
+    policy) and discards anything older; ``0`` is strictly on-policy.
+
+    **Feedback.** The sampler's ``info`` carries ``feedback_key`` per chunk (``J`` of its
+    trajectory: ``+1/-1`` with ``feedback="failure_aware"``, ``1/0`` with ``"success_only"``), the
+    TorchRL channel through which samplers emit per-sample entries (e.g. ``SliceSampler``'s
+    ``("next", "truncated")``): :class:`~torchrl.data.TensorDictReplayBuffer` writes it into the
+    batch, and the sampler also writes it in its ``_set_sample_names`` hook so that a plain
+    :class:`~torchrl.data.ReplayBuffer` returns it too. The sampled chunks are contiguous per
+    trajectory, in time order; each trajectory ends on its stored ``("next", "done")`` (and
+    ``"terminated"`` / ``"truncated"``) and keeps its ``traj_key``.
+
+    **Mirrored pairs.** With ``mirrored=True`` (antithetic noise from
+    ``TrajectoryPerturbation(mirrored=True)``), trajectories sharing a ``pair_key`` value (the
+    transform gives rows ``2i``/``2i+1`` the same id when they were reset together) are selected
+    or skipped together; a group is eligible once all its members are complete. A trajectory whose
+    partner was reset at another time has its own id and forms a group of one.
+
+    **Stalling.** :meth:`sample` raises :class:`OmegaNotReady` (with the counts) when Ω can't be
+    filled; :meth:`can_sample` returns ``False`` instead. If more than
+    ``max_episodes_without_fill`` episodes complete without Ω filling, both raise
+    :class:`OmegaFillTimeout`.
+
+    Args:
+        num_trajectories (int, optional): ``|Ω|``. Defaults to ``10``.
+        success_fraction (float, optional): target share of successes, in ``(0, 1]``.
+            Defaults to ``0.8`` (8:2).
+
+    Keyword Args:
+        feedback (str, optional): ``"failure_aware"`` (default) or ``"success_only"``.
+        max_staleness (int, optional): see above; ``None`` disables the check. Defaults to ``1``.
+        mirrored (bool, optional): keep mirrored pairs together. Defaults to ``False``.
+        max_episodes_without_fill (int, optional): see above; ``None`` disables it.
+            Defaults to ``1000``.
+        traj_key (NestedKey, optional): defaults to ``("collector", "traj_ids")``.
+        done_key (NestedKey, optional): defaults to ``("next", "done")``.
+        success_key (NestedKey, optional): defaults to ``("next", "success")``.
+        version_key (NestedKey, optional): per-chunk policy version in the data; ``None``
+            (default) stamps versions at ``extend`` time.
+        pair_key (NestedKey, optional): mirrored-pair id. Defaults to ``"mirror_pair_id"``.
+        feedback_key (NestedKey, optional): output key of ``J``. Defaults to ``"feedback"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import LazyTensorStorage, ReplayBuffer
+        >>> from torchrl_oes.data import SuccessRatioSampler
+        >>> sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=0.75)
+        >>> rb = ReplayBuffer(storage=LazyTensorStorage(100), sampler=sampler, batch_size=4)
+        >>> # 6 trajectories of 2 chunks; trajectories 1 and 3 fail
+        >>> traj = torch.arange(6).repeat_interleave(2)
+        >>> done = torch.tensor([False, True] * 6)
+        >>> success = done & ~((traj == 1) | (traj == 3))
+        >>> data = TensorDict(
+        ...     {"collector": {"traj_ids": traj}, "next": {"done": done[:, None],
+        ...      "success": success[:, None]}}, batch_size=[12])
+        >>> _ = rb.extend(data)
+        >>> omega = rb.sample()
+        >>> omega["collector", "traj_ids"].tolist()
+        [2, 2, 3, 3, 4, 4, 5, 5]
+        >>> omega["feedback"].tolist()
+        [1.0, 1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0]
+        >>> rb.can_sample()  # 0, 1 left: not enough for another Ω
+        False
+        >>> sampler.update_policy_version()  # after the optimizer step
+        1
+    """
+
+    def __init__(
+        self,
+        num_trajectories: int = 10,
+        success_fraction: float = 0.8,
+        *,
+        feedback: Literal["failure_aware", "success_only"] = "failure_aware",
+        max_staleness: int | None = 1,
+        mirrored: bool = False,
+        max_episodes_without_fill: int | None = 1000,
+        traj_key: NestedKey = ("collector", "traj_ids"),
+        done_key: NestedKey = ("next", "done"),
+        success_key: NestedKey = ("next", "success"),
+        version_key: NestedKey | None = None,
+        pair_key: NestedKey = "mirror_pair_id",
+        feedback_key: NestedKey = "feedback",
+    ) -> None:
+        if isinstance(num_trajectories, bool) or int(num_trajectories) != num_trajectories:
+            raise ValueError(f"num_trajectories must be an int, got {num_trajectories!r}.")
+        num_trajectories = int(num_trajectories)
+        if num_trajectories < 1:
+            raise ValueError(f"num_trajectories must be >= 1, got {num_trajectories}.")
+        if not (0.0 < float(success_fraction) <= 1.0):
+            raise ValueError(f"success_fraction must be in (0, 1], got {success_fraction!r}.")
+        n_s = int(math.floor(num_trajectories * float(success_fraction) + 0.5))
+        n_f = num_trajectories - n_s
+        if not n_s > 2 * n_f:
+            ok = [
+                f
+                for f in (1.0, 0.9, 0.8, 0.75)
+                if (lambda s: s > 2 * (num_trajectories - s))(
+                    int(math.floor(num_trajectories * f + 0.5))
+                )
+            ]
+            raise ValueError(
+                f"SuccessRatioSampler: num_trajectories={num_trajectories} with "
+                f"success_fraction={success_fraction} targets {n_s} successes and {n_f} failures, "
+                f"which violates the Online-ES constraint |S| > 2|F|. Raise success_fraction "
+                f"(e.g. one of {ok}) or change num_trajectories."
+            )
+        if feedback not in ("failure_aware", "success_only"):
+            raise ValueError(
+                f"feedback must be 'failure_aware' or 'success_only', got {feedback!r}."
+            )
+        if max_staleness is not None and (
+            isinstance(max_staleness, bool) or int(max_staleness) != max_staleness or max_staleness < 0
+        ):
+            raise ValueError(f"max_staleness must be an int >= 0 or None, got {max_staleness!r}.")
+        if max_episodes_without_fill is not None and (
+            isinstance(max_episodes_without_fill, bool)
+            or int(max_episodes_without_fill) != max_episodes_without_fill
+            or max_episodes_without_fill < 1
+        ):
+            raise ValueError(
+                "max_episodes_without_fill must be an int >= 1 or None, got "
+                f"{max_episodes_without_fill!r}."
+            )
+        self.num_trajectories = num_trajectories
+        self.success_fraction = float(success_fraction)
+        self.num_successes_target = n_s
+        self.num_failures_target = n_f
+        self.feedback = feedback
+        self.max_staleness = None if max_staleness is None else int(max_staleness)
+        self.mirrored = bool(mirrored)
+        self.max_episodes_without_fill = (
+            None if max_episodes_without_fill is None else int(max_episodes_without_fill)
+        )
+        self.traj_key = unravel_key(traj_key)
+        self.done_key = unravel_key(done_key)
+        self.success_key = unravel_key(success_key)
+        self.version_key = None if version_key is None else unravel_key(version_key)
+        self.pair_key = unravel_key(pair_key)
+        self.feedback_key = unravel_key(feedback_key)
+        self._policy_version = 0
+        self._pending = None
+        self._empty()
+
+    # ------------------------------------------------------------------ versions
+    @property
+    def policy_version(self) -> int:
+        """The current (learner) policy version; staleness = ``policy_version - chunk version``."""
+        return self._policy_version
+
+    def update_policy_version(self, version: int | None = None) -> int:
+        """Bumps (``version=None``) or sets the policy version. Call after each optimizer step."""
+        self._policy_version = self._policy_version + 1 if version is None else int(version)
+        return self._policy_version
+
+    # ------------------------------------------------------------------ write hooks
+    def _grow(self, size: int) -> None:
+        cur = self._stamp.numel()
+        if size <= cur:
+            return
+        new = max(size, 2 * cur)
+        pad = new - cur
+        self._stamp = torch.cat([self._stamp, torch.full((pad,), -1, dtype=torch.long)])
+        self._version = torch.cat([self._version, torch.zeros(pad, dtype=torch.long)])
+        self._live = torch.cat([self._live, torch.zeros(pad, dtype=torch.bool)])
+
+    def extend(self, index: torch.Tensor) -> None:
+        if isinstance(index, tuple):
+            raise ValueError(
+                "SuccessRatioSampler needs a 1-D storage of chunks; extend the buffer with "
+                "data.reshape(-1)."
+            )
+        index = torch.as_tensor(index, dtype=torch.long).reshape(-1).cpu()
+        if not index.numel():
+            return
+        self._grow(int(index.max()) + 1)
+        n = index.numel()
+        self._stamp[index] = torch.arange(self._write_count, self._write_count + n)
+        self._version[index] = self._policy_version
+        self._live[index] = True
+        self._write_count += n
+
+    def add(self, index: int) -> None:
+        self.extend(torch.as_tensor([int(index)]))
+
+    # ------------------------------------------------------------------ storage scan
+    def _read(self, storage: Storage, n: int) -> dict:
+        keys = [self.traj_key, self.done_key, self.success_key]
+        if self.version_key is not None:
+            keys.append(self.version_key)
+        if self.mirrored:
+            keys.append(self.pair_key)
+        if isinstance(storage, TensorStorage) and getattr(storage, "_storage", None) is not None:
+            data = storage._storage
+            if not is_tensor_collection(data):
+                raise TypeError("SuccessRatioSampler needs tensordict data in the storage.")
+            sl = slice(0, n)
+        else:
+            data = storage.get(torch.arange(n))
+            if not is_tensor_collection(data):
+                raise TypeError("SuccessRatioSampler needs tensordict data in the storage.")
+            sl = slice(None)
+        out = {}
+        for key in keys:
+            value = data.get(key, None)
+            if value is None:
+                hint = ""
+                if key == self.pair_key:
+                    hint = " (mirrored=True: use TrajectoryPerturbation(mirrored=True) or pass pair_key)"
+                elif key == self.traj_key:
+                    hint = " (TorchRL collectors write ('collector', 'traj_ids'))"
+                raise KeyError(
+                    f"SuccessRatioSampler: key {key!r} not found in the stored data{hint}. "
+                    f"Stored keys: {sorted(map(str, data.keys(True, True)))}."
+                )
+            value = value[sl].reshape(n, -1).cpu()
+            if key in (self.done_key, self.success_key):
+                value = value.bool().any(-1)
+            else:
+                value = value[:, 0].long()
+            out[key] = value
+        return out
+
+    def _scan(self, storage: Storage) -> dict:
+        """Updates the bookkeeping from the storage and returns the eligible groups."""
+        if storage.ndim != 1:
+            raise ValueError(
+                f"SuccessRatioSampler needs a 1-D storage of chunks, got storage.ndim={storage.ndim}"
+                ". Extend the buffer with data.reshape(-1)."
+            )
+        n = len(storage)
+        self._grow(n)
+        if n and (self._stamp[:n] < 0).any():
+            # slots written without the extend hook (e.g. a pre-filled storage): adopt them
+            fresh = torch.nonzero(self._stamp[:n] < 0).squeeze(-1)
+            self._stamp[fresh] = fresh - n
+            self._version[fresh] = self._policy_version
+            self._live[fresh] = True
+        live = torch.nonzero(self._live[:n]).squeeze(-1)
+        status = {"successes": [], "failures": [], "incomplete": 0, "groups": []}
+        if not live.numel():
+            self._first_stamp.clear()
+            self._seen_complete.clear()
+            return status
+        cols = self._read(storage, n)
+        traj = cols[self.traj_key][live]
+        # slots without a trajectory id (e.g. collector padding) are never used
+        bad = traj < 0
+        if bad.any():
+            self._live[live[bad]] = False
+            live, traj = live[~bad], traj[~bad]
+        stamp = self._stamp[live]
+        order = torch.argsort(stamp)
+        order = order[torch.argsort(traj[order], stable=True)]
+        live, traj, stamp = live[order], traj[order], stamp[order]
+        uniq, counts = torch.unique_consecutive(traj, return_counts=True)
+        ends = counts.cumsum(0)
+        starts = ends - counts
+        last_slot = live[ends - 1]
+        done = cols[self.done_key][last_slot]
+        success = cols[self.success_key][last_slot]
+        first_stamp = stamp[starts]
+        last_stamp = stamp[ends - 1]
+        if self.version_key is not None:
+            versions = cols[self.version_key][live]
+        else:
+            versions = self._version[live]
+        segment = torch.repeat_interleave(torch.arange(uniq.numel()), counts)
+        min_version = torch.full((uniq.numel(),), torch.iinfo(torch.long).max).scatter_reduce(
+            0, segment, versions, reduce="amin"
+        )
+        pair = cols[self.pair_key][last_slot] if self.mirrored else None
+
+        keep_first, seen = {}, set()
+        trajs = []
+        for j, tid in enumerate(uniq.tolist()):
+            slots = live[int(starts[j]) : int(ends[j])]
+            fs = int(first_stamp[j])
+            known = self._first_stamp.get(tid)
+            if known is not None and fs > known:
+                # its first chunks were overwritten: the rest is not a whole trajectory
+                self._live[slots] = False
+                self._num_dropped_broken += 1
+                continue
+            keep_first[tid] = fs if known is None else known
+            if not bool(done[j]):
+                status["incomplete"] += 1
+                trajs.append(None)
+                continue
+            if tid not in self._seen_complete:
+                self._episodes_since_fill += 1
+            stale = (
+                self.max_staleness is not None
+                and self._policy_version - int(min_version[j]) > self.max_staleness
+            )
+            if stale:
+                self._live[slots] = False
+                self._num_dropped_stale += 1
+                keep_first.pop(tid)
+                continue
+            seen.add(tid)
+            trajs.append(
+                {
+                    "tid": tid,
+                    "slots": slots,
+                    "success": bool(success[j]),
+                    "last": int(last_stamp[j]),
+                    "pair": None if pair is None else int(pair[j]),
+                    "complete": True,
+                }
+            )
+            if trajs[-1]["success"]:
+                status["successes"].append(tid)
+            else:
+                status["failures"].append(tid)
+        # incomplete entries (None) only matter for mirrored groups
+        if self.mirrored:
+            incomplete_pairs = {
+                int(pair[j])
+                for j in range(uniq.numel())
+                if not bool(done[j]) and int(uniq[j]) in keep_first
+            }
+        self._first_stamp = keep_first
+        self._seen_complete = seen
+        groups = {}
+        for t in trajs:
+            if t is None:
+                continue
+            gkey = t["pair"] if self.mirrored else t["tid"]
+            if self.mirrored and gkey in incomplete_pairs:
+                continue
+            groups.setdefault(gkey, []).append(t)
+        status["groups"] = list(groups.values())
+        return status
+
+    def _select(self, groups: list) -> list | None:
+        """Greedy, most recent first: failures up to the target, then successes."""
+        n, n_f_max = self.num_trajectories, self.num_failures_target
+        groups = sorted(groups, key=lambda g: max(t["last"] for t in g), reverse=True)
+        chosen, size, fails = [], 0, 0
+        for g in groups:  # phase 1: groups with failures
+            gf = sum(not t["success"] for t in g)
+            if gf and fails + gf <= n_f_max and size + len(g) <= n:
+                chosen.append(g)
+                size += len(g)
+                fails += gf
+        for g in groups:  # phase 2: all-success groups
+            if size >= n:
+                break
+            if all(t["success"] for t in g) and size + len(g) <= n:
+                chosen.append(g)
+                size += len(g)
+        if size != n:
+            return None
+        trajs = [t for g in chosen for t in g]
+        return sorted(trajs, key=lambda t: t["last"])
+
+    def _not_ready(self, status: dict, storage_len: int) -> OmegaNotReady:
+        s, f = len(status["successes"]), len(status["failures"])
+        n_f = min(self.num_failures_target, f)
+        need = self.num_trajectories - n_f
+        if storage_len == 0:
+            msg = "SuccessRatioSampler: the replay buffer is empty; extend it with collected data."
+        else:
+            msg = (
+                f"SuccessRatioSampler: cannot fill Ω yet: have {s} successes and {f} failures "
+                f"(complete, fresh, unconsumed) and {status['incomplete']} unfinished "
+                f"trajectories; need {need} successes with {n_f} failures for "
+                f"|Ω|={self.num_trajectories} (target {self.num_successes_target}:"
+                f"{self.num_failures_target}, |S| > 2|F|)"
+                + (", whole mirrored pairs only" if self.mirrored else "")
+                + ". Keep collecting."
+            )
+        return OmegaNotReady(
+            msg,
+            num_successes=s,
+            num_failures=f,
+            num_incomplete=status["incomplete"],
+            needed_successes=need,
+        )
+
+    def _check_timeout(self, status: dict) -> None:
+        limit = self.max_episodes_without_fill
+        if limit is not None and self._episodes_since_fill > limit:
+            raise OmegaFillTimeout(
+                f"SuccessRatioSampler: {self._episodes_since_fill} episodes completed since Ω was "
+                f"last filled (limit max_episodes_without_fill={limit}) and it still can't be: "
+                f"{len(status['successes'])} successes / {len(status['failures'])} failures "
+                f"available, {self.num_trajectories - min(self.num_failures_target, len(status['failures']))} "
+                "successes needed. Successes are not coming: check the task/policy (success rate "
+                "~0?), sigma, or lower success_fraction / num_trajectories, or raise the limit."
+            )
+
+    # ------------------------------------------------------------------ Sampler API
+    def _check_batch_size(self, batch_size) -> None:
+        if batch_size is not None and int(batch_size) != self.num_trajectories:
+            raise ValueError(
+                f"SuccessRatioSampler samples whole trajectories: batch_size counts trajectories "
+                f"and must equal num_trajectories={self.num_trajectories}, got {batch_size}. "
+                f"Build the buffer with batch_size={self.num_trajectories} or call "
+                f"rb.sample({self.num_trajectories})."
+            )
+
+    def can_sample(self, storage: Storage, batch_size: int | None = None) -> bool:
+        """Whether Ω can be filled now (raises :class:`OmegaFillTimeout` past the limit)."""
+        self._check_batch_size(batch_size)
+        if len(storage) == 0:
+            return False
+        status = self._scan(storage)
+        if self._select(status["groups"]) is not None:
+            return True
+        self._check_timeout(status)
+        return False
+
+    def omega_status(self, storage: Storage) -> dict:
+        """Counts for logging: available successes / failures, unfinished, drops, episodes."""
+        status = self._scan(storage) if len(storage) else {"successes": [], "failures": [], "incomplete": 0}
+        return {
+            "num_successes": len(status["successes"]),
+            "num_failures": len(status["failures"]),
+            "num_incomplete": status["incomplete"],
+            "num_consumed": self._num_consumed,
+            "num_dropped_stale": self._num_dropped_stale,
+            "num_dropped_broken": self._num_dropped_broken,
+            "episodes_since_fill": self._episodes_since_fill,
+            "policy_version": self._policy_version,
+        }
+
+    def sample(self, storage: Storage, batch_size: int | None = None) -> tuple[torch.Tensor, dict]:
+        """Returns the storage indices of every chunk of Ω's trajectories and ``info``.
+
+        Raises:
+            OmegaNotReady: Ω can't be filled yet (or the buffer is empty).
+            OmegaFillTimeout: ``max_episodes_without_fill`` exceeded.
+        """
+        self._check_batch_size(batch_size)
+        self._pending = None
+        if len(storage) == 0:
+            raise self._not_ready({"successes": [], "failures": [], "incomplete": 0}, 0)
+        status = self._scan(storage)
+        selected = self._select(status["groups"])
+        if selected is None:
+            self._check_timeout(status)
+            raise self._not_ready(status, len(storage))
+        index = torch.cat([t["slots"] for t in selected])
+        if self.feedback == "failure_aware":
+            values = [1.0 if t["success"] else -1.0 for t in selected]
+        else:
+            values = [1.0 if t["success"] else 0.0 for t in selected]
+        lengths = torch.as_tensor([t["slots"].numel() for t in selected])
+        feedback = torch.as_tensor(values, dtype=torch.float32).repeat_interleave(lengths)
+        # consume
+        self._live[index] = False
+        for t in selected:
+            self._first_stamp.pop(t["tid"], None)
+            self._seen_complete.discard(t["tid"])
+        self._num_consumed += len(selected)
+        self._episodes_since_fill = 0
+        device = getattr(storage, "device", None)
+        if isinstance(device, torch.device) or (isinstance(device, str) and device != "auto"):
+            index = index.to(device)
+            feedback = feedback.to(device)
+        self._pending = (index.numel(), feedback)
+        return index, {self.feedback_key: feedback}
+
+    def _set_sample_names(self, data):
+        pending, self._pending = self._pending, None
+        if pending is None or not is_tensor_collection(data):
+            return data
+        n, feedback = pending
+        if data.batch_size[:1] != torch.Size([n]):
+            return data
+        feedback = feedback.to(data.device) if data.device is not None else feedback
+        if data.is_locked:
+            with data.unlock_():
+                data.set(self.feedback_key, feedback)
+        else:
+            data.set(self.feedback_key, feedback)
+        return data
+
+    @property
+    def ran_out(self) -> bool:
+        return False
+
+    @ran_out.setter
+    def ran_out(self, value) -> None:
+        return
+
+    def _empty(self) -> None:
+        self._stamp = torch.zeros(0, dtype=torch.long)
+        self._version = torch.zeros(0, dtype=torch.long)
+        self._live = torch.zeros(0, dtype=torch.bool)
+        self._write_count = 0
+        self._first_stamp: dict[int, int] = {}
+        self._seen_complete: set[int] = set()
+        self._episodes_since_fill = 0
+        self._num_consumed = 0
+        self._num_dropped_stale = 0
+        self._num_dropped_broken = 0
+        self._pending = None
+
+    def state_dict(self) -> dict[str, Any]:
+        first_ids = sorted(self._first_stamp)
+        return OrderedDict(
+            num_trajectories=self.num_trajectories,
+            success_fraction=self.success_fraction,
+            feedback=self.feedback,
+            max_staleness=-1 if self.max_staleness is None else self.max_staleness,
+            mirrored=self.mirrored,
+            policy_version=self._policy_version,
+            write_count=self._write_count,
+            episodes_since_fill=self._episodes_since_fill,
+            num_consumed=self._num_consumed,
+            num_dropped_stale=self._num_dropped_stale,
+            num_dropped_broken=self._num_dropped_broken,
+            stamp=self._stamp.clone(),
+            version=self._version.clone(),
+            live=self._live.clone(),
+            first_stamp_ids=torch.as_tensor(first_ids, dtype=torch.long),
+            first_stamp_values=torch.as_tensor(
+                [self._first_stamp[i] for i in first_ids], dtype=torch.long
+            ),
+            seen_complete=torch.as_tensor(sorted(self._seen_complete), dtype=torch.long),
+        )
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        for name in ("num_trajectories", "feedback", "mirrored"):
+            if name in state_dict and _plain(state_dict[name]) != getattr(self, name):
+                raise ValueError(
+                    f"SuccessRatioSampler.load_state_dict: {name}={_plain(state_dict[name])!r} in "
+                    f"the state dict, {getattr(self, name)!r} in this sampler."
+                )
+        self._policy_version = int(state_dict["policy_version"])
+        self._write_count = int(state_dict["write_count"])
+        self._episodes_since_fill = int(state_dict["episodes_since_fill"])
+        self._num_consumed = int(state_dict["num_consumed"])
+        self._num_dropped_stale = int(state_dict["num_dropped_stale"])
+        self._num_dropped_broken = int(state_dict["num_dropped_broken"])
+        self._stamp = torch.as_tensor(state_dict["stamp"]).clone().long()
+        self._version = torch.as_tensor(state_dict["version"]).clone().long()
+        self._live = torch.as_tensor(state_dict["live"]).clone().bool()
+        ids = torch.as_tensor(state_dict["first_stamp_ids"]).tolist()
+        vals = torch.as_tensor(state_dict["first_stamp_values"]).tolist()
+        self._first_stamp = dict(zip(ids, vals))
+        self._seen_complete = set(torch.as_tensor(state_dict["seen_complete"]).tolist())
+        self._pending = None
+
+    def dumps(self, path) -> None:
+        path = Path(path)
+        path.mkdir(parents=True, exist_ok=True)
+        torch.save(dict(self.state_dict()), path / "success_ratio_sampler.pt")
+
+    def loads(self, path) -> None:
+        self.load_state_dict(torch.load(Path(path) / "success_ratio_sampler.pt"))
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(num_trajectories={self.num_trajectories}, "
+            f"target={self.num_successes_target}:{self.num_failures_target}, "
+            f"feedback={self.feedback!r}, max_staleness={self.max_staleness}, "
+            f"mirrored={self.mirrored}, policy_version={self._policy_version})"
+        )
+
+
+def _plain(value):
+    if isinstance(value, torch.Tensor):
+        return value.item()
+    return value

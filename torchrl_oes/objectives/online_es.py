@@ -1,0 +1,432 @@
+"""The Online-ES loss: feedback-weighted regression of the policy onto its perturbed chunks."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torchrl.objectives.common import LossModule
+
+__all__ = ["OnlineESLoss"]
+
+_FEEDBACK_VALUES = {"failure_aware": (-1.0, 1.0), "success_only": (0.0, 1.0)}
+
+
+class OnlineESLoss(LossModule):
+    r"""Online-ES loss for flow-matching (or any regenerable) chunk policies.
+
+    Implements step 4 of Online-ES (``docs/method.md``): for the trajectories ``i`` of a buffer
+    ``Ω`` with feedback ``J_i`` and chunks ``k`` generated from ``(o_ik, z_ik)`` and executed as
+    ``τ̂_ik``,
+
+    .. math::
+
+        L = \frac{1}{|Ω|} \sum_{i \in Ω} \sum_k J_i \, \lVert τ̂_{ik} - π_θ(o_{ik}, z_{ik}) \rVert^2,
+
+    with ``τ̂`` detached and ``π_θ(o, z)`` recomputed **with gradients** by
+    ``actor.regenerate(td)`` from the stored latent ``z``. At the parameters that collected the
+    data, ``τ̂ - π_θ(o, z) = ε`` and ``∇L = -2/|Ω| Σ J ε ∇_θ τ``: the ES direction projected into
+    parameter space through the policy's Jacobian.
+
+    **Which τ̂.** ``executed_action`` defaults to ``("next", "action_executed")``, written by
+    :class:`~torchrl_oes.transforms.TrajectoryPerturbation`: the chunk that actually ran (after the
+    optional refit and the clipping to the action bounds). ``J`` is the feedback of that motion,
+    so its difference to ``τ`` is the perturbation that was evaluated.
+
+    **Normalization.** Per chunk, ``‖·‖²`` is summed over the ``H × A`` entries
+    (``chunk_reduction="sum"``, the squared norm of the paper; ``"mean"`` averages them instead).
+    With ``reduction="mean"`` and ``average="trajectories"`` (default) the chunk terms are summed
+    and divided by ``|Ω|``, the number of distinct trajectories (``traj_ids``) having at least one
+    unmasked chunk -- the paper's estimator, in which a trajectory weighs in proportion to its
+    number of chunks. ``average="chunks"`` divides by the number of unmasked chunks instead
+    (same direction, a batch-dependent scale). Without a ``traj_ids`` entry every chunk counts
+    as its own trajectory (both choices agree). ``reduction="sum"`` returns the plain sum and
+    ``reduction="none"`` the per-chunk terms ``J ‖·‖²`` (masked ones zeroed). Reductions go through
+    :meth:`~torchrl.objectives.LossModule._reduce_loss`, so padding masks
+    (``("collector", "mask")``, see :attr:`loss_mask_key`) and weights behave as in TorchRL.
+    With per-trajectory ``weight`` ``w_i``, ``"mean"`` divides by ``Σ_i w_i`` instead of ``|Ω|``.
+
+    Args:
+        actor_network (TensorDictModuleBase): the policy. Anything with ``in_keys`` and a
+            ``regenerate(tensordict) -> Tensor`` method that recomputes the chunk
+            ``[*B, H, A]`` from the observation entries and the latent ``z`` (its ``noise_key``
+            attribute, ``"flow_noise"`` by default) with gradients. Only parameters with
+            ``requires_grad=True`` (the action expert) receive gradients.
+
+    Keyword Args:
+        feedback (str, optional): ``"failure_aware"`` (default; ``J ∈ {+1, -1}``) or
+            ``"success_only"`` (``J ∈ {1, 0}``). A feedback value outside the mode's set raises.
+        average (str, optional): ``"trajectories"`` (default) or ``"chunks"``: what ``"mean"``
+            divides by (see above).
+        chunk_reduction (str, optional): ``"sum"`` (default) or ``"mean"`` over a chunk's entries.
+        reduction (str, optional): ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    Input keys (configurable with :meth:`set_keys`, nested keys allowed):
+        * ``observation``: the observation entries; ``None`` (default) uses the actor's
+          ``in_keys``. A key or list of keys is mapped, in order, onto the actor's ``in_keys``.
+        * ``noise``: the latent ``z``. Defaults to ``"flow_noise"``.
+        * ``executed_action``: ``τ̂``. Defaults to ``("next", "action_executed")``.
+        * ``feedback``: ``J`` per chunk (``[*B]`` or ``[*B, 1]``, constant within a trajectory).
+          Defaults to ``"feedback"``.
+        * ``action`` (optional, metrics only): ``τ`` as collected. Defaults to ``"action"``.
+        * ``traj_ids`` (optional): trajectory ids. Defaults to ``("collector", "traj_ids")``.
+        * ``weight`` (optional): per-trajectory weights. Defaults to ``"trajectory_weight"``.
+        * ``mask`` (optional): padding mask. Defaults to ``("collector", "mask")``, read through
+          :attr:`loss_mask_key` (``set_keys(mask=...)`` sets it).
+
+    Returns (from :meth:`forward`): a ``TensorDict(batch_size=[])`` with ``"loss_oes"`` and the
+    detached metrics ``"num_success"`` / ``"num_failure"`` (trajectories with ``J > 0`` /
+    ``J <= 0``, counted per trajectory when ``traj_ids`` are present, else per chunk),
+    ``"feedback_mean"`` (mean ``J``, same counting), ``"num_trajectories"``, ``"num_chunks"``,
+    ``"drift"`` (mean ``‖π_θ(o, z) - τ‖`` at the current parameters: ``~0`` on fresh data) and
+    ``"noise_norm"`` (mean ``‖τ̂ - τ‖``) -- the last two only when ``action`` is present.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_oes.objectives.online_es import OnlineESLoss
+        >>> from torchrl_oes.testing import ToyChunkPolicy
+        >>> policy = ToyChunkPolicy(obs_dim=2, chunk_size=4, action_dim=2)
+        >>> td = policy(TensorDict({"observation": torch.randn(6, 2)}, batch_size=[6]))
+        >>> td["next", "action_executed"] = td["action"] + 0.1 * torch.randn(6, 4, 2)
+        >>> td["feedback"] = torch.tensor([1.0, 1.0, 1.0, 1.0, -1.0, -1.0])
+        >>> td["collector", "traj_ids"] = torch.tensor([0, 0, 1, 1, 2, 2])
+        >>> loss_fn = OnlineESLoss(policy)
+        >>> out = loss_fn(td)
+        >>> out["loss_oes"].backward()
+        >>> int(out["num_success"]), int(out["num_failure"]), float(out["drift"])
+        (2, 1, 0.0)
+        >>> policy.encoder.weight.grad is None  # frozen encoder: no gradient
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (see the class docstring).
+
+        Attributes:
+            observation (NestedKey or list of NestedKey, optional): observation entries;
+                ``None``: the actor's ``in_keys``.
+            noise (NestedKey): latent ``z``. Defaults to ``"flow_noise"``.
+            executed_action (NestedKey): ``τ̂``. Defaults to ``("next", "action_executed")``.
+            feedback (NestedKey): ``J``. Defaults to ``"feedback"``.
+            action (NestedKey): ``τ`` (metrics only, optional). Defaults to ``"action"``.
+            traj_ids (NestedKey): trajectory ids (optional). Defaults to
+                ``("collector", "traj_ids")``.
+            weight (NestedKey): per-trajectory weights (optional). Defaults to
+                ``"trajectory_weight"``.
+            mask (NestedKey): padding mask (optional). Defaults to ``("collector", "mask")``.
+        """
+
+        observation: NestedKey | list | None = None
+        noise: NestedKey = "flow_noise"
+        executed_action: NestedKey = ("next", "action_executed")
+        feedback: NestedKey = "feedback"
+        action: NestedKey = "action"
+        traj_ids: NestedKey = ("collector", "traj_ids")
+        weight: NestedKey = "trajectory_weight"
+        mask: NestedKey = ("collector", "mask")
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    actor_network: TensorDictModuleBase
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: TensorDictModuleBase,
+        *,
+        feedback: Literal["failure_aware", "success_only"] = "failure_aware",
+        average: Literal["trajectories", "chunks"] = "trajectories",
+        chunk_reduction: Literal["sum", "mean"] = "sum",
+        reduction: Literal["mean", "sum", "none"] = "mean",
+    ) -> None:
+        if not callable(getattr(actor_network, "regenerate", None)):
+            raise TypeError(
+                "OnlineESLoss needs a policy with a `regenerate(tensordict) -> Tensor` method "
+                f"(the regenerate contract of docs/design.md); got {type(actor_network).__name__}."
+            )
+        if feedback not in _FEEDBACK_VALUES:
+            raise ValueError(
+                f"feedback must be one of {tuple(_FEEDBACK_VALUES)}, got {feedback!r}."
+            )
+        if average not in ("trajectories", "chunks"):
+            raise ValueError(f"average must be 'trajectories' or 'chunks', got {average!r}.")
+        if chunk_reduction not in ("sum", "mean"):
+            raise ValueError(f"chunk_reduction must be 'sum' or 'mean', got {chunk_reduction!r}.")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+        self._in_keys = None
+        self._out_keys = None
+        super().__init__()
+        self.convert_to_functional(actor_network, "actor_network")
+        self.feedback = feedback
+        self.average = average
+        self.chunk_reduction = chunk_reduction
+        self.reduction = reduction
+
+    # ------------------------------------------------------------------ keys
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        # No value estimator. A new ``mask`` key becomes the loss mask entry.
+        if "mask" in kwargs:
+            mask = kwargs["mask"]
+            self.loss_mask_key = "auto" if mask is None else mask
+        self._in_keys = None
+
+    @property
+    def _actor_noise_key(self) -> NestedKey:
+        return unravel_key(getattr(self.actor_network, "noise_key", "flow_noise"))
+
+    def _observation_keys(self) -> list[tuple[NestedKey, NestedKey]]:
+        """``(key in the data, key the actor reads)`` pairs."""
+        noise_key = self._actor_noise_key
+        actor_keys = [
+            unravel_key(k) for k in self.actor_network.in_keys if unravel_key(k) != noise_key
+        ]
+        keys = self.tensor_keys.observation
+        if keys is None:
+            return [(k, k) for k in actor_keys]
+        if isinstance(keys, (str, tuple)):
+            keys = [keys]
+        keys = [unravel_key(k) for k in keys]
+        if len(keys) != len(actor_keys):
+            raise ValueError(
+                f"OnlineESLoss: observation keys {keys} do not match the actor's in_keys "
+                f"{actor_keys} one to one."
+            )
+        return list(zip(keys, actor_keys))
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            keys = self.tensor_keys
+            self._in_keys = [
+                *(k for k, _ in self._observation_keys()),
+                keys.noise,
+                keys.executed_action,
+                keys.feedback,
+            ]
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, value):
+        self._in_keys = value
+
+    @property
+    def out_keys(self):
+        if self._out_keys is None:
+            self._out_keys = [
+                "loss_oes",
+                "num_success",
+                "num_failure",
+                "num_trajectories",
+                "num_chunks",
+                "feedback_mean",
+                "drift",
+                "noise_norm",
+            ]
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, value):
+        self._out_keys = value
+
+    # ------------------------------------------------------------------ helpers
+    @staticmethod
+    def _get(tensordict: TensorDictBase, key: NestedKey, role: str) -> torch.Tensor:
+        value = tensordict.get(key, None)
+        if value is None:
+            raise KeyError(
+                f"OnlineESLoss: missing {role} entry {key!r} in the input tensordict. Available "
+                f"keys: {sorted(map(str, tensordict.keys(True, True)))}. Rename it with "
+                "loss.set_keys(...)."
+            )
+        return value
+
+    @staticmethod
+    def _per_chunk(value: torch.Tensor, batch_shape: torch.Size, key: NestedKey) -> torch.Tensor:
+        """``[*B]`` or ``[*B, 1]`` -> ``[*B]``."""
+        if value.shape == batch_shape:
+            return value
+        if value.shape == (*batch_shape, 1):
+            return value.squeeze(-1)
+        raise ValueError(
+            f"OnlineESLoss: {key!r} must have shape {tuple(batch_shape)} or "
+            f"{(*batch_shape, 1)} (one value per chunk), got {tuple(value.shape)}."
+        )
+
+    def _valid_mask(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        mask = None
+        batch_shape = tensordict.batch_size
+        for key in self._loss_mask_keys():
+            entry = tensordict.get(key, None)
+            if entry is None:
+                continue
+            entry = entry.bool()
+            while entry.ndim > len(batch_shape) and entry.shape[-1] == 1:
+                entry = entry.squeeze(-1)
+            entry = entry.expand(batch_shape)
+            mask = entry if mask is None else mask & entry
+        return mask
+
+    def _check_feedback(self, feedback: torch.Tensor, valid: torch.Tensor) -> None:
+        values = feedback[valid]
+        if not torch.isfinite(values).all():
+            raise ValueError(
+                f"OnlineESLoss: the feedback {self.tensor_keys.feedback!r} contains NaN/inf "
+                f"({int((~torch.isfinite(values)).sum())} entries)."
+            )
+        allowed = _FEEDBACK_VALUES[self.feedback]
+        ok = torch.zeros_like(values, dtype=torch.bool)
+        for a in allowed:
+            ok |= values == a
+        if not ok.all():
+            bad = sorted({float(v) for v in values[~ok].unique()[:8]})
+            raise ValueError(
+                f"OnlineESLoss(feedback={self.feedback!r}) expects J in {set(allowed)}, got "
+                f"{bad} in {self.tensor_keys.feedback!r}. Use feedback="
+                f"{'success_only' if self.feedback == 'failure_aware' else 'failure_aware'!r} "
+                "or fix the sampler's feedback setting."
+            )
+
+    # ------------------------------------------------------------------ forward
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Computes ``loss_oes`` and the metrics (see the class docstring).
+
+        Args:
+            tensordict (TensorDictBase): chunks of the trajectories of ``Ω``, with batch shape
+                ``[*B]`` (typically ``[num_chunks]``): observations, ``z``, ``τ̂``, ``J`` (and
+                optionally ``τ``, trajectory ids, weights, a padding mask).
+
+        Returns:
+            ``TensorDict(batch_size=[])`` with ``"loss_oes"`` and detached metrics.
+        """
+        keys = self.tensor_keys
+        batch_shape = tensordict.batch_size
+        if len(batch_shape) == 0:
+            raise ValueError(
+                "OnlineESLoss expects a batch of chunks (batch_size [*B] with at least one dim), "
+                "got a tensordict with batch_size []."
+            )
+        obs_keys = self._observation_keys()
+        regen_td = TensorDict({}, batch_size=batch_shape, device=tensordict.device)
+        for data_key, actor_key in obs_keys:
+            regen_td.set(actor_key, self._get(tensordict, data_key, "observation"))
+        regen_td.set(self._actor_noise_key, self._get(tensordict, keys.noise, "noise z"))
+        executed = self._get(tensordict, keys.executed_action, "executed chunk τ̂").detach()
+        feedback = self._get(tensordict, keys.feedback, "feedback J")
+        feedback = self._per_chunk(feedback, batch_shape, keys.feedback).to(executed.dtype)
+
+        valid = self._valid_mask(tensordict)
+        valid_or_all = (
+            valid if valid is not None else torch.ones(batch_shape, dtype=torch.bool, device=executed.device)
+        )
+        if not torch.isfinite(executed[valid_or_all]).all():
+            raise ValueError(
+                f"OnlineESLoss: the executed chunk {keys.executed_action!r} contains NaN/inf "
+                f"({int((~torch.isfinite(executed[valid_or_all])).sum())} entries)."
+            )
+        self._check_feedback(feedback, valid_or_all)
+
+        with self.actor_network_params.to_module(self.actor_network):
+            chunk = self.actor_network.regenerate(regen_td)
+        if chunk.shape != executed.shape:
+            raise ValueError(
+                f"OnlineESLoss: shape mismatch between the executed chunk {keys.executed_action!r} "
+                f"{tuple(executed.shape)} and the regenerated chunk {tuple(chunk.shape)} "
+                "(both should be [*B, H, A])."
+            )
+        if executed.ndim <= len(batch_shape):
+            raise ValueError(
+                f"OnlineESLoss: the chunk {keys.executed_action!r} has shape "
+                f"{tuple(executed.shape)}, no event dims beyond the batch {tuple(batch_shape)}."
+            )
+        event_dims = tuple(range(len(batch_shape), executed.ndim))
+        sq = (executed - chunk).pow(2)
+        sq = sq.sum(event_dims) if self.chunk_reduction == "sum" else sq.mean(event_dims)
+        per_chunk = feedback * sq
+
+        weight = tensordict.get(keys.weight, None)
+        if weight is not None:
+            weight = self._per_chunk(weight, batch_shape, keys.weight).to(executed.dtype)
+            if not (torch.isfinite(weight[valid_or_all]).all() and (weight[valid_or_all] >= 0).all()):
+                raise ValueError(f"OnlineESLoss: weights {keys.weight!r} must be finite and >= 0.")
+
+        traj_ids = tensordict.get(keys.traj_ids, None)
+        if traj_ids is not None:
+            traj_ids = self._per_chunk(traj_ids, batch_shape, keys.traj_ids)
+
+        if self.reduction == "none":
+            loss = self._reduce_loss(per_chunk, tensordict, reduction="none", weights=weight)
+        elif self.reduction == "sum":
+            loss = self._reduce_loss(per_chunk, tensordict, reduction="sum", weights=weight)
+        elif self.average == "chunks" or traj_ids is None:
+            loss = self._reduce_loss(per_chunk, tensordict, reduction="mean", weights=weight)
+        else:
+            total = self._reduce_loss(per_chunk, tensordict, reduction="sum", weights=weight)
+            loss = total / self._num_omega(traj_ids, valid_or_all, weight).clamp_min(
+                torch.finfo(total.dtype).tiny
+            )
+
+        metrics = self._metrics(
+            tensordict, executed, chunk.detach(), feedback, traj_ids, valid_or_all
+        )
+        return TensorDict({"loss_oes": loss, **metrics}, batch_size=[])
+
+    @staticmethod
+    def _num_omega(
+        traj_ids: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None
+    ) -> torch.Tensor:
+        """``|Ω|`` (or ``Σ_i w_i``): trajectories with at least one valid chunk."""
+        ids = traj_ids[valid]
+        uniq, inverse = torch.unique(ids, return_inverse=True)
+        if weight is None:
+            return torch.as_tensor(float(uniq.numel()), device=valid.device)
+        w = weight[valid]
+        # one weight per trajectory: the mean of its (valid) chunks' weights
+        sums = torch.zeros(uniq.numel(), dtype=w.dtype, device=w.device).index_add_(0, inverse, w)
+        counts = torch.zeros_like(sums).index_add_(0, inverse, torch.ones_like(w))
+        return (sums / counts).sum()
+
+    def _metrics(self, tensordict, executed, chunk, feedback, traj_ids, valid) -> dict:
+        keys = self.tensor_keys
+        num_chunks = valid.sum()
+        with torch.no_grad():
+            J = feedback[valid]
+            if traj_ids is not None:
+                ids = traj_ids[valid]
+                uniq, inverse = torch.unique(ids, return_inverse=True)
+                first = torch.full((uniq.numel(),), J.numel(), dtype=torch.long, device=J.device)
+                first = first.scatter_reduce(
+                    0, inverse, torch.arange(J.numel(), device=J.device), reduce="amin"
+                )
+                J_traj = J[first]
+                if not torch.equal(J_traj[inverse], J):
+                    raise ValueError(
+                        f"OnlineESLoss: the feedback {keys.feedback!r} differs between chunks of "
+                        f"the same trajectory ({keys.traj_ids!r}); J is one value per trajectory."
+                    )
+            else:
+                J_traj = J
+            denom = max(int(num_chunks), 1)
+            out = {
+                "num_success": (J_traj > 0).sum(),
+                "num_failure": (J_traj <= 0).sum(),
+                "num_trajectories": torch.as_tensor(J_traj.numel()),
+                "num_chunks": num_chunks,
+                "feedback_mean": J_traj.mean() if J_traj.numel() else J_traj.new_zeros(()),
+            }
+            action = tensordict.get(keys.action, None)
+            if action is not None and action.shape == executed.shape:
+                action = action.detach().to(executed.dtype)
+                event_dims = tuple(range(valid.ndim, executed.ndim))
+                drift = (chunk - action).pow(2).sum(event_dims).sqrt()
+                noise = (executed - action).pow(2).sum(event_dims).sqrt()
+                out["drift"] = torch.where(valid, drift, 0).sum() / denom
+                out["noise_norm"] = torch.where(valid, noise, 0).sum() / denom
+        return {k: v.detach() for k, v in out.items()}
