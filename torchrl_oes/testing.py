@@ -27,7 +27,9 @@ class ToyChunkEnv(EnvBase):
     """A point-mass env stepped one action chunk at a time.
 
     State: a position ``p`` in ``R^A`` (the observation). One env step executes a whole chunk
-    ``a`` of shape ``[H, A]`` (env units, clipped to ``[-1, 1]``).
+    ``a`` of shape ``[H, A]`` (env units, clipped to ``[-1, 1]``). With ``chunk_size=None`` the
+    env is a plain per-step env (action ``[*B, A]``, ``H = 1``), to be chunked by TorchRL's
+    ``MultiAction`` / ``torchrl_oes.envs.ChunkedAction``.
 
     * ``task="reach"``: ``p <- p + dt * a_h`` for each of the ``H`` actions; success when
       ``||p - goal|| < radius`` after a chunk. The episode terminates on success and is truncated
@@ -43,7 +45,7 @@ class ToyChunkEnv(EnvBase):
         batch_size (sequence of int, optional): the env batch size. Defaults to ``()``.
 
     Keyword Args:
-        chunk_size (int): ``H``. Defaults to ``4``.
+        chunk_size (int, optional): ``H``; ``None`` for a per-step env. Defaults to ``4``.
         action_dim (int): ``A``. Defaults to ``2``.
         task (str): ``"reach"`` or ``"match"``. Defaults to ``"reach"``.
         max_chunks (int): episode length limit, in chunks. Defaults to ``4``.
@@ -69,7 +71,7 @@ class ToyChunkEnv(EnvBase):
         self,
         batch_size: Sequence[int] = (),
         *,
-        chunk_size: int = 4,
+        chunk_size: int | None = 4,
         action_dim: int = 2,
         task: Literal["reach", "match"] = "reach",
         max_chunks: int = 4,
@@ -83,6 +85,10 @@ class ToyChunkEnv(EnvBase):
         super().__init__(batch_size=torch.Size(batch_size), device=device)
         if task not in ("reach", "match"):
             raise ValueError(f"task must be 'reach' or 'match', got {task!r}.")
+        self.per_step = chunk_size is None
+        if self.per_step and task != "reach":
+            raise ValueError("chunk_size=None (per-step env) supports task='reach' only.")
+        chunk_size = 1 if chunk_size is None else chunk_size
         self.chunk_size = int(chunk_size)
         self.action_dim = int(action_dim)
         self.task = task
@@ -108,9 +114,8 @@ class ToyChunkEnv(EnvBase):
             shape=B,
             device=self.device,
         )
-        self.action_spec = Bounded(
-            -1.0, 1.0, shape=(*B, chunk_size, action_dim), device=self.device
-        )
+        action_shape = (action_dim,) if self.per_step else (chunk_size, action_dim)
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*B, *action_shape), device=self.device)
         self.reward_spec = Unbounded(shape=(*B, 1), device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, shape=(*B, 1), dtype=torch.bool, device=self.device),
@@ -151,6 +156,8 @@ class ToyChunkEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").clamp(-1.0, 1.0)
+        if self.per_step:
+            action = action.unsqueeze(-2)
         if action.shape[-2:] != (self.chunk_size, self.action_dim):
             raise ValueError(
                 f"ToyChunkEnv expects a chunk [*B, {self.chunk_size}, {self.action_dim}], "
@@ -235,6 +242,10 @@ class ToyChunkPolicy(TensorDictModuleBase):
         self.noise_key = noise_key
         self.action_key = action_key
         self.out_keys = [action_key, noise_key]
+        self.per_step = chunk_size is None
+        if self.per_step and task != "reach":
+            raise ValueError("chunk_size=None (per-step env) supports task='reach' only.")
+        chunk_size = 1 if chunk_size is None else chunk_size
         self.chunk_size = int(chunk_size)
         self.action_dim = int(action_dim)
         self.generator = generator

@@ -81,6 +81,11 @@ class TrajectoryPerturbation(Transform):
     * ``("next", perturbed_key)``: ``τ + ε`` before refit / clipping;
     * ``("next", executed_key)``: what actually ran (``clip(refit(τ + ε))``).
 
+    (The same entries are also written by the transform's ``_step``, so that they survive when a
+    transform further in the chain -- ``MultiAction`` / ``torchrl_oes.envs.ChunkedAction`` in the
+    same ``Compose``, which is what nesting ``TransformedEnv`` s auto-unwraps to -- executes the
+    chunk from its own inverse and replaces ``"next"``.)
+
     The three keys are declared as observations (``Unbounded``, the chunk's shape), so
     ``check_env_specs`` passes and the root copies are zero right after a reset (like
     :class:`~torchrl.envs.transforms.LastAction`). :class:`~torchrl_oes.objectives.OnlineESLoss`
@@ -237,6 +242,7 @@ class TrajectoryPerturbation(Transform):
         self._seed = seed
         self._projections: dict = {}
         self._kernels: dict = {}
+        self._records = None
 
     # ------------------------------------------------------------------ sigma
     @staticmethod
@@ -432,17 +438,31 @@ class TrajectoryPerturbation(Transform):
                 f"{type(self).__name__}: the chunk {self.action_key!r} is missing from the input "
                 f"tensordict (keys: {list(tensordict.keys(True, True))})."
             )
-        noise, perturbed, executed = self.perturb(action, tensordict.batch_dims)
-        tensordict.set(self.action_key, executed)
-        tensordict.set(_next(self.noise_key), noise)
-        tensordict.set(_next(self.perturbed_key), perturbed)
-        tensordict.set(_next(self.executed_key), executed)
+        # the chunk is data from here on: nothing downstream backpropagates into the policy
+        noise, perturbed, executed = self.perturb(action.detach(), tensordict.batch_dims)
+        records = {self.noise_key: noise, self.perturbed_key: perturbed, self.executed_key: executed}
         if self.mirrored:
             pair = tensordict.get(self.pair_key, None)
             if pair is None:
                 pair = self._new_pair_ids(tensordict.batch_size, None, None, action.device)
-            tensordict.set(_next(self.pair_key), pair)
+            records[self.pair_key] = pair
+        tensordict.set(self.action_key, executed)
+        for key, value in records.items():
+            tensordict.set(_next(key), value)
+        self._records = (tensordict.batch_size, records)
         return tensordict
+
+    def _step(
+        self, tensordict: TensorDictBase, next_tensordict: TensorDictBase
+    ) -> TensorDictBase:
+        # The inverse's "next" entries are merged into the step output by TransformedEnv, unless
+        # a transform further in (MultiAction / ChunkedAction in the same Compose) executes the
+        # chunk itself from its inverse and replaces "next": write the records again here.
+        records, self._records = self._records, None
+        if records is not None and records[0] == next_tensordict.batch_size:
+            for key, value in records[1].items():
+                next_tensordict.set(key, value)
+        return next_tensordict
 
     def _new_pair_ids(self, batch_size, reset, existing, device) -> torch.Tensor:
         n = batch_size.numel()
