@@ -1,0 +1,366 @@
+"""SuccessRatioSampler: Ω of whole, complete, fresh trajectories with |S| > 2|F|."""
+from __future__ import annotations
+
+import random
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, ReplayBuffer, TensorDictReplayBuffer
+
+from torchrl_oes.data import OmegaFillTimeout, OmegaNotReady, SuccessRatioSampler
+
+
+def chunks(trajs, pair=None, version=None):
+    """trajs: list of (traj_id, num_chunks, outcome) with outcome True/False/None (unfinished).
+
+    Each chunk carries ("step") = its index within the trajectory, to check ordering.
+    """
+    ids, done, success, step, pairs, versions = [], [], [], [], [], []
+    for j, (tid, length, outcome) in enumerate(trajs):
+        for k in range(length):
+            last = k == length - 1 and outcome is not None
+            ids.append(tid)
+            step.append(k)
+            done.append(last)
+            success.append(bool(last and outcome))
+            if pair is not None:
+                pairs.append(pair[j])
+            if version is not None:
+                versions.append(version[j])
+    n = len(ids)
+    td = TensorDict(
+        {
+            "collector": {"traj_ids": torch.tensor(ids, dtype=torch.long)},
+            "step": torch.tensor(step),
+            "next": {
+                "done": torch.tensor(done)[:, None],
+                "success": torch.tensor(success)[:, None],
+            },
+        },
+        batch_size=[n],
+    )
+    if pair is not None:
+        td["mirror_pair_id"] = torch.tensor(pairs)[:, None]
+    if version is not None:
+        td["policy_version"] = torch.tensor(versions)
+    return td
+
+
+def make_rb(sampler, size=1000, cls=ReplayBuffer):
+    return cls(storage=LazyTensorStorage(size), sampler=sampler, batch_size=sampler.num_trajectories)
+
+
+def traj_summary(omega):
+    """{traj_id: (steps in order, feedback values)} of a sampled batch; checks contiguity."""
+    ids = omega["collector", "traj_ids"].tolist()
+    out = {}
+    for i, tid in enumerate(ids):
+        if tid in out:
+            assert ids[i - 1] == tid, "chunks of a trajectory must be contiguous"
+        out.setdefault(tid, ([], []))
+        out[tid][0].append(int(omega["step"][i]))
+        out[tid][1].append(float(omega["feedback"][i]))
+    return out
+
+
+def test_basic_selection_and_feedback():
+    sampler = SuccessRatioSampler(num_trajectories=5, success_fraction=0.8)  # 4:1
+    rb = make_rb(sampler)
+    # 6 successes (0, 2, 3, 5, 6, 7), 2 failures (1, 4), most recent last
+    outcomes = {0: True, 1: False, 2: True, 3: True, 4: False, 5: True, 6: True, 7: True}
+    rb.extend(chunks([(t, 3, o) for t, o in outcomes.items()]))
+    assert rb.can_sample()
+    omega = rb.sample()
+    summary = traj_summary(omega)
+    assert sorted(summary) == [3, 4, 5, 6, 7]  # most recent failure (4), 4 most recent successes
+    for tid, (steps, fb) in summary.items():
+        assert steps == [0, 1, 2]
+        assert fb == [1.0 if outcomes[tid] else -1.0] * 3
+    assert omega["next", "done"].squeeze(-1).tolist() == [False, False, True] * 5
+
+
+def test_ratio_constraint_holds_over_random_fills():
+    rng = random.Random(0)
+    for trial in range(150):
+        n = rng.choice([1, 2, 4, 5, 10])
+        frac = rng.choice([0.8, 0.9, 1.0])
+        sampler = SuccessRatioSampler(
+            num_trajectories=n, success_fraction=frac, max_staleness=None,
+            max_episodes_without_fill=None,
+        )
+        rb = make_rb(sampler, size=2000)
+        next_id = 0
+        for _ in range(rng.randint(1, 4)):
+            trajs = []
+            for _ in range(rng.randint(0, 12)):
+                outcome = rng.choice([True, False, False, None])
+                trajs.append((next_id, rng.randint(1, 4), outcome))
+                next_id += 1
+            if trajs:
+                rb.extend(chunks(trajs))
+            status = sampler.omega_status(rb.storage)
+            s, f = status["num_successes"], status["num_failures"]
+            expected = s >= n - min(sampler.num_failures_target, f)
+            assert rb.can_sample() == expected
+            while rb.can_sample():
+                omega = rb.sample()
+                summary = traj_summary(omega)
+                fb = [v[1][0] for v in summary.values()]
+                num_s, num_f = fb.count(1.0), fb.count(-1.0)
+                assert num_s + num_f == n == len(summary)
+                assert num_s > 2 * num_f
+                assert num_f <= sampler.num_failures_target
+                assert all(v[0] == list(range(len(v[0]))) for v in summary.values())
+        with pytest.raises(OmegaNotReady):
+            rb.sample()
+
+
+def test_successes_stand_in_for_missing_failures():
+    sampler = SuccessRatioSampler(num_trajectories=10, success_fraction=0.8)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(t, 2, True) for t in range(9)] + [(9, 2, False)]))
+    omega = rb.sample()
+    fb = [v[1][0] for v in traj_summary(omega).values()]
+    assert fb.count(1.0) == 9 and fb.count(-1.0) == 1
+
+
+def test_not_ready_reports_counts():
+    sampler = SuccessRatioSampler(num_trajectories=10, success_fraction=0.8)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(t, 2, True) for t in range(5)] + [(5, 2, False), (6, 2, None)]))
+    assert not rb.can_sample()
+    with pytest.raises(OmegaNotReady, match="have 5 successes and 1 failures") as err:
+        rb.sample()
+    assert err.value.num_successes == 5
+    assert err.value.num_failures == 1
+    assert err.value.num_incomplete == 1
+    assert err.value.needed_successes == 9
+
+
+def test_partial_trajectories_across_two_extends():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    first = chunks([(0, 2, None), (1, 3, True), (2, 1, None)])
+    rb.extend(first)
+    assert not rb.can_sample()  # only trajectory 1 is complete
+    second = chunks([(0, 2, True), (2, 2, None)])
+    second["step"] += 2  # continuation of trajectory 0 (steps 2, 3; it ends here)
+    rb.extend(second)
+    omega = rb.sample()
+    summary = traj_summary(omega)
+    assert sorted(summary) == [0, 1]
+    assert summary[0][0] == [0, 1, 2, 3]  # both halves, in time order
+    assert summary[1][0] == [0, 1, 2]
+    assert sampler.omega_status(rb.storage)["num_incomplete"] == 1  # traj 2 never sampled
+
+
+def test_consumption():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(t, 2, True) for t in range(5)]))
+    a = set(traj_summary(rb.sample()))
+    b = set(traj_summary(rb.sample()))
+    assert not a & b and len(a | b) == 4
+    with pytest.raises(OmegaNotReady):
+        rb.sample()
+    assert sampler.omega_status(rb.storage)["num_consumed"] == 4
+
+
+def test_staleness_drop_with_stamped_versions():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, max_staleness=1)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 2, True), (2, 1, None)]))  # version 0
+    sampler.update_policy_version()  # 1: still fresh enough
+    rb.extend(chunks([(2, 1, True)]))  # traj 2 spans versions 0 and 1
+    status = sampler.omega_status(rb.storage)
+    assert status["num_successes"] == 3 and status["num_dropped_stale"] == 0
+    sampler.update_policy_version()  # 2: everything with a version-0 chunk is stale
+    rb.extend(chunks([(3, 2, True)]))
+    status = sampler.omega_status(rb.storage)
+    assert status["num_dropped_stale"] == 3 and status["num_successes"] == 1
+    with pytest.raises(OmegaNotReady):
+        rb.sample()
+    rb.extend(chunks([(4, 2, True)]))
+    assert sorted(traj_summary(rb.sample())) == [3, 4]
+
+
+def test_staleness_strict_and_from_version_key():
+    sampler = SuccessRatioSampler(
+        num_trajectories=1, success_fraction=1.0, max_staleness=0, version_key="policy_version"
+    )
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 2, True)], version=[0, 1]))
+    sampler.update_policy_version(1)  # e.g. collector.policy_version
+    assert sorted(traj_summary(rb.sample())) == [1]
+    assert sampler.omega_status(rb.storage)["num_dropped_stale"] == 1
+
+
+def test_mirrored_pairs_stay_together():
+    sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=0.75, mirrored=True)  # 3:1
+    rb = make_rb(sampler)
+    trajs = [(0, 2, True), (1, 2, False), (2, 2, True), (3, 2, True), (4, 3, True), (5, 2, None)]
+    pair = [10, 10, 11, 11, 12, 12]  # (4, 5) is a pair whose partner is still running
+    rb.extend(chunks(trajs, pair=pair))
+    omega = rb.sample()
+    assert sorted(traj_summary(omega)) == [0, 1, 2, 3]
+    # traj 4 alone is complete but waits for its partner
+    rb.extend(chunks([(6, 1, True), (7, 1, True)], pair=[13, 13]))
+    assert not rb.can_sample()
+    rb.extend(chunks([(5, 1, False)], pair=[12]))
+    omega = rb.sample()
+    summary = traj_summary(omega)
+    assert sorted(summary) == [4, 5, 6, 7]
+    pair_ids = omega["mirror_pair_id"].squeeze(-1)
+    for p in pair_ids.unique():
+        assert len(omega["collector", "traj_ids"][pair_ids == p].unique()) == 2
+
+
+def test_mirrored_singletons_and_missing_key():
+    sampler = SuccessRatioSampler(num_trajectories=3, success_fraction=1.0, mirrored=True)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 1, True), (1, 1, True), (2, 1, True)], pair=[0, 1, 1]))
+    assert sorted(traj_summary(rb.sample())) == [0, 1, 2]
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0, mirrored=True)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 1, True)]))
+    with pytest.raises(KeyError, match="mirror_pair_id"):
+        rb.sample()
+
+
+def test_success_only_feedback():
+    sampler = SuccessRatioSampler(num_trajectories=5, feedback="success_only")
+    rb = make_rb(sampler)
+    rb.extend(chunks([(t, 1, t != 2) for t in range(6)]))
+    fb = sorted(v[1][0] for v in traj_summary(rb.sample()).values())
+    assert fb == [0.0, 1.0, 1.0, 1.0, 1.0]
+
+
+def test_tensordict_replay_buffer_and_info():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler, cls=TensorDictReplayBuffer)
+    rb.extend(chunks([(0, 2, True), (1, 3, True)]))
+    omega, info = rb.sample(return_info=True)
+    assert omega["feedback"].tolist() == [1.0] * 5
+    assert info["feedback"].tolist() == [1.0] * 5
+    assert omega["index"].tolist() == list(range(5))
+
+
+def test_fill_timeout():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, max_episodes_without_fill=5)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(t, 1, False) for t in range(4)]))
+    assert not rb.can_sample()
+    rb.extend(chunks([(t, 1, False) for t in range(4, 8)]))
+    with pytest.raises(OmegaFillTimeout, match="8 episodes"):
+        rb.can_sample()
+    with pytest.raises(OmegaFillTimeout, match="Successes are not coming"):
+        rb.sample()
+
+
+def test_fill_resets_episode_counter():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0, max_episodes_without_fill=3)
+    rb = make_rb(sampler)
+    for start in range(0, 12, 3):
+        rb.extend(chunks([(start, 1, False), (start + 1, 1, False), (start + 2, 1, True)]))
+        rb.sample()  # a success every 3 episodes: never times out
+
+
+def test_overwritten_start_is_dropped():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler, size=6)
+    rb.extend(chunks([(0, 4, None), (1, 2, None)]))  # slots 0-5
+    assert not rb.can_sample()
+    rb.extend(chunks([(1, 1, True)]))  # overwrites slot 0 (traj 0's first chunk)
+    rb.extend(chunks([(0, 1, True)]))  # traj 0 ends, but its start is gone (slot 1 overwritten)
+    omega = rb.sample()
+    assert sorted(traj_summary(omega)) == [1]
+    assert sampler.omega_status(rb.storage)["num_dropped_broken"] == 1
+    with pytest.raises(OmegaNotReady):
+        rb.sample()
+
+
+def test_state_dict_round_trip(tmp_path):
+    def build():
+        sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+        return sampler, make_rb(sampler)
+
+    sampler, rb = build()
+    rb.extend(chunks([(0, 2, True), (1, 2, True), (2, 2, None)]))
+    sampler.update_policy_version()
+    rb.extend(chunks([(3, 2, True), (2, 1, True), (4, 1, True)]))
+    rb.sample()  # consumes two
+    # sampler state_dict
+    sampler2, rb2 = build()
+    rb2.load_state_dict(rb.state_dict())
+    assert sampler2.policy_version == 1
+    assert sampler2.state_dict()["live"].tolist() == sampler.state_dict()["live"].tolist()
+    expected = sorted(traj_summary(rb.sample()))
+    assert sorted(traj_summary(rb2.sample())) == expected
+    # dumps / loads on disk
+    sampler, rb = build()
+    rb.extend(chunks([(0, 2, True), (1, 2, True), (2, 2, True), (3, 1, True)]))
+    rb.sample()
+    rb.dumps(tmp_path / "rb")
+    sampler3, rb3 = build()
+    rb3.loads(tmp_path / "rb")
+    assert sorted(traj_summary(rb3.sample())) == sorted(traj_summary(rb.sample()))
+    sampler.dumps(tmp_path / "sampler")
+    sampler4 = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    sampler4.loads(tmp_path / "sampler")
+    assert sampler4.state_dict()["live"].tolist() == sampler.state_dict()["live"].tolist()
+    with pytest.raises(ValueError, match="num_trajectories"):
+        SuccessRatioSampler(num_trajectories=3, success_fraction=1.0).load_state_dict(
+            sampler.state_dict()
+        )
+
+
+def test_empty_buffer():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    assert not rb.can_sample()
+    with pytest.raises(OmegaNotReady, match="empty"):
+        rb.sample()
+    rb.extend(chunks([(0, 1, True), (1, 1, True)]))
+    rb.empty()
+    with pytest.raises(OmegaNotReady, match="empty"):
+        rb.sample()
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(num_trajectories=3, success_fraction=0.8), r"\|S\| > 2\|F\|"),
+        (dict(num_trajectories=10, success_fraction=0.5), r"\|S\| > 2\|F\|"),
+        (dict(num_trajectories=10, success_fraction=0.6), r"\|S\| > 2\|F\|"),
+        (dict(num_trajectories=0), "num_trajectories"),
+        (dict(success_fraction=0.0), "success_fraction"),
+        (dict(success_fraction=1.2), "success_fraction"),
+        (dict(feedback="binary"), "feedback"),
+        (dict(max_staleness=-1), "max_staleness"),
+        (dict(max_episodes_without_fill=0), "max_episodes_without_fill"),
+    ],
+)
+def test_bad_configs(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SuccessRatioSampler(**kwargs)
+
+
+@pytest.mark.parametrize("n, frac, target", [(1, 0.8, (1, 0)), (5, 0.8, (4, 1)), (10, 0.8, (8, 2)), (2, 0.8, (2, 0))])
+def test_valid_targets(n, frac, target):
+    sampler = SuccessRatioSampler(num_trajectories=n, success_fraction=frac)
+    assert (sampler.num_successes_target, sampler.num_failures_target) == target
+
+
+@pytest.mark.filterwarnings("ignore:Got conflicting batch_sizes")
+def test_bad_batch_size_and_missing_traj_key():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 1, True), (1, 1, True)]))
+    with pytest.raises(ValueError, match="counts trajectories"):
+        rb.sample(64)
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 1, True)]).exclude(("collector", "traj_ids")))
+    with pytest.raises(KeyError, match="traj_ids"):
+        rb.sample()
