@@ -1,0 +1,726 @@
+"""Success-rate evaluation of action-chunk policies on ManiSkill envs, with Wilson intervals.
+
+:func:`evaluate_policy` runs a policy for exactly ``num_episodes`` episodes on a chunked ManiSkill
+env built with ``ignore_terminations=True`` (as ManiSkill's own evaluation does: an episode runs to
+the time limit whatever happens) and reports, per episode and aggregated:
+
+- ``success_once``: the task was solved at some step of the episode;
+- ``success_at_end``: the task is solved at the last step (the object is still in place);
+
+each as a rate with its 95% Wilson score interval (:func:`wilson_interval`), plus a per-scene
+breakdown (``scene_id`` / ``scene_seed`` → ``n``, successes, rates).
+
+The policy writes a **normalized** chunk (``docs/design.md``); the env side maps it back to env
+units with TorchRL's :class:`~torchrl.envs.transforms.ActionScaling` built from the actor's
+``action_loc`` / ``action_scale`` (:func:`add_action_scaling`, :func:`make_policy_env`).
+
+CLI (any checkpoint saved by the SFT recipe; env id, control mode, chunk size and horizon are
+read from the checkpoint's ``extra``)::
+
+    python -m torchrl_oes.evaluation --checkpoint PATH --episodes 200 --scenes fixed
+    python -m torchrl_oes.evaluation --checkpoint PATH --episodes 200 --scenes random --num-envs 2
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs.transforms import ActionScaling
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_oes.envs.scenes import SceneConfig
+
+__all__ = [
+    "EvalResult",
+    "SceneResult",
+    "add_action_scaling",
+    "evaluate_policy",
+    "make_policy_env",
+    "scene_config",
+    "wilson_interval",
+]
+
+
+# --------------------------------------------------------------------------------------------- #
+# statistics
+# --------------------------------------------------------------------------------------------- #
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval for a binomial proportion ``successes / n``.
+
+    Args:
+        successes (int): number of successes, ``0 <= successes <= n``.
+        n (int): number of trials. ``n = 0`` gives the uninformative ``(0.0, 1.0)``.
+        z (float, optional): the normal quantile; ``1.96`` (default) for a 95% interval.
+
+    Returns:
+        ``(low, high)``, clipped to ``[0, 1]``.
+
+    Examples:
+        >>> tuple(round(x, 3) for x in wilson_interval(8, 10))
+        (0.49, 0.943)
+        >>> wilson_interval(0, 10)[0], round(wilson_interval(0, 10)[1], 3)
+        (0.0, 0.278)
+    """
+    successes, n = int(successes), int(n)
+    if n < 0 or not 0 <= successes <= max(n, 0):
+        raise ValueError(f"wilson_interval needs 0 <= successes <= n, got {successes}/{n}.")
+    if z <= 0:
+        raise ValueError(f"z must be positive, got {z}.")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    z2 = z * z
+    denom = 1.0 + z2 / n
+    center = (p + z2 / (2 * n)) / denom
+    half = (z / denom) * math.sqrt(p * (1 - p) / n + z2 / (4 * n * n))
+    low, high = max(0.0, center - half), min(1.0, center + half)
+    # exact at the boundaries (rounding would otherwise leave 1e-17 instead of 0)
+    if successes == 0:
+        low = 0.0
+    if successes == n:
+        high = 1.0
+    return low, high
+
+
+# --------------------------------------------------------------------------------------------- #
+# results
+# --------------------------------------------------------------------------------------------- #
+@dataclass
+class SceneResult:
+    """Outcomes on one scene (``scene_id`` / ``scene_seed``; ``scene_id = -1`` for random scenes)."""
+
+    scene_id: int
+    scene_seed: int
+    n: int
+    success_once: int
+    success_at_end: int
+
+    @property
+    def rate_once(self) -> float:
+        return self.success_once / self.n if self.n else float("nan")
+
+    @property
+    def rate_at_end(self) -> float:
+        return self.success_at_end / self.n if self.n else float("nan")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["rate_once"] = self.rate_once
+        d["rate_at_end"] = self.rate_at_end
+        return d
+
+
+@dataclass
+class EvalResult:
+    """The outcome of :func:`evaluate_policy`.
+
+    Attributes:
+        num_episodes: episodes counted (exactly the ``num_episodes`` asked for).
+        num_success_once / num_success_at_end: successful episodes under each criterion.
+        success_once / success_at_end: the rates.
+        success_once_ci / success_at_end_ci: 95% Wilson intervals ``(low, high)``.
+        per_scene: one :class:`SceneResult` per distinct ``(scene_id, scene_seed)``, sorted.
+        episodes: per-episode records (``index``, ``env_row``, ``scene_id``, ``scene_seed``,
+            ``success_once``, ``success_at_end``, ``num_chunks``, ``return``), in the order
+            episodes were assigned (row order at each reset).
+        seed, exploration_type, num_envs, wall_time_s, num_chunk_steps (policy calls × envs,
+            surplus rows included), label: run information.
+    """
+
+    num_episodes: int
+    num_success_once: int
+    num_success_at_end: int
+    success_once: float
+    success_at_end: float
+    success_once_ci: tuple[float, float]
+    success_at_end_ci: tuple[float, float]
+    per_scene: list[SceneResult] = field(default_factory=list)
+    episodes: list[dict] = field(default_factory=list)
+    seed: int | None = None
+    exploration_type: str = "random"
+    num_envs: int = 1
+    wall_time_s: float = float("nan")
+    num_chunk_steps: int = 0
+    label: str = ""
+
+    @classmethod
+    def from_episodes(cls, episodes: Sequence[Mapping], **info: Any) -> EvalResult:
+        """Aggregates per-episode records (dicts with the keys listed in :attr:`episodes`)."""
+        episodes = [dict(e) for e in episodes]
+        n = len(episodes)
+        once = sum(bool(e["success_once"]) for e in episodes)
+        end = sum(bool(e["success_at_end"]) for e in episodes)
+        scenes: dict[tuple[int, int], list[int]] = {}
+        for e in episodes:
+            s = scenes.setdefault((int(e["scene_id"]), int(e["scene_seed"])), [0, 0, 0])
+            s[0] += 1
+            s[1] += bool(e["success_once"])
+            s[2] += bool(e["success_at_end"])
+        per_scene = [
+            SceneResult(sid, sseed, c[0], c[1], c[2]) for (sid, sseed), c in sorted(scenes.items())
+        ]
+        return cls(
+            num_episodes=n,
+            num_success_once=once,
+            num_success_at_end=end,
+            success_once=once / n if n else float("nan"),
+            success_at_end=end / n if n else float("nan"),
+            success_once_ci=wilson_interval(once, n),
+            success_at_end_ci=wilson_interval(end, n),
+            per_scene=per_scene,
+            episodes=episodes,
+            **info,
+        )
+
+    def to_dict(self, *, episodes: bool = True) -> dict:
+        """Plain (json-able) data; ``episodes=False`` drops the per-episode records."""
+        d = {
+            "num_episodes": self.num_episodes,
+            "num_success_once": self.num_success_once,
+            "num_success_at_end": self.num_success_at_end,
+            "success_once": self.success_once,
+            "success_at_end": self.success_at_end,
+            "success_once_ci": list(self.success_once_ci),
+            "success_at_end_ci": list(self.success_at_end_ci),
+            "per_scene": [s.to_dict() for s in self.per_scene],
+            "seed": self.seed,
+            "exploration_type": self.exploration_type,
+            "num_envs": self.num_envs,
+            "wall_time_s": self.wall_time_s,
+            "num_chunk_steps": self.num_chunk_steps,
+            "label": self.label,
+        }
+        if episodes:
+            d["episodes"] = [dict(e) for e in self.episodes]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> EvalResult:
+        """Inverse of :meth:`to_dict` (recomputed from the episodes when they are present)."""
+        info = {k: d[k] for k in ("seed", "exploration_type", "num_envs", "wall_time_s",
+                                  "num_chunk_steps", "label") if k in d}
+        if d.get("episodes"):
+            return cls.from_episodes(d["episodes"], **info)
+        return cls(
+            num_episodes=int(d["num_episodes"]),
+            num_success_once=int(d["num_success_once"]),
+            num_success_at_end=int(d["num_success_at_end"]),
+            success_once=float(d["success_once"]),
+            success_at_end=float(d["success_at_end"]),
+            success_once_ci=tuple(d["success_once_ci"]),
+            success_at_end_ci=tuple(d["success_at_end_ci"]),
+            per_scene=[
+                SceneResult(**{k: s[k] for k in ("scene_id", "scene_seed", "n", "success_once",
+                                                 "success_at_end")})
+                for s in d.get("per_scene", [])
+            ],
+            **info,
+        )
+
+    def metrics(self, prefix: str = "eval/") -> dict[str, float]:
+        """Scalar metrics for a logger: ``{prefix}success_once``, ``..._low``, ``..._high``, ..."""
+        return {
+            f"{prefix}success_once": self.success_once,
+            f"{prefix}success_once_low": self.success_once_ci[0],
+            f"{prefix}success_once_high": self.success_once_ci[1],
+            f"{prefix}success_at_end": self.success_at_end,
+            f"{prefix}success_at_end_low": self.success_at_end_ci[0],
+            f"{prefix}success_at_end_high": self.success_at_end_ci[1],
+            f"{prefix}num_episodes": float(self.num_episodes),
+        }
+
+    def table(self, *, max_scenes: int = 20) -> str:
+        """A printable summary; per-scene rows (at most ``max_scenes``) when scenes repeat."""
+        head = f"evaluation{f' [{self.label}]' if self.label else ''}: {self.num_episodes} episodes"
+        head += f", {self.exploration_type}, seed={self.seed}, {self.num_envs} env(s)"
+        if math.isfinite(self.wall_time_s):
+            head += f", {self.wall_time_s:.1f}s"
+        lines = [
+            head,
+            f"  {'criterion':<15}{'successes':>10}{'rate':>8}   95% Wilson CI",
+            f"  {'success_once':<15}{self.num_success_once:>10}{self.success_once:>8.3f}"
+            f"   [{self.success_once_ci[0]:.3f}, {self.success_once_ci[1]:.3f}]",
+            f"  {'success_at_end':<15}{self.num_success_at_end:>10}{self.success_at_end:>8.3f}"
+            f"   [{self.success_at_end_ci[0]:.3f}, {self.success_at_end_ci[1]:.3f}]",
+        ]
+        repeated = [s for s in self.per_scene if s.n > 1]
+        if repeated:
+            lines.append(f"  per scene ({len(self.per_scene)} scenes):")
+            lines.append(f"    {'scene_id':>8}{'seed':>12}{'n':>6}{'once':>7}{'at_end':>8}")
+            for s in self.per_scene[:max_scenes]:
+                lines.append(
+                    f"    {s.scene_id:>8}{s.scene_seed:>12}{s.n:>6}{s.rate_once:>7.2f}"
+                    f"{s.rate_at_end:>8.2f}"
+                )
+            if len(self.per_scene) > max_scenes:
+                lines.append(f"    ... {len(self.per_scene) - max_scenes} more")
+        else:
+            lines.append(f"  {len(self.per_scene)} distinct scenes (one episode each)")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.table()
+
+
+# --------------------------------------------------------------------------------------------- #
+# env side: normalized chunk -> env units
+# --------------------------------------------------------------------------------------------- #
+def _action_stats(actor: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    loc = getattr(actor, "action_loc", None)
+    scale = getattr(actor, "action_scale", None)
+    if not isinstance(loc, torch.Tensor) or not isinstance(scale, torch.Tensor):
+        raise TypeError(
+            f"{type(actor).__name__} has no `action_loc` / `action_scale` tensors: the env-side "
+            "ActionScaling needs the actor's action normalization (see FlowMatchingActor)."
+        )
+    return loc, scale
+
+
+def add_action_scaling(env: EnvBase, actor: Any) -> TransformedEnv:
+    """Appends ``ActionScaling(loc=actor.action_loc, scale=actor.action_scale)`` to ``env``.
+
+    The policy's chunk (normalized, ``a_norm = (a_env - loc) / scale``) then goes through
+    ``ActionScaling``'s inverse path, ``a_env = a_norm * scale + loc``, before the chunk is
+    executed. The transform holds the actor's buffers themselves (no copy), so a later
+    :func:`~torchrl_oes.modules.fit_normalization` on the actor is seen by the env.
+
+    Args:
+        env: a chunked env (action ``[*B, H, action_dim]``), e.g. from
+            :func:`~torchrl_oes.envs.make_maniskill_env` with ``chunk_size=H``. A
+            :class:`~torchrl.envs.TransformedEnv` gets the transform appended in place; any other
+            env is wrapped.
+        actor: anything with ``action_loc`` / ``action_scale`` tensors of shape ``[action_dim]``
+            (and, if it has one, a ``chunk_size`` matching the env's chunk length).
+
+    Returns:
+        the env with the transform (outermost).
+    """
+    loc, scale = _action_stats(actor)
+    action_shape = env.action_spec.shape
+    if action_shape[-1] != loc.shape[-1]:
+        raise ValueError(
+            f"the actor's action normalization has size {loc.shape[-1]}, but the env's action "
+            f"has size {action_shape[-1]} (action spec shape {tuple(action_shape)})."
+        )
+    chunk = getattr(actor, "chunk_size", None)
+    if chunk is not None and (len(action_shape) < 2 or action_shape[-2] != chunk):
+        raise ValueError(
+            f"the actor emits chunks of {chunk} actions, but the env's action spec has shape "
+            f"{tuple(action_shape)}; build the env with chunk_size={chunk}."
+        )
+    scaling = ActionScaling(loc=loc, scale=scale)
+    if isinstance(env, TransformedEnv):
+        env.append_transform(scaling)
+        return env
+    return TransformedEnv(env, scaling)
+
+
+def scene_config(
+    scenes: str | int | Mapping | SceneConfig | None,
+    *,
+    scene_seed: int | None = None,
+    num_scenes: int = 50,
+    order: Literal["cycle", "random"] = "cycle",
+) -> SceneConfig:
+    """A :class:`SceneConfig` from a name (``"fixed"``, ``"pool"``, ``"random"``) and options.
+
+    ``scene_seed`` is the fixed scene's seed (``"fixed"``, default 0) or the pool's first seed
+    (``"pool"``, default 0). Other inputs (an int seed, a dict, a ``SceneConfig``) go through
+    :meth:`SceneConfig.from_any` unchanged.
+    """
+    if isinstance(scenes, str):
+        seed = 0 if scene_seed is None else int(scene_seed)
+        if scenes == "fixed":
+            return SceneConfig(mode="fixed", seed=seed)
+        if scenes == "pool":
+            return SceneConfig(mode="pool", seed=seed, num_scenes=num_scenes, order=order)
+        if scenes == "random":
+            return SceneConfig(mode="random")
+        raise ValueError(f"scenes must be 'fixed', 'pool' or 'random', got {scenes!r}.")
+    return SceneConfig.from_any(scenes)
+
+
+def make_policy_env(
+    actor: Any,
+    env_id: str,
+    *,
+    num_envs: int = 1,
+    scenes: str | int | Mapping | SceneConfig | None = "random",
+    control_mode: str | None = "pd_ee_delta_pos",
+    max_episode_steps: int | None = None,
+    ignore_terminations: bool = True,
+    chunk_size: int | None = None,
+    sim_backend: str = "cpu",
+    parallel: bool = True,
+    **kwargs: Any,
+) -> TransformedEnv:
+    """A chunked ManiSkill env that executes ``actor``'s normalized chunks.
+
+    ``make_maniskill_env(env_id, chunk_size=H, ignore_terminations=..., scenes=...)`` followed by
+    :func:`add_action_scaling`. ``H`` defaults to ``actor.chunk_size``.
+
+    Keyword Args:
+        num_envs: envs in the batch (CPU sim: ``num_envs`` worker processes with
+            ``parallel=True``, else a :class:`~torchrl.envs.SerialEnv`).
+        scenes: see :func:`scene_config` / :class:`~torchrl_oes.envs.SceneConfig`.
+        control_mode, max_episode_steps, sim_backend: see
+            :class:`~torchrl_oes.envs.ManiSkillEnv`.
+        ignore_terminations: run every episode to the time limit and report ``success_once`` /
+            ``success_at_end`` (default ``True``, what :func:`evaluate_policy` expects).
+        **kwargs: forwarded to :func:`~torchrl_oes.envs.make_maniskill_env`.
+    """
+    from torchrl_oes.envs import make_maniskill_env
+
+    if chunk_size is None:
+        chunk_size = getattr(actor, "chunk_size", None)
+        if chunk_size is None:
+            raise ValueError("chunk_size is required for an actor without a `chunk_size`.")
+    env = make_maniskill_env(
+        env_id,
+        num_envs=num_envs,
+        sim_backend=sim_backend,
+        chunk_size=int(chunk_size),
+        parallel=parallel,
+        scenes=scene_config(scenes),
+        control_mode=control_mode,
+        max_episode_steps=max_episode_steps,
+        ignore_terminations=ignore_terminations,
+        **kwargs,
+    )
+    return add_action_scaling(env, actor)
+
+
+# --------------------------------------------------------------------------------------------- #
+# the evaluation loop
+# --------------------------------------------------------------------------------------------- #
+_EXPLORATION = {
+    "random": ExplorationType.RANDOM,
+    "deterministic": ExplorationType.DETERMINISTIC,
+    "mode": ExplorationType.MODE,
+    "mean": ExplorationType.MEAN,
+}
+
+
+def _exploration(value: ExplorationType | str) -> ExplorationType:
+    if isinstance(value, ExplorationType):
+        return value
+    key = str(value).lower()
+    if key not in _EXPLORATION:
+        raise ValueError(
+            f"exploration_type must be one of {sorted(_EXPLORATION)} or an ExplorationType, "
+            f"got {value!r}."
+        )
+    return _EXPLORATION[key]
+
+
+def _flat(td: TensorDictBase, key: NestedKey, n: int, default: Any = None) -> torch.Tensor | None:
+    value = td.get(key, default=None)
+    if value is None:
+        return default
+    return value.reshape(n, -1)[:, 0].cpu() if value.numel() >= n else value.reshape(-1).cpu()
+
+
+def evaluate_policy(
+    policy: TensorDictModuleBase | Callable[[TensorDictBase], TensorDictBase],
+    env_or_factory: EnvBase | Callable[..., EnvBase] | str,
+    *,
+    num_episodes: int,
+    scenes: str | int | Mapping | SceneConfig | None = None,
+    seed: int | None = 0,
+    exploration_type: ExplorationType | str = ExplorationType.RANDOM,
+    num_envs: int = 1,
+    progress: bool = True,
+    label: str = "",
+    success_once_key: NestedKey = "success_once",
+    success_at_end_key: NestedKey = "success_at_end",
+    success_key: NestedKey = "success",
+    max_chunk_steps: int | None = None,
+    **env_kwargs: Any,
+) -> EvalResult:
+    """Runs ``policy`` for exactly ``num_episodes`` episodes and reports its success rates.
+
+    Episodes run until the env reports ``done`` — with ``ignore_terminations=True`` (the default
+    of the envs this function builds) that is the time limit, so a success does not end the
+    episode and both ``success_once`` and ``success_at_end`` are meaningful.
+
+    A batch of ``N`` envs (``SerialEnv`` / ``ParallelEnv`` from ``make_maniskill_env``) is run in
+    lock step with TorchRL's ``step_and_maybe_reset`` (done rows are reset, the others continue).
+    Each episode gets an index when it starts (row order at every reset); episodes ``0 ..
+    num_episodes - 1`` are recorded when they finish, each exactly once, and the loop stops when
+    all of them have finished. Episodes started beyond that (rows that keep running in the last
+    round) are discarded whatever their outcome, so the selection does not depend on outcomes.
+
+    Seeding: the env is seeded with ``env.set_seed(seed)`` (scene draws, pool order) and the
+    policy's sampling runs under ``torch.random.fork_rng`` seeded with ``seed`` (the caller's RNG
+    state is left untouched). The same seed, env configuration and ``N`` give the same result.
+
+    Args:
+        policy: a TensorDictModule writing the **normalized** chunk ``"action"``
+            ``[N, H, action_dim]`` (e.g. :class:`~torchrl_oes.modules.FlowMatchingActor`).
+        env_or_factory: an env (used as is and left open: it must already map normalized chunks
+            to env units, e.g. built by :func:`make_policy_env`; ``scenes`` must then be
+            ``None``), a factory called as ``factory(**env_kwargs)`` (plus ``scenes=`` when given)
+            and closed afterwards, or a ManiSkill env id, built with
+            ``make_policy_env(policy, env_id, scenes=scenes, num_envs=num_envs, **env_kwargs)``
+            (``scenes`` defaults to ``"random"``) and closed afterwards.
+
+    Keyword Args:
+        num_episodes: episodes to count (>= 1).
+        scenes: scene setting for a built env (see :func:`scene_config`).
+        seed: seeds env and policy sampling; ``None`` leaves both unseeded.
+        exploration_type: ``RANDOM`` (default: the flow policy samples its latent ``z``) or
+            ``DETERMINISTIC`` (``z = 0``); an :class:`ExplorationType` or its name.
+        num_envs: batch size when the env is built from an env id.
+        progress: show a tqdm progress bar.
+        label: a name stored in the result (e.g. ``"fixed"``).
+        success_once_key / success_at_end_key: the env's entries (ManiSkill envs with
+            ``ignore_terminations=True``). When the env lacks them they are computed from
+            ``success_key`` at chunk boundaries (any / last), which can miss a success reached
+            and lost inside a chunk.
+        max_chunk_steps: safety limit on policy calls (default ``100 * num_episodes``: an env
+            without a time limit raises instead of running forever).
+        **env_kwargs: options for :func:`make_policy_env` or the factory.
+
+    Returns:
+        :class:`EvalResult`.
+
+    Examples:
+        >>> from torchrl_oes.modules import make_flow_actor
+        >>> actor = make_flow_actor(35, 4, 8, hidden=32, depth=1)
+        >>> res = evaluate_policy(actor, "PushCube-v1", num_episodes=2, scenes="fixed",
+        ...                       max_episode_steps=16, progress=False)
+        >>> res.num_episodes
+        2
+    """
+    if isinstance(num_episodes, bool) or int(num_episodes) != num_episodes or num_episodes < 1:
+        raise ValueError(f"num_episodes must be a positive integer, got {num_episodes!r}.")
+    num_episodes = int(num_episodes)
+    etype = _exploration(exploration_type)
+    own_env = not isinstance(env_or_factory, EnvBase)
+    if isinstance(env_or_factory, EnvBase):
+        if scenes is not None or env_kwargs:
+            raise ValueError(
+                "evaluate_policy got an env instance together with scenes/env options; configure "
+                "the env when building it (make_policy_env(..., scenes=...)) or pass a factory."
+            )
+        env = env_or_factory
+    elif isinstance(env_or_factory, str):
+        env = make_policy_env(
+            policy, env_or_factory, num_envs=num_envs,
+            scenes="random" if scenes is None else scenes, **env_kwargs,
+        )
+    elif callable(env_or_factory):
+        kwargs = dict(env_kwargs)
+        if scenes is not None:
+            kwargs["scenes"] = scenes
+        env = env_or_factory(**kwargs)
+        if not isinstance(env, EnvBase):
+            raise TypeError(f"the env factory returned {type(env).__name__}, not a TorchRL env.")
+    else:
+        raise TypeError(
+            "env_or_factory must be a TorchRL env, a callable returning one, or an env id, got "
+            f"{type(env_or_factory).__name__}."
+        )
+    max_chunk_steps = 100 * num_episodes if max_chunk_steps is None else int(max_chunk_steps)
+
+    was_training = getattr(policy, "training", None)
+    if isinstance(policy, torch.nn.Module):
+        policy.eval()
+    start = time.perf_counter()
+    try:
+        with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(etype):
+            if seed is not None:
+                torch.manual_seed(int(seed))
+                env.set_seed(int(seed))
+            episodes, chunk_steps = _run(
+                policy, env, num_episodes, progress=progress, label=label,
+                keys=(success_once_key, success_at_end_key, success_key),
+                max_chunk_steps=max_chunk_steps,
+            )
+    finally:
+        if isinstance(policy, torch.nn.Module) and was_training:
+            policy.train()
+        if own_env:
+            env.close()
+    n_rows = int(env.batch_size.numel()) if len(env.batch_size) else 1
+    return EvalResult.from_episodes(
+        episodes,
+        seed=seed,
+        exploration_type=str(etype.name).lower() if hasattr(etype, "name") else str(etype),
+        num_envs=n_rows,
+        wall_time_s=time.perf_counter() - start,
+        num_chunk_steps=chunk_steps,
+        label=label,
+    )
+
+
+def _run(
+    policy, env: EnvBase, num_episodes: int, *, progress: bool, label: str, keys, max_chunk_steps
+) -> tuple[list[dict], int]:
+    from tqdm.auto import tqdm
+
+    once_key, end_key, success_key = keys
+    n = int(env.batch_size.numel()) if len(env.batch_size) else 1
+    records: dict[int, dict] = {}
+    row_episode = torch.arange(n)  # the episode index each row is running
+    next_index = n
+    num_chunks = torch.zeros(n, dtype=torch.long)
+    returns = torch.zeros(n, dtype=torch.float64)
+    seen_success = torch.zeros(n, dtype=torch.bool)  # fallback when the env has no success_once
+    steps = 0
+    desc = f"eval{f' [{label}]' if label else ''}"
+    bar = tqdm(total=num_episodes, desc=desc, unit="ep", disable=not progress, leave=False)
+    try:
+        td = env.reset()
+        while len(records) < num_episodes:
+            if steps >= max_chunk_steps:
+                raise RuntimeError(
+                    f"evaluate_policy: {len(records)}/{num_episodes} episodes finished after "
+                    f"{steps} policy calls; does the env have a time limit (max_episode_steps)?"
+                )
+            td = policy(td)
+            td, root = env.step_and_maybe_reset(td)
+            steps += 1
+            nxt = td.get("next")
+            done = _flat(nxt, "done", n).to(torch.bool)
+            success = _flat(nxt, success_key, n, torch.zeros(n)).to(torch.bool)
+            once = _flat(nxt, once_key, n)
+            at_end = _flat(nxt, end_key, n)
+            reward = _flat(nxt, "reward", n, torch.zeros(n))
+            seen_success |= success
+            num_chunks += 1
+            returns += reward.to(torch.float64)
+            if done.any():
+                scene_id = _flat(nxt, "scene_id", n, torch.full((n,), -1))
+                scene_seed = _flat(nxt, "scene_seed", n, torch.full((n,), -1))
+                for row in done.nonzero().view(-1).tolist():
+                    index = int(row_episode[row])
+                    if index < num_episodes:
+                        records[index] = {
+                            "index": index,
+                            "env_row": row,
+                            "scene_id": int(scene_id[row]),
+                            "scene_seed": int(scene_seed[row]),
+                            "success_once": bool(once[row] if once is not None else seen_success[row]),
+                            "success_at_end": bool(at_end[row] if at_end is not None else success[row]),
+                            "num_chunks": int(num_chunks[row]),
+                            "return": float(returns[row]),
+                        }
+                        bar.update(1)
+                    row_episode[row] = next_index
+                    next_index += 1
+                    num_chunks[row] = 0
+                    returns[row] = 0.0
+                    seen_success[row] = False
+                if records:
+                    rate = sum(r["success_once"] for r in records.values()) / len(records)
+                    bar.set_postfix(success_once=f"{rate:.2f}", refresh=False)
+            td = root
+    finally:
+        bar.close()
+    return [records[i] for i in range(num_episodes)], steps * n
+
+
+# --------------------------------------------------------------------------------------------- #
+# CLI
+# --------------------------------------------------------------------------------------------- #
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m torchrl_oes.evaluation",
+        description="Evaluate a FlowMatchingActor checkpoint (saved by the SFT recipe) on its "
+        "ManiSkill task: success_once / success_at_end with 95%% Wilson intervals.",
+    )
+    p.add_argument("--checkpoint", required=True, help="path to an actor checkpoint (.pt)")
+    p.add_argument("--episodes", type=int, default=200, help="episodes to evaluate (default 200)")
+    p.add_argument("--scenes", choices=["fixed", "pool", "random"], default="random",
+                   help="fixed scene, a pool of scenes, or fresh random scenes (default random)")
+    p.add_argument("--scene-seed", type=int, default=None,
+                   help="seed of the fixed scene / first seed of the pool (default: the "
+                   "checkpoint's eval fixed scene, else 0)")
+    p.add_argument("--num-scenes", type=int, default=50, help="pool size (--scenes pool)")
+    p.add_argument("--order", choices=["cycle", "random"], default="cycle", help="pool order")
+    p.add_argument("--num-envs", type=int, default=1, help="envs in the batch (CPU: processes)")
+    p.add_argument("--serial", action="store_true", help="SerialEnv instead of ParallelEnv")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed (scenes and latent z)")
+    p.add_argument("--deterministic", action="store_true",
+                   help="ExplorationType.DETERMINISTIC (z = 0) instead of RANDOM")
+    p.add_argument("--env-id", default=None, help="override the checkpoint's env id")
+    p.add_argument("--control-mode", default=None, help="override the checkpoint's control mode")
+    p.add_argument("--max-episode-steps", type=int, default=None,
+                   help="override the checkpoint's horizon")
+    p.add_argument("--json", default=None, metavar="PATH", help="write the result as json")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    from torchrl_oes.modules import FlowMatchingActor
+
+    path = Path(args.checkpoint).expanduser()
+    if not path.is_file():
+        parser.error(f"--checkpoint: no such file: {path}")
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    if args.num_envs < 1:
+        parser.error(f"--num-envs must be >= 1, got {args.num_envs}")
+    try:
+        actor = FlowMatchingActor.load_checkpoint(path)
+    except Exception as err:  # noqa: BLE001  (unreadable / foreign file: one clear message)
+        parser.error(f"--checkpoint: cannot load {path} as a FlowMatchingActor checkpoint: {err}")
+    extra = dict(getattr(actor, "checkpoint_extra", {}) or {})
+    env_id = args.env_id or extra.get("env_id")
+    if env_id is None:
+        parser.error(f"{path} has no env_id in its extra metadata: pass --env-id")
+    control_mode = args.control_mode or extra.get("control_mode")
+    horizon = args.max_episode_steps or extra.get("max_episode_steps")
+    chunk = extra.get("chunk_size", actor.chunk_size)
+    if int(chunk) != actor.chunk_size:
+        parser.error(f"{path}: extra chunk_size={chunk} but the actor's chunk_size is "
+                     f"{actor.chunk_size}")
+    scene_seed = args.scene_seed
+    if scene_seed is None and args.scenes == "fixed":
+        scene_seed = extra.get("eval_fixed_scene_seed", 0)
+    scenes = scene_config(args.scenes, scene_seed=scene_seed, num_scenes=args.num_scenes,
+                          order=args.order)
+    torch.set_num_threads(1)
+    result = evaluate_policy(
+        actor,
+        env_id,
+        num_episodes=args.episodes,
+        scenes=scenes,
+        seed=args.seed,
+        exploration_type="deterministic" if args.deterministic else "random",
+        num_envs=args.num_envs,
+        progress=not args.no_progress,
+        label=args.scenes,
+        control_mode=control_mode,
+        max_episode_steps=horizon,
+        obs_mode=extra.get("obs_mode", "state"),
+        sim_backend=extra.get("sim_backend", "cpu"),
+        parallel=not args.serial,
+    )
+    print(f"checkpoint: {path}\nenv: {env_id} ({control_mode}), chunk {actor.chunk_size}, "
+          f"horizon {horizon}, scenes {scenes}")
+    print(result.table())
+    if args.json:
+        Path(args.json).write_text(json.dumps(result.to_dict(), indent=2))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
