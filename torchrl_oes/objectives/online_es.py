@@ -67,11 +67,12 @@ class OnlineESLoss(LossModule):
     Input keys (configurable with :meth:`set_keys`, nested keys allowed):
         * ``observation``: the observation entries; ``None`` (default) uses the actor's
           ``in_keys``. A key or list of keys is mapped, in order, onto the actor's ``in_keys``.
-        * ``noise``: the latent ``z``. Defaults to ``"flow_noise"``.
+        * ``noise``: the latent ``z``. Defaults to the actor's ``noise_key`` (``"flow_noise"``).
         * ``executed_action``: ``τ̂``. Defaults to ``("next", "action_executed")``.
         * ``feedback``: ``J`` per chunk (``[*B]`` or ``[*B, 1]``, constant within a trajectory).
           Defaults to ``"feedback"``.
-        * ``action`` (optional, metrics only): ``τ`` as collected. Defaults to ``"action"``.
+        * ``action`` (optional, metrics only): ``τ`` as collected. Defaults to the actor's
+          ``action_key`` (``"action"``).
         * ``traj_ids`` (optional): trajectory ids. Defaults to ``("collector", "traj_ids")``.
         * ``weight`` (optional): per-trajectory weights. Defaults to ``"trajectory_weight"``.
         * ``mask`` (optional): padding mask. Defaults to ``("collector", "mask")``, read through
@@ -165,6 +166,11 @@ class OnlineESLoss(LossModule):
         self._out_keys = None
         super().__init__()
         self.convert_to_functional(actor_network, "actor_network")
+        # follow the actor's own keys for z / τ unless the user renames them
+        for name, attr in (("noise", "noise_key"), ("action", "action_key")):
+            key = getattr(actor_network, attr, None)
+            if key is not None:
+                setattr(self.tensor_keys, name, unravel_key(key))
         self.feedback = feedback
         self.average = average
         self.chunk_reduction = chunk_reduction
@@ -347,6 +353,12 @@ class OnlineESLoss(LossModule):
                 f"{tuple(executed.shape)}, no event dims beyond the batch {tuple(batch_shape)}."
             )
         event_dims = tuple(range(len(batch_shape), executed.ndim))
+        if valid is not None:
+            # masked (padding) chunks may hold NaN: select them away *before* any differentiable
+            # op, since a NaN there would reach the gradients through 0 * NaN in the backward
+            executed = torch.where(
+                valid.reshape(*batch_shape, *(1,) * len(event_dims)), executed, chunk.detach()
+            )
         sq = (executed - chunk).pow(2)
         sq = sq.sum(event_dims) if self.chunk_reduction == "sum" else sq.mean(event_dims)
         per_chunk = feedback * sq
@@ -356,6 +368,7 @@ class OnlineESLoss(LossModule):
             weight = self._per_chunk(weight, batch_shape, keys.weight).to(executed.dtype)
             if not (torch.isfinite(weight[valid_or_all]).all() and (weight[valid_or_all] >= 0).all()):
                 raise ValueError(f"OnlineESLoss: weights {keys.weight!r} must be finite and >= 0.")
+            weight = torch.where(valid_or_all, weight, 0)
 
         traj_ids = tensordict.get(keys.traj_ids, None)
         if traj_ids is not None:

@@ -1,0 +1,298 @@
+"""OnlineESLoss: closed-form gradient, ES sanity, a plain TorchRL loop, keys, bad inputs."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs.transforms import ActionScaling
+
+from torchrl_oes.data import SuccessRatioSampler
+from torchrl_oes.objectives import OnlineESLoss
+from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
+from torchrl_oes.transforms import TrajectoryPerturbation
+
+H, A, OBS = 4, 2, 3
+
+
+def fresh_batch(policy, n=12, sigma=0.1, num_traj=4, seed=0):
+    """Chunks collected by `policy` (τ, z) with τ̂ = τ + ε, J per trajectory."""
+    g = torch.Generator().manual_seed(seed)
+    td = TensorDict({"observation": torch.randn(n, OBS, generator=g)}, batch_size=[n])
+    with torch.no_grad():
+        policy(td)
+    eps = sigma * torch.randn(n, H, A, generator=g)
+    td["next", "action_executed"] = td["action"] + eps
+    traj = torch.arange(n) % num_traj
+    J_traj = torch.tensor([1.0, -1.0, 1.0, 1.0, -1.0, 1.0])[:num_traj]
+    td["collector", "traj_ids"] = traj
+    td["feedback"] = J_traj[traj]
+    return td, eps
+
+
+def make_policy(seed=0, **kwargs):
+    torch.manual_seed(seed)
+    return ToyChunkPolicy(OBS, H, A, generator=torch.Generator().manual_seed(seed), **kwargs)
+
+
+# ---------------------------------------------------------------------------- (a) gradient
+@pytest.mark.parametrize(
+    "average, chunk_reduction", [("trajectories", "sum"), ("chunks", "sum"), ("trajectories", "mean")]
+)
+def test_gradient_matches_closed_form(average, chunk_reduction):
+    policy = make_policy()
+    td, eps = fresh_batch(policy)
+    loss_fn = OnlineESLoss(policy, average=average, chunk_reduction=chunk_reduction)
+    out = loss_fn(td)
+    out["loss_oes"].backward()
+
+    # closed form for chunk = W x + b, x = [enc(obs), z]: dL/dW = -2 c Σ_k J_k ε_k x_kᵀ
+    with torch.no_grad():
+        x = torch.cat([policy.encoder(td["observation"]), td["flow_noise"].flatten(-2)], -1)
+    n_omega = td["collector", "traj_ids"].unique().numel()
+    c = 1.0 / (n_omega if average == "trajectories" else td.numel())
+    if chunk_reduction == "mean":
+        c /= H * A
+    J = td["feedback"]
+    e = eps.flatten(-2)
+    grad_W = -2 * c * torch.einsum("k,ki,kj->ij", J, e, x)
+    grad_b = -2 * c * (J[:, None] * e).sum(0)
+    torch.testing.assert_close(policy.action_expert.weight.grad, grad_W, rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(policy.action_expert.bias.grad, grad_b, rtol=1e-4, atol=1e-6)
+    # frozen encoder: no gradient
+    assert policy.encoder.weight.grad is None and policy.encoder.bias.grad is None
+    # loss value: paper's estimator
+    sq = eps.pow(2).sum((-2, -1)) if chunk_reduction == "sum" else eps.pow(2).mean((-2, -1))
+    expected = (J * sq).sum() / (n_omega if average == "trajectories" else td.numel())
+    torch.testing.assert_close(out["loss_oes"], expected)
+
+
+def test_metrics_on_fresh_data():
+    policy = make_policy()
+    td, eps = fresh_batch(policy, sigma=0.2)
+    out = OnlineESLoss(policy)(td)
+    assert out["drift"] < 1e-5  # regenerated == collected at the same parameters
+    torch.testing.assert_close(out["noise_norm"], eps.flatten(-2).norm(dim=-1).mean())
+    assert int(out["num_success"]) == 3 and int(out["num_failure"]) == 1  # per trajectory
+    assert int(out["num_trajectories"]) == 4 and int(out["num_chunks"]) == 12
+    torch.testing.assert_close(out["feedback_mean"], torch.tensor(0.5))
+    for key, value in out.items():
+        if key != "loss_oes":
+            assert not value.requires_grad, key
+    # without trajectory ids everything is per chunk
+    out = OnlineESLoss(policy)(td.exclude(("collector", "traj_ids")))
+    assert int(out["num_success"]) == 9 and int(out["num_failure"]) == 3
+    # without τ there is no drift / noise_norm
+    assert "drift" not in OnlineESLoss(policy)(td.exclude("action")).keys()
+
+
+def test_reductions_mask_and_weights():
+    policy = make_policy()
+    td, eps = fresh_batch(policy)
+    per_chunk = OnlineESLoss(policy, reduction="none")(td)["loss_oes"]
+    assert per_chunk.shape == (12,)
+    torch.testing.assert_close(per_chunk, td["feedback"] * eps.pow(2).sum((-2, -1)))
+    total = OnlineESLoss(policy, reduction="sum")(td)["loss_oes"]
+    torch.testing.assert_close(total, per_chunk.sum())
+    # padding: masked chunks (even with NaN) are ignored, |Ω| counts unmasked trajectories
+    padded = torch.cat([td, td[:2]])
+    padded["next", "action_executed"][-2:] = float("nan")
+    padded["collector", "mask"] = torch.tensor([True] * 12 + [False] * 2)[:, None]
+    padded_loss = OnlineESLoss(policy)(padded)["loss_oes"]
+    torch.testing.assert_close(padded_loss, total / 4)
+    padded_loss.backward()
+    assert torch.isfinite(policy.action_expert.weight.grad).all()
+    # per-trajectory weights: mean divides by Σ_i w_i
+    w_traj = torch.tensor([1.0, 2.0, 0.5, 1.5])
+    td["trajectory_weight"] = w_traj[td["collector", "traj_ids"]]
+    weighted = OnlineESLoss(policy)(td)["loss_oes"]
+    torch.testing.assert_close(weighted, (per_chunk * td["trajectory_weight"]).sum() / w_traj.sum())
+
+
+def test_success_only_feedback():
+    policy = make_policy()
+    td, eps = fresh_batch(policy)
+    td["feedback"] = (td["feedback"] > 0).float()
+    out = OnlineESLoss(policy, feedback="success_only")(td)
+    expected = (td["feedback"] * eps.pow(2).sum((-2, -1))).sum() / 4
+    torch.testing.assert_close(out["loss_oes"], expected)
+    assert int(out["num_failure"]) == 1
+
+
+# ---------------------------------------------------------------------------- (b) ES sanity
+def test_es_raises_expected_feedback():
+    """Black box J = +1 if ||τ̂ - target|| < r else -1; perturbation + loss climb it."""
+    torch.manual_seed(0)
+    target = torch.full((H, A), 0.5)
+    env = TransformedEnv(
+        ToyChunkEnv(batch_size=(64,), chunk_size=H, action_dim=A, task="match", max_chunks=1,
+                    radius=1.3, target_chunk=target),
+        TrajectoryPerturbation(sigma=0.3, seed=0),
+    )
+    policy = ToyChunkPolicy(A, H, A, noise_scale=0.0, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        policy.action_expert.bias.zero_()
+    loss_fn = OnlineESLoss(policy)
+    optim = torch.optim.SGD(loss_fn.parameters(), lr=0.05)
+
+    def success_rate():
+        with torch.no_grad():
+            return torch.stack(
+                [env.rollout(1, policy)["next", "success"].float().mean() for _ in range(10)]
+            ).mean()
+
+    before = success_rate()
+    for _ in range(30):
+        with torch.no_grad():
+            data = env.rollout(1, policy).squeeze(-1)
+        data["feedback"] = data["next", "success"].squeeze(-1).float() * 2 - 1
+        loss = loss_fn(data)["loss_oes"]
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    after = success_rate()
+    assert before < 0.2
+    assert after > before + 0.4, (before, after)
+
+
+# ---------------------------------------------------------------------------- (c) TorchRL loop
+def test_plain_torchrl_loop():
+    torch.manual_seed(0)
+    perturbation = TrajectoryPerturbation(sigma=0.3, seed=0)
+    env = TransformedEnv(
+        ToyChunkEnv(batch_size=(4,), chunk_size=H, action_dim=A, max_chunks=3, radius=0.35),
+        Compose(ActionScaling(loc=0.0, scale=1.0), perturbation),
+    )
+    policy = ToyChunkPolicy(A, H, A, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        policy.action_expert.bias.fill_(0.3)  # heads to the goal: some successes, some failures
+    collector = Collector(
+        env, policy, frames_per_batch=16, total_frames=16 * 12, auto_register_policy_transforms=False
+    )
+    sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=0.75)
+    rb = ReplayBuffer(storage=LazyTensorStorage(1000), sampler=sampler, batch_size=4)
+    loss_fn = OnlineESLoss(policy)
+    optim = torch.optim.Adam(loss_fn.parameters(), lr=1e-3)
+    initial = policy.action_expert.weight.detach().clone()
+    logs = []
+    for data in collector:
+        rb.extend(data.reshape(-1))
+        while rb.can_sample():
+            omega = rb.sample()
+            out = loss_fn(omega)
+            optim.zero_grad()
+            out["loss_oes"].backward()
+            optim.step()
+            sampler.update_policy_version()
+            perturbation.step_schedule()
+            logs.append(out)
+    collector.shutdown()
+    assert len(logs) >= 2
+    first = logs[0]
+    assert float(first["drift"]) < 1e-5  # first Ω: collected with the current parameters
+    assert int(first["num_success"]) >= 3 and int(first["num_success"]) + int(first["num_failure"]) == 4
+    assert all(torch.isfinite(o["loss_oes"]) for o in logs)
+    assert 0.1 < float(first["noise_norm"]) < 1.5  # ~ σ sqrt(H A) = 0.85, less after clipping
+    # the collector's policy is the optimized one (parameters shared with the loss)
+    assert not torch.equal(policy.action_expert.weight, initial)
+    assert int(perturbation.update_idx) == len(logs)
+
+
+# ---------------------------------------------------------------------------- (d) keys
+def test_set_keys_nested():
+    policy = make_policy()
+    td, _ = fresh_batch(policy)
+    reference = OnlineESLoss(policy)(td)["loss_oes"]
+    nested = TensorDict(
+        {
+            ("agent", "obs"): td["observation"],
+            ("agent", "z"): td["flow_noise"],
+            ("agent", "tau"): td["action"],
+            ("oes", "executed"): td["next", "action_executed"],
+            ("oes", "J"): td["feedback"][:, None],  # [*B, 1] is accepted too
+            ("oes", "traj"): td["collector", "traj_ids"],
+        },
+        batch_size=td.batch_size,
+    )
+    loss_fn = OnlineESLoss(policy)
+    loss_fn.set_keys(
+        observation=("agent", "obs"),
+        noise=("agent", "z"),
+        action=("agent", "tau"),
+        executed_action=("oes", "executed"),
+        feedback=("oes", "J"),
+        traj_ids=("oes", "traj"),
+        mask=("oes", "valid"),
+    )
+    assert loss_fn.loss_mask_key == ("oes", "valid")
+    assert ("agent", "obs") in loss_fn.in_keys and ("oes", "executed") in loss_fn.in_keys
+    out = loss_fn(nested)
+    torch.testing.assert_close(out["loss_oes"], reference)
+    assert out["drift"] < 1e-5
+    # an actor reading nested observation keys itself
+    nested_policy = make_policy(in_keys=[("agent", "obs")], noise_key=("agent", "z"))
+    nested_policy.load_state_dict(policy.state_dict())
+    loss_fn = OnlineESLoss(nested_policy)
+    assert loss_fn.tensor_keys.noise == ("agent", "z")  # the actor's noise_key
+    loss_fn.set_keys(executed_action=("oes", "executed"), feedback=("oes", "J"), traj_ids=("oes", "traj"))
+    torch.testing.assert_close(loss_fn(nested)["loss_oes"], reference)
+    with pytest.raises(ValueError, match="not an accepted"):
+        loss_fn.set_keys(sigma="x")
+
+
+# ---------------------------------------------------------------------------- (e) bad input
+def test_missing_keys_are_named():
+    policy = make_policy()
+    td, _ = fresh_batch(policy)
+    loss_fn = OnlineESLoss(policy)
+    for key in ["observation", "flow_noise", ("next", "action_executed"), "feedback"]:
+        with pytest.raises(KeyError) as err:
+            loss_fn(td.exclude(key))
+        assert "missing" in err.value.args[0] and repr(key) in err.value.args[0]
+
+
+def test_shape_mismatch_shows_both_shapes():
+    policy = make_policy()
+    td, _ = fresh_batch(policy)
+    td["next", "action_executed"] = torch.zeros(12, H + 1, A)
+    with pytest.raises(ValueError, match=r"\(12, 5, 2\).*\(12, 4, 2\)"):
+        OnlineESLoss(policy)(td)
+    td, _ = fresh_batch(policy)
+    td["feedback"] = torch.ones(12, 3)
+    with pytest.raises(ValueError, match="feedback"):
+        OnlineESLoss(policy)(td)
+
+
+def test_nan_and_bad_feedback():
+    policy = make_policy()
+    td, _ = fresh_batch(policy)
+    bad = td.clone()
+    bad["next", "action_executed"][3, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        OnlineESLoss(policy)(bad)
+    bad = td.clone()
+    bad["feedback"][0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        OnlineESLoss(policy)(bad)
+    bad = td.clone()
+    bad["feedback"] = torch.where(bad["feedback"] < 0, 0.0, 1.0)
+    with pytest.raises(ValueError, match="failure_aware.*success_only"):
+        OnlineESLoss(policy)(bad)  # 0 is not failure-aware feedback
+    with pytest.raises(ValueError, match="success_only"):
+        OnlineESLoss(policy, feedback="success_only")(td)  # -1 is not success-only feedback
+    bad = td.clone()
+    bad["feedback"][0] = -bad["feedback"][0]
+    with pytest.raises(ValueError, match="same trajectory"):
+        OnlineESLoss(policy)(bad)
+
+
+def test_bad_construction():
+    with pytest.raises(TypeError, match="regenerate"):
+        OnlineESLoss(torch.nn.Linear(2, 2))
+    policy = make_policy()
+    with pytest.raises(ValueError, match="feedback"):
+        OnlineESLoss(policy, feedback="binary")
+    with pytest.raises(ValueError, match="average"):
+        OnlineESLoss(policy, average="episodes")
