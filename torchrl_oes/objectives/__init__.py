@@ -2,3 +2,4 @@
 from __future__ import annotations
 
 from torchrl_oes.objectives.flow_matching_bc import FlowMatchingBCLoss
+from torchrl_oes.objectives.online_es import OnlineESLoss
