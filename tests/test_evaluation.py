@@ -1,0 +1,248 @@
+"""Evaluation: Wilson intervals, evaluate_policy on ManiSkill (exact counts, per-scene, seeding),
+the env-side ActionScaling (both directions), and the CLI's argument errors."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_oes.evaluation import (
+    EvalResult,
+    add_action_scaling,
+    evaluate_policy,
+    main,
+    make_policy_env,
+    scene_config,
+    wilson_interval,
+)
+from torchrl_oes.modules import fit_normalization, make_flow_actor
+
+torch.set_num_threads(1)
+
+ENV_ID = "PushCube-v1"
+CM = "pd_ee_delta_pos"
+H = 4
+HORIZON = 2 * H  # two chunks per episode: keeps the sim cheap
+
+
+def _actor(seed: int = 0):
+    torch.manual_seed(seed)
+    actor = make_flow_actor(35, 4, H, hidden=16, depth=1, num_steps=2)
+    # a non-trivial normalization, so that a wrong direction would show
+    acts = torch.tensor([[-0.5, -0.2, 0.1, -1.0], [0.7, 0.4, 0.3, 1.0]])
+    fit_normalization(actor, None, acts)
+    return actor
+
+
+# ----------------------------------------------------------------------------- wilson
+@pytest.mark.parametrize(
+    "k,n,expected",
+    [(8, 10, (0.490, 0.943)), (0, 10, (0.0, 0.278)), (10, 10, (0.722, 1.0)),
+     (161, 200, (0.745, 0.854)), (83, 200, (0.349, 0.484))],
+)
+def test_wilson_known_values(k, n, expected):
+    low, high = wilson_interval(k, n)
+    assert low == pytest.approx(expected[0], abs=1e-3)
+    assert high == pytest.approx(expected[1], abs=1e-3)
+    assert 0.0 <= low <= k / n <= high <= 1.0
+
+
+def test_wilson_edges_and_errors():
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    assert wilson_interval(0, 5)[0] == 0.0 and wilson_interval(5, 5)[1] == 1.0
+    lo99, hi99 = wilson_interval(8, 10, z=2.576)
+    lo95, hi95 = wilson_interval(8, 10)
+    assert lo99 < lo95 and hi99 > hi95
+    for bad in [(11, 10), (-1, 10), (1, -1)]:
+        with pytest.raises(ValueError, match="successes <= n"):
+            wilson_interval(*bad)
+
+
+def test_eval_result_aggregation_roundtrip():
+    eps = [
+        {"index": i, "env_row": 0, "scene_id": i % 2, "scene_seed": 10 + i % 2,
+         "success_once": i < 3, "success_at_end": i < 2, "num_chunks": 2, "return": 0.0}
+        for i in range(5)
+    ]
+    res = EvalResult.from_episodes(eps, seed=3, label="x")
+    assert (res.num_success_once, res.num_success_at_end) == (3, 2)
+    assert res.success_once_ci == wilson_interval(3, 5)
+    assert [(s.scene_id, s.n, s.success_once) for s in res.per_scene] == [(0, 3, 2), (1, 2, 1)]
+    again = EvalResult.from_dict(res.to_dict())
+    assert again.to_dict() == res.to_dict()
+    summary = EvalResult.from_dict(res.to_dict(episodes=False))
+    assert summary.success_once == res.success_once and summary.episodes == []
+    assert "success_once" in res.table() and res.metrics()["eval/success_once"] == 0.6
+
+
+# ----------------------------------------------------------------------------- ActionScaling
+def test_action_scaling_round_trip_and_spec():
+    actor = _actor()
+    env = make_policy_env(actor, ENV_ID, scenes="fixed", control_mode=CM,
+                          max_episode_steps=HORIZON)
+    try:
+        scaling = env.transform[-1]
+        assert type(scaling).__name__ == "ActionScaling"
+        # the transform holds the actor's buffers (no copy): a refit is seen by the env
+        assert scaling.loc.data_ptr() == actor.action_loc.data_ptr()
+        norm = torch.rand(1, H, 4) * 2 - 1
+        td = TensorDict(action=norm.clone(), batch_size=[1])
+        env_units = scaling.inv(td.clone())["action"]
+        torch.testing.assert_close(env_units, actor.unnormalize_action(norm))
+        torch.testing.assert_close(env_units, norm * actor.action_scale + actor.action_loc)
+        back = scaling(TensorDict(action=env_units, batch_size=[1]))["action"]
+        torch.testing.assert_close(back, norm)
+        torch.testing.assert_close(actor.normalize_action(env_units), norm)
+        # advertised (normalized) bounds are the env's [-1, 1] mapped forward
+        low = env.action_spec.space.low
+        torch.testing.assert_close(low[0, 0], (-1 - actor.action_loc) / actor.action_scale)
+    finally:
+        env.close()
+
+
+def test_action_scaling_executes_env_units():
+    """The scaled env executes a normalized chunk exactly as the raw env executes it unnormalized."""
+    from torchrl_oes.envs import make_maniskill_env
+
+    actor = _actor()
+    kw = dict(sim_backend="cpu", control_mode=CM, chunk_size=H, max_episode_steps=HORIZON,
+              scenes=3, ignore_terminations=True)
+    raw = make_maniskill_env(ENV_ID, **kw)
+    scaled = add_action_scaling(make_maniskill_env(ENV_ID, **kw), actor)
+    try:
+        norm = torch.rand(1, H, 4) * 2 - 1
+        td_s = scaled.reset()
+        td_s["action"] = norm.clone()
+        out_s = scaled.step(td_s)
+        td_r = raw.reset()
+        td_r["action"] = actor.unnormalize_action(norm)
+        out_r = raw.step(td_r)
+        torch.testing.assert_close(out_s["next", "observation"], out_r["next", "observation"])
+        assert torch.equal(out_s["action"], norm)  # the root keeps the policy's (normalized) chunk
+        # and not the same as executing the normalized chunk as if it were env units
+        td_r = raw.reset()
+        td_r["action"] = norm.clone()
+        out_wrong = raw.step(td_r)
+        assert not torch.allclose(out_wrong["next", "observation"], out_r["next", "observation"])
+    finally:
+        raw.close()
+        scaled.close()
+
+
+def test_add_action_scaling_checks_shapes():
+    from torchrl_oes.envs import make_maniskill_env
+
+    env = make_maniskill_env(ENV_ID, sim_backend="cpu", control_mode=CM, chunk_size=H + 1,
+                             max_episode_steps=HORIZON)
+    try:
+        with pytest.raises(ValueError, match="chunk_size=4"):
+            add_action_scaling(env, _actor())
+        with pytest.raises(TypeError, match="action_loc"):
+            add_action_scaling(env, torch.nn.Linear(2, 2))
+    finally:
+        env.close()
+
+
+# ----------------------------------------------------------------------------- evaluate_policy
+@pytest.fixture(scope="module")
+def pool_env():
+    actor = _actor()
+    env = make_policy_env(actor, ENV_ID, num_envs=2, parallel=False, control_mode=CM,
+                          scenes={"mode": "pool", "seed": 0, "num_scenes": 3},
+                          max_episode_steps=HORIZON)
+    yield actor, env
+    env.close()
+
+
+def test_evaluate_counts_exactly_and_per_scene_sums(pool_env):
+    actor, env = pool_env
+    res = evaluate_policy(actor, env, num_episodes=5, seed=0, progress=False)
+    assert res.num_episodes == 5 and len(res.episodes) == 5
+    assert [e["index"] for e in res.episodes] == list(range(5))
+    assert sum(s.n for s in res.per_scene) == 5
+    assert sum(s.success_once for s in res.per_scene) == res.num_success_once
+    assert sum(s.success_at_end for s in res.per_scene) == res.num_success_at_end
+    assert {s.scene_seed for s in res.per_scene} <= {0, 1, 2}
+    assert all(e["num_chunks"] == HORIZON // H for e in res.episodes)
+    assert {e["env_row"] for e in res.episodes} == {0, 1}
+    assert res.num_envs == 2 and res.num_chunk_steps == 2 * 3 * (HORIZON // H)
+    # success_once is at least success_at_end, episode by episode
+    assert all(e["success_once"] or not e["success_at_end"] for e in res.episodes)
+
+
+def test_evaluate_same_seed_same_result(pool_env):
+    actor, env = pool_env
+    a = evaluate_policy(actor, env, num_episodes=3, seed=1, progress=False)
+    b = evaluate_policy(actor, env, num_episodes=3, seed=1, progress=False)
+    assert a.episodes == b.episodes
+    rng = torch.get_rng_state()
+    evaluate_policy(actor, env, num_episodes=1, seed=2, progress=False)
+    assert torch.equal(rng, torch.get_rng_state())  # the caller's RNG is untouched
+
+
+def test_evaluate_deterministic_exploration_repeats_on_fixed_scene():
+    actor = _actor()
+    res = evaluate_policy(actor, ENV_ID, num_episodes=2, scenes="fixed", seed=0,
+                          exploration_type="deterministic", progress=False,
+                          control_mode=CM, max_episode_steps=HORIZON)
+    r0, r1 = (e["return"] for e in res.episodes)
+    assert r0 == r1 and res.exploration_type == "deterministic"
+    assert res.per_scene[0].scene_seed == 0 and res.per_scene[0].n == 2
+
+
+def test_evaluate_bad_inputs(pool_env):
+    actor, env = pool_env
+    with pytest.raises(ValueError, match="num_episodes"):
+        evaluate_policy(actor, env, num_episodes=0)
+    with pytest.raises(ValueError, match="env instance"):
+        evaluate_policy(actor, env, num_episodes=1, scenes="fixed")
+    with pytest.raises(ValueError, match="exploration_type"):
+        evaluate_policy(actor, env, num_episodes=1, exploration_type="greedy")
+    with pytest.raises(TypeError, match="env_or_factory"):
+        evaluate_policy(actor, 3, num_episodes=1)
+    with pytest.raises(ValueError, match="scenes must be"):
+        scene_config("everywhere")
+
+
+# ----------------------------------------------------------------------------- CLI
+def test_cli_missing_checkpoint(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--checkpoint", str(tmp_path / "nope.pt")])
+    assert exc.value.code == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_cli_not_a_checkpoint_and_bad_args(tmp_path, capsys):
+    bad = tmp_path / "bad.pt"
+    torch.save({"hello": 1}, bad)
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(bad)])
+    assert "cannot load" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(bad), "--scenes", "nowhere"])
+    assert "invalid choice" in capsys.readouterr().err
+    ckpt = tmp_path / "noextra.pt"
+    _actor().save_checkpoint(ckpt)
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(ckpt), "--episodes", "1"])
+    assert "--env-id" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(ckpt), "--episodes", "0"])
+    assert "--episodes" in capsys.readouterr().err
+
+
+def test_cli_runs_on_checkpoint(tmp_path, capsys):
+    ckpt = tmp_path / "actor.pt"
+    _actor().save_checkpoint(ckpt, extra={
+        "env_id": ENV_ID, "control_mode": CM, "chunk_size": H, "max_episode_steps": HORIZON,
+    })
+    out = tmp_path / "res.json"
+    assert main(["--checkpoint", str(ckpt), "--episodes", "2", "--scenes", "fixed",
+                 "--no-progress", "--json", str(out)]) == 0
+    import json
+
+    data = json.loads(out.read_text())
+    assert data["num_episodes"] == 2 and not math.isnan(data["success_once"])
+    assert "success_at_end" in capsys.readouterr().out
