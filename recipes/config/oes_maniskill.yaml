@@ -1,0 +1,57 @@
+# Online-ES on ManiSkill: the project's main job.
+#
+#   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~20 min)
+#   python recipes/oes_maniskill.py oes.num_updates=300 eval.final_episodes=400   # scale up
+#   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
+#
+# Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
+# -> Online-ES (perturbed rollouts, Omega with |S| > 2|F|, OnlineESLoss, one optimizer step per
+# Omega) -> evaluation of the adapted policy and, at the same points and seeds, of the SFT
+# baseline (the no-update control) -> table, PNG curve, TorchRL logger output.
+
+defaults:
+  - sft_maniskill@sft          # the SFT baseline's config, under `sft` (override e.g. sft.train.steps=2000)
+  - _self_
+
+env:
+  num_envs: 2                  # rollout envs (CPU sim: one worker process each; GPU: one batched env)
+  parallel: true               # ParallelEnv (true) or SerialEnv (false) on the CPU sim
+  sim_backend: ${sft.env.sim_backend}   # cpu or physx_cuda
+  max_episode_steps: ${sft.env.max_episode_steps}  # horizon (env steps); episodes end at first success
+  scenes:                      # the adaptation scenes (see torchrl_oes.envs.SceneConfig)
+    mode: fixed                # fixed (one scene), pool (num_scenes scenes) or random
+    seed: ${sft.eval.fixed_scene_seed}  # the fixed scene / first pool seed (not a demo scene)
+    num_scenes: 50             # pool size (mode=pool)
+    order: random              # pool order: random or cycle
+
+oes:
+  num_updates: 60              # optimizer updates (one per Omega)
+  omega_size: 10               # |Omega|, trajectories per update
+  success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
+  feedback: failure_aware      # failure_aware (J = +1/-1) or success_only (J = 1/0)
+  max_staleness: 1             # drop trajectories older than this many updates (0 = strictly on-policy)
+  max_episodes_without_fill: 500  # stop with an error if Omega cannot fill after this many episodes
+  sigma: 0.05                  # perturbation std in normalized action units (constant)
+  sigma_end: null              # set to anneal linearly from sigma to sigma_end over anneal_updates
+  anneal_updates: 2500         # length of the linear anneal (paper: 0.3 -> 0.03 over 2,500 updates)
+  noise: iid                   # iid or smooth (temporally correlated along the chunk)
+  smoothing: null              # null, poly or spline: refit the perturbed chunk (real robots)
+  mirrored: false              # antithetic pairs (+eps / -eps on env pairs sharing scene and z)
+  optimizer: adam              # adam or sgd
+  lr: 1.0e-5                   # learning rate (Adam steps are sign-like: keep it small)
+  grad_clip: null              # max gradient norm; null disables
+  seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
+
+eval:
+  every: 20                    # evaluate adapted + baseline every this many updates (0: only before/after)
+  episodes: 40                 # episodes per point of the curve
+  final_episodes: 200          # episodes of the final before/after evaluation (per policy)
+  num_envs: 2                  # evaluation envs
+  seed: 123                    # evaluation seed (same for adapted and baseline at each point)
+
+logger:
+  backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow or none
+  exp_name: oes_maniskill      # experiment name
+  progress: true               # tqdm bars
+
+run_dir: null                  # null = Hydra's run dir

@@ -1,0 +1,31 @@
+"""Online-ES on ManiSkill: SFT baseline -> online adaptation -> before/after evaluation.
+
+Reads top to bottom: config -> SFT baseline (cached) -> envs (chunked ManiSkill env +
+ActionScaling + TrajectoryPerturbation) -> Collector -> ReplayBuffer with SuccessRatioSampler ->
+OnlineESLoss -> optimizer -> loop (collect until Omega fills, one update per Omega) -> evaluation.
+
+    python recipes/oes_maniskill.py                 # embedded default (recipes/config/oes_maniskill.yaml)
+    python recipes/oes_maniskill.py oes.num_updates=300 eval.final_episodes=400
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig
+
+from torchrl_oes.online_es import run_online_es
+
+
+@hydra.main(config_path="config", config_name="oes_maniskill", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(1)
+    run_dir = Path(cfg.run_dir or hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    summary = run_online_es(cfg, run_dir=run_dir)
+    print(summary["table"])
+    print(f"curve: {summary['plot']}\nlogs and checkpoint: {run_dir}")
+
+
+if __name__ == "__main__":
+    main()

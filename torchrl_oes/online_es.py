@@ -1,0 +1,288 @@
+"""The Online-ES training loop used by ``recipes/oes_maniskill.py`` (and the comparison benchmark).
+
+:func:`run_online_es` wires the TorchRL pieces together:
+
+1. the SFT baseline (:func:`torchrl_oes.sft.load_or_train_sft`, cached) and a frozen copy of it as
+   the no-update control;
+2. a chunked ManiSkill env (:func:`~torchrl_oes.envs.make_maniskill_env`) +
+   ``ActionScaling`` (normalized chunk -> env units) + :class:`TrajectoryPerturbation` (τ̂ = τ + ε);
+3. a TorchRL :class:`~torchrl.collectors.Collector` over it with the flow actor;
+4. a ``ReplayBuffer`` with :class:`~torchrl_oes.data.SuccessRatioSampler` (Ω: whole, fresh
+   trajectories, ``|S| > 2|F|``) and :class:`~torchrl_oes.objectives.OnlineESLoss`;
+5. one optimizer step per Ω, evaluation of adapted and baseline at the same points and seeds,
+   a final before/after evaluation, a table, a PNG curve and TorchRL logger output.
+"""
+from __future__ import annotations
+
+import copy
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+__all__ = ["run_online_es", "validate_oes_config"]
+
+
+def validate_oes_config(cfg: DictConfig) -> None:
+    """Checks the `oes` / `env` / `eval` sections; one clear error before any work starts."""
+    oes = cfg.oes
+    if not (isinstance(oes.num_updates, int) and oes.num_updates >= 1):
+        raise ValueError(f"oes.num_updates must be an int >= 1, got {oes.num_updates!r}.")
+    if not (isinstance(oes.omega_size, int) and oes.omega_size >= 1):
+        raise ValueError(f"oes.omega_size must be an int >= 1, got {oes.omega_size!r}.")
+    if not float(oes.sigma) > 0:
+        raise ValueError(f"oes.sigma must be > 0, got {oes.sigma!r}.")
+    if oes.sigma_end is not None and not float(oes.sigma_end) > 0:
+        raise ValueError(f"oes.sigma_end must be > 0 or null, got {oes.sigma_end!r}.")
+    if oes.feedback not in ("failure_aware", "success_only"):
+        raise ValueError(f"oes.feedback must be failure_aware or success_only, got {oes.feedback!r}.")
+    if oes.optimizer not in ("adam", "sgd"):
+        raise ValueError(f"oes.optimizer must be adam or sgd, got {oes.optimizer!r}.")
+    if not float(oes.lr) > 0:
+        raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
+    if cfg.env.scenes.mode not in ("fixed", "pool", "random"):
+        raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {cfg.env.scenes.mode!r}.")
+    if int(cfg.env.num_envs) < 1 or (oes.mirrored and int(cfg.env.num_envs) % 2):
+        raise ValueError(
+            f"env.num_envs={cfg.env.num_envs} must be >= 1 (and even with oes.mirrored=true)."
+        )
+    if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
+        raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+
+
+def _scenes(cfg: DictConfig) -> dict:
+    s = cfg.env.scenes
+    if s.mode == "fixed":
+        return {"mode": "fixed", "seed": int(s.seed)}
+    if s.mode == "pool":
+        return {"mode": "pool", "seed": int(s.seed), "num_scenes": int(s.num_scenes), "order": s.order}
+    return {"mode": "random"}
+
+
+def _make_perturbation(cfg: DictConfig):
+    from torchrl_oes.transforms import LinearSigma, TrajectoryPerturbation
+
+    oes = cfg.oes
+    kwargs: dict[str, Any] = dict(
+        noise=oes.noise, smoothing=oes.smoothing, mirrored=bool(oes.mirrored), seed=int(oes.seed)
+    )
+    if oes.sigma_end is None:
+        return TrajectoryPerturbation(float(oes.sigma), **kwargs)
+    schedule = LinearSigma(float(oes.sigma), float(oes.sigma_end), int(oes.anneal_updates))
+    return TrajectoryPerturbation(sigma_schedule=schedule, **kwargs)
+
+
+def _plot(curve: list[dict], path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, color in (("adapted", "tab:blue"), ("baseline", "tab:gray")):
+        xs = [p["update"] for p in curve]
+        ys = [p[name]["success_once"] for p in curve]
+        lo = [p[name]["success_once_ci"][0] for p in curve]
+        hi = [p[name]["success_once_ci"][1] for p in curve]
+        label = "Online-ES" if name == "adapted" else "SFT baseline (no updates)"
+        ax.plot(xs, ys, marker="o", color=color, label=label)
+        ax.fill_between(xs, lo, hi, color=color, alpha=0.2)
+    ax.set_xlabel("Online-ES updates")
+    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
+    """Runs the whole Online-ES job described by ``cfg`` (see ``recipes/config/oes_maniskill.yaml``).
+
+    Returns a summary dict (also written to ``run_dir/summary.json``) with the before/after
+    evaluations, the curve, the training statistics, the printed ``table`` and the ``plot`` path.
+    """
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.record.loggers import get_logger
+    from tqdm.auto import tqdm
+
+    from torchrl_oes.data import OmegaFillTimeout, SuccessRatioSampler
+    from torchrl_oes.envs import make_maniskill_env
+    from torchrl_oes.evaluation import add_action_scaling, evaluate_policy, make_policy_env
+    from torchrl_oes.objectives import OnlineESLoss
+    from torchrl_oes.sft import load_or_train_sft, validate_config
+
+    validate_oes_config(cfg)
+    validate_config(cfg.sft)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    oes, env_cfg, ev = cfg.oes, cfg.env, cfg.eval
+    torch.manual_seed(int(oes.seed))
+
+    logger = None
+    if cfg.logger.backend not in (None, "none", ""):
+        logger = get_logger(cfg.logger.backend, logger_name=str(run_dir), experiment_name=cfg.logger.exp_name)
+
+    def log(metrics: dict, step: int) -> None:
+        if logger is not None:
+            for name, value in metrics.items():
+                logger.log_scalar(name, float(value), step=step)
+
+    # ---- 1. the SFT baseline (cached) and the frozen no-update control
+    actor, sft_path, _ = load_or_train_sft(cfg.sft, run_dir=run_dir / "sft")
+    baseline = copy.deepcopy(actor).eval()
+    for p in baseline.parameters():
+        p.requires_grad_(False)
+    sft_env = cfg.sft.env
+    env_id, control_mode = sft_env.env_id, sft_env.control_mode
+    scenes = _scenes(cfg)
+
+    # ---- 2. envs: rollout env (perturbed, episodes end at first success) and evaluation env
+    env = make_maniskill_env(
+        env_id, num_envs=int(env_cfg.num_envs), sim_backend=env_cfg.sim_backend,
+        chunk_size=actor.chunk_size, parallel=bool(env_cfg.parallel), scenes=scenes,
+        control_mode=control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
+    )
+    env = add_action_scaling(env, actor)
+    perturbation = _make_perturbation(cfg)
+    env.append_transform(perturbation)
+    env.set_seed(int(oes.seed))
+    eval_env = make_policy_env(
+        actor, env_id, num_envs=int(ev.num_envs), scenes=scenes, control_mode=control_mode,
+        max_episode_steps=int(env_cfg.max_episode_steps), sim_backend=env_cfg.sim_backend,
+        parallel=bool(env_cfg.parallel),
+    )
+
+    def evaluate(policy, episodes: int, label: str):
+        return evaluate_policy(
+            policy, eval_env, num_episodes=episodes, seed=int(ev.seed),
+            progress=bool(cfg.logger.progress), label=label,
+        )
+
+    # ---- 3-4. collector, replay buffer with the ratio-aware sampler, loss, optimizer
+    chunks_per_episode = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
+    collector = Collector(
+        env, actor, frames_per_batch=int(env_cfg.num_envs) * max(1, chunks_per_episode // 3),
+        total_frames=-1, auto_register_policy_transforms=False,
+    )
+    sampler = SuccessRatioSampler(
+        int(oes.omega_size), float(oes.success_fraction), feedback=oes.feedback,
+        max_staleness=oes.max_staleness, mirrored=bool(oes.mirrored),
+        max_episodes_without_fill=oes.max_episodes_without_fill,
+    )
+    storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
+    rb = ReplayBuffer(storage=LazyTensorStorage(storage_size), sampler=sampler, batch_size=int(oes.omega_size))
+    loss_fn = OnlineESLoss(actor, feedback=oes.feedback)
+    params = [p for p in loss_fn.parameters() if p.requires_grad]
+    if oes.optimizer == "adam":
+        optim = torch.optim.Adam(params, lr=float(oes.lr))
+    else:
+        optim = torch.optim.SGD(params, lr=float(oes.lr))
+
+    # ---- 5. loop: collect until Omega fills, one update per Omega, evaluate on a schedule
+    curve: list[dict] = []
+
+    def eval_point(update: int, episodes: int) -> dict:
+        adapted = evaluate(actor, episodes, f"adapted@{update}")
+        base = evaluate(baseline, episodes, f"baseline@{update}")
+        point = {"update": update, "adapted": adapted.to_dict(episodes=False),
+                 "baseline": base.to_dict(episodes=False)}
+        log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/")}, update)
+        curve.append(point)
+        return point
+
+    t_eval = time.perf_counter()
+    eval_time = 0.0
+    if ev.every:
+        eval_point(0, int(ev.episodes))
+    eval_time += time.perf_counter() - t_eval
+
+    updates, episodes_run, env_chunks = 0, 0, 0
+    stats: list[dict] = []
+    bar = tqdm(total=int(oes.num_updates), desc="Online-ES updates", disable=not cfg.logger.progress)
+    t_train = time.perf_counter()
+    try:
+        for batch in collector:
+            flat = batch.reshape(-1)
+            env_chunks += flat.numel()
+            episodes_run += int(flat["next", "done"].sum())
+            rb.extend(flat)
+            while updates < int(oes.num_updates) and rb.can_sample():
+                omega = rb.sample()
+                out = loss_fn(omega)
+                optim.zero_grad()
+                out["loss_oes"].backward()
+                if oes.grad_clip is not None:
+                    torch.nn.utils.clip_grad_norm_(params, float(oes.grad_clip))
+                optim.step()
+                sampler.update_policy_version()
+                sigma = perturbation.step_schedule()
+                collector.update_policy_weights_()
+                updates += 1
+                row = {k: float(v.detach()) for k, v in out.items()}
+                row.update(update=updates, sigma=float(sigma), episodes=episodes_run)
+                stats.append(row)
+                log({"loss/oes": row["loss_oes"], "train/num_success": row["num_success"],
+                     "train/num_failure": row["num_failure"], "train/drift": row.get("drift", 0.0),
+                     "train/noise_norm": row.get("noise_norm", 0.0), "train/sigma": sigma,
+                     "train/episodes": episodes_run}, updates)
+                bar.update(1)
+                bar.set_postfix(S=int(row["num_success"]), F=int(row["num_failure"]), eps=episodes_run)
+                if ev.every and updates % int(ev.every) == 0:
+                    t_eval = time.perf_counter()
+                    eval_point(updates, int(ev.episodes))
+                    eval_time += time.perf_counter() - t_eval
+            if updates >= int(oes.num_updates):
+                break
+    except OmegaFillTimeout as err:
+        print(f"Online-ES stopped after {updates} updates: {err}")
+    finally:
+        bar.close()
+        collector.shutdown()
+    train_time = time.perf_counter() - t_train - eval_time
+
+    # ---- final before/after evaluation (same seed, same scenes) and outputs
+    final = {}
+    if int(ev.final_episodes):
+        final["baseline"] = evaluate(baseline, int(ev.final_episodes), "baseline (SFT, no updates)")
+        final["adapted"] = evaluate(actor, int(ev.final_episodes), f"Online-ES ({updates} updates)")
+    eval_env.close()
+    if ev.every and (not curve or curve[-1]["update"] != updates):
+        curve.append({"update": updates, **{k: v.to_dict(episodes=False) for k, v in final.items()}})
+
+    ckpt = run_dir / "oes_actor.pt"
+    actor.save_checkpoint(ckpt, extra={
+        **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
+        "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
+        "sft_checkpoint": str(sft_path),
+    })
+    lines = [f"Online-ES on {env_id} ({control_mode}), scenes={scenes}, {updates} updates, "
+             f"{episodes_run} training episodes, {env_chunks} chunks",
+             f"{'policy':34s}{'n':>6s}{'success_once':>14s}{'95% CI':>18s}{'success_at_end':>16s}"]
+    for name, res in final.items():
+        lo, hi = res.success_once_ci
+        lines.append(f"{res.label:34s}{res.num_episodes:6d}{res.success_once:14.3f}"
+                     f"{f'[{lo:.3f}, {hi:.3f}]':>18s}{res.success_at_end:16.3f}")
+    table = "\n".join(lines)
+    plot = None
+    if curve:
+        plot = str(_plot(curve, run_dir / "success_curve.png",
+                         f"Online-ES, {env_id}, {scenes['mode']} scene"))
+    summary = {
+        "env_id": env_id, "control_mode": control_mode, "scenes": scenes,
+        "updates": updates, "episodes": episodes_run, "chunks": env_chunks,
+        "final": {k: v.to_dict(episodes=False) for k, v in final.items()},
+        "curve": curve, "train_stats": stats, "table": table, "plot": plot,
+        "time": {"train_s": train_time, "eval_s": eval_time, "total_s": time.perf_counter() - t_start},
+        "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
+    }
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+    return summary
