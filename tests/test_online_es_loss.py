@@ -296,3 +296,24 @@ def test_bad_construction():
         OnlineESLoss(policy, feedback="binary")
     with pytest.raises(ValueError, match="average"):
         OnlineESLoss(policy, average="episodes")
+
+
+def test_flow_matching_actor_drop_in():
+    """The project's FlowMatchingActor works as is (convert_to_functional + regenerate)."""
+    modules = pytest.importorskip("torchrl_oes.modules")
+    torch.manual_seed(0)
+    encoder = torch.nn.Linear(OBS, OBS)
+    actor = modules.make_flow_actor(
+        obs_dim=OBS, action_dim=A, chunk_size=H, hidden=16, num_steps=3, encoder=encoder
+    )
+    td = TensorDict({"observation": torch.randn(6, OBS)}, batch_size=[6])
+    with torch.no_grad():
+        actor(td)
+    td["next", "action_executed"] = td["action"] + 0.1 * torch.randn(6, H, A)
+    td["feedback"] = torch.tensor([1.0, 1.0, -1.0, -1.0, 1.0, 1.0])
+    td["collector", "traj_ids"] = torch.tensor([0, 0, 1, 1, 2, 2])
+    out = OnlineESLoss(actor)(td)
+    out["loss_oes"].backward()
+    assert float(out["drift"]) < 1e-5
+    assert all(p.grad is not None for p in actor.action_expert.parameters())
+    assert all(p.grad is None for p in encoder.parameters())

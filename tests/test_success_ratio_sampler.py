@@ -364,3 +364,39 @@ def test_bad_batch_size_and_missing_traj_key():
     rb.extend(chunks([(0, 1, True)]).exclude(("collector", "traj_ids")))
     with pytest.raises(KeyError, match="traj_ids"):
         rb.sample()
+
+
+def test_mirrored_end_to_end_with_collector():
+    """TrajectoryPerturbation(mirrored=True) + Collector + SuccessRatioSampler(mirrored=True)."""
+    from torchrl.collectors import Collector
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
+    from torchrl_oes.transforms import TrajectoryPerturbation
+
+    env = TransformedEnv(
+        ToyChunkEnv(
+            batch_size=(4,), task="match", max_chunks=1, radius=1.2, target_chunk=torch.zeros(4, 2)
+        ),
+        TrajectoryPerturbation(sigma=0.4, seed=0, mirrored=True),
+    )
+    policy = ToyChunkPolicy(2, 4, 2, generator=torch.Generator().manual_seed(0))
+    collector = Collector(
+        env, policy, frames_per_batch=8, total_frames=8 * 6, auto_register_policy_transforms=False
+    )
+    sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=0.75, mirrored=True)
+    rb = make_rb(sampler)
+    sampled = 0
+    for data in collector:
+        rb.extend(data.reshape(-1))
+        while rb.can_sample():
+            omega = rb.sample()
+            sampled += 1
+            pair = omega["mirror_pair_id"].squeeze(-1)
+            eps = omega["next", "action_noise"]
+            for p in pair.unique():
+                members = eps[pair == p]
+                assert members.shape[0] == 2  # one chunk per episode, two episodes per pair
+                torch.testing.assert_close(members[0], -members[1])
+    collector.shutdown()
+    assert sampled >= 1

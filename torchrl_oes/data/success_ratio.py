@@ -189,7 +189,9 @@ class SuccessRatioSampler(Sampler):
                 f"feedback must be 'failure_aware' or 'success_only', got {feedback!r}."
             )
         if max_staleness is not None and (
-            isinstance(max_staleness, bool) or int(max_staleness) != max_staleness or max_staleness < 0
+            isinstance(max_staleness, bool)
+            or int(max_staleness) != max_staleness
+            or max_staleness < 0
         ):
             raise ValueError(f"max_staleness must be an int >= 0 or None, got {max_staleness!r}.")
         if max_episodes_without_fill is not None and (
@@ -285,7 +287,10 @@ class SuccessRatioSampler(Sampler):
             if value is None:
                 hint = ""
                 if key == self.pair_key:
-                    hint = " (mirrored=True: use TrajectoryPerturbation(mirrored=True) or pass pair_key)"
+                    hint = (
+                        " (mirrored=True: use TrajectoryPerturbation(mirrored=True) or pass "
+                        "pair_key)"
+                    )
                 elif key == self.traj_key:
                     hint = " (TorchRL collectors write ('collector', 'traj_ids'))"
                 raise KeyError(
@@ -304,8 +309,8 @@ class SuccessRatioSampler(Sampler):
         """Updates the bookkeeping from the storage and returns the eligible groups."""
         if storage.ndim != 1:
             raise ValueError(
-                f"SuccessRatioSampler needs a 1-D storage of chunks, got storage.ndim={storage.ndim}"
-                ". Extend the buffer with data.reshape(-1)."
+                "SuccessRatioSampler needs a 1-D storage of chunks, got "
+                f"storage.ndim={storage.ndim}. Extend the buffer with data.reshape(-1)."
             )
         n = len(storage)
         self._grow(n)
@@ -332,7 +337,9 @@ class SuccessRatioSampler(Sampler):
         order = torch.argsort(stamp)
         order = order[torch.argsort(traj[order], stable=True)]
         live, traj, stamp = live[order], traj[order], stamp[order]
-        uniq, counts = torch.unique_consecutive(traj, return_counts=True)
+        uniq, segment, counts = torch.unique_consecutive(
+            traj, return_inverse=True, return_counts=True
+        )
         ends = counts.cumsum(0)
         starts = ends - counts
         last_slot = live[ends - 1]
@@ -344,72 +351,53 @@ class SuccessRatioSampler(Sampler):
             versions = cols[self.version_key][live]
         else:
             versions = self._version[live]
-        segment = torch.repeat_interleave(torch.arange(uniq.numel()), counts)
         min_version = torch.full((uniq.numel(),), torch.iinfo(torch.long).max).scatter_reduce(
             0, segment, versions, reduce="amin"
         )
-        pair = cols[self.pair_key][last_slot] if self.mirrored else None
+        pair = cols[self.pair_key][last_slot].tolist() if self.mirrored else None
+        starts, ends = starts.tolist(), ends.tolist()
+        done, success = done.tolist(), success.tolist()
+        first_stamp, last_stamp = first_stamp.tolist(), last_stamp.tolist()
+        min_version = min_version.tolist()
 
-        keep_first, seen = {}, set()
-        trajs = []
+        keep_first, seen, incomplete_pairs, groups = {}, set(), set(), {}
         for j, tid in enumerate(uniq.tolist()):
-            slots = live[int(starts[j]) : int(ends[j])]
-            fs = int(first_stamp[j])
+            slots = live[starts[j] : ends[j]]
             known = self._first_stamp.get(tid)
-            if known is not None and fs > known:
+            if known is not None and first_stamp[j] > known:
                 # its first chunks were overwritten: the rest is not a whole trajectory
                 self._live[slots] = False
                 self._num_dropped_broken += 1
                 continue
-            keep_first[tid] = fs if known is None else known
-            if not bool(done[j]):
+            keep_first[tid] = first_stamp[j] if known is None else known
+            if not done[j]:
                 status["incomplete"] += 1
-                trajs.append(None)
+                if self.mirrored:
+                    incomplete_pairs.add(pair[j])
                 continue
             if tid not in self._seen_complete:
                 self._episodes_since_fill += 1
-            stale = (
+            if (
                 self.max_staleness is not None
-                and self._policy_version - int(min_version[j]) > self.max_staleness
-            )
-            if stale:
+                and self._policy_version - min_version[j] > self.max_staleness
+            ):
                 self._live[slots] = False
                 self._num_dropped_stale += 1
-                keep_first.pop(tid)
+                del keep_first[tid]
                 continue
             seen.add(tid)
-            trajs.append(
-                {
-                    "tid": tid,
-                    "slots": slots,
-                    "success": bool(success[j]),
-                    "last": int(last_stamp[j]),
-                    "pair": None if pair is None else int(pair[j]),
-                    "complete": True,
-                }
-            )
-            if trajs[-1]["success"]:
-                status["successes"].append(tid)
-            else:
-                status["failures"].append(tid)
-        # incomplete entries (None) only matter for mirrored groups
-        if self.mirrored:
-            incomplete_pairs = {
-                int(pair[j])
-                for j in range(uniq.numel())
-                if not bool(done[j]) and int(uniq[j]) in keep_first
+            status["successes" if success[j] else "failures"].append(tid)
+            traj_info = {
+                "tid": tid,
+                "slots": slots,
+                "success": bool(success[j]),
+                "last": last_stamp[j],
             }
+            groups.setdefault(pair[j] if self.mirrored else tid, []).append(traj_info)
         self._first_stamp = keep_first
         self._seen_complete = seen
-        groups = {}
-        for t in trajs:
-            if t is None:
-                continue
-            gkey = t["pair"] if self.mirrored else t["tid"]
-            if self.mirrored and gkey in incomplete_pairs:
-                continue
-            groups.setdefault(gkey, []).append(t)
-        status["groups"] = list(groups.values())
+        # a mirrored group is eligible once none of its members is still running
+        status["groups"] = [g for key, g in groups.items() if key not in incomplete_pairs]
         return status
 
     def _select(self, groups: list) -> list | None:
@@ -461,13 +449,14 @@ class SuccessRatioSampler(Sampler):
     def _check_timeout(self, status: dict) -> None:
         limit = self.max_episodes_without_fill
         if limit is not None and self._episodes_since_fill > limit:
+            need = self.num_trajectories - min(self.num_failures_target, len(status["failures"]))
             raise OmegaFillTimeout(
                 f"SuccessRatioSampler: {self._episodes_since_fill} episodes completed since Ω was "
                 f"last filled (limit max_episodes_without_fill={limit}) and it still can't be: "
                 f"{len(status['successes'])} successes / {len(status['failures'])} failures "
-                f"available, {self.num_trajectories - min(self.num_failures_target, len(status['failures']))} "
-                "successes needed. Successes are not coming: check the task/policy (success rate "
-                "~0?), sigma, or lower success_fraction / num_trajectories, or raise the limit."
+                f"available, {need} successes needed. Successes are not coming: check the "
+                "task / policy (success rate ~0?) and sigma, lower success_fraction / "
+                "num_trajectories, or raise the limit."
             )
 
     # ------------------------------------------------------------------ Sampler API
@@ -493,7 +482,10 @@ class SuccessRatioSampler(Sampler):
 
     def omega_status(self, storage: Storage) -> dict:
         """Counts for logging: available successes / failures, unfinished, drops, episodes."""
-        status = self._scan(storage) if len(storage) else {"successes": [], "failures": [], "incomplete": 0}
+        if len(storage):
+            status = self._scan(storage)
+        else:
+            status = {"successes": [], "failures": [], "incomplete": 0}
         return {
             "num_successes": len(status["successes"]),
             "num_failures": len(status["failures"]),

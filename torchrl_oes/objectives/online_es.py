@@ -329,9 +329,10 @@ class OnlineESLoss(LossModule):
         feedback = self._per_chunk(feedback, batch_shape, keys.feedback).to(executed.dtype)
 
         valid = self._valid_mask(tensordict)
-        valid_or_all = (
-            valid if valid is not None else torch.ones(batch_shape, dtype=torch.bool, device=executed.device)
-        )
+        if valid is None:
+            valid_or_all = torch.ones(batch_shape, dtype=torch.bool, device=executed.device)
+        else:
+            valid_or_all = valid
         if not torch.isfinite(executed[valid_or_all]).all():
             raise ValueError(
                 f"OnlineESLoss: the executed chunk {keys.executed_action!r} contains NaN/inf "
@@ -366,7 +367,8 @@ class OnlineESLoss(LossModule):
         weight = tensordict.get(keys.weight, None)
         if weight is not None:
             weight = self._per_chunk(weight, batch_shape, keys.weight).to(executed.dtype)
-            if not (torch.isfinite(weight[valid_or_all]).all() and (weight[valid_or_all] >= 0).all()):
+            w_valid = weight[valid_or_all]
+            if not (torch.isfinite(w_valid).all() and (w_valid >= 0).all()):
                 raise ValueError(f"OnlineESLoss: weights {keys.weight!r} must be finite and >= 0.")
             weight = torch.where(valid_or_all, weight, 0)
 

@@ -189,11 +189,14 @@ class TrajectoryPerturbation(Transform):
         reset_key: NestedKey | None = None,
     ) -> None:
         action_key = unravel_key(action_key)
-        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
+        super().__init__(
+            in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key]
+        )
         if (sigma is None) == (sigma_schedule is None):
             raise ValueError(
-                "TrajectoryPerturbation: pass exactly one of sigma (constant, e.g. sigma=0.03 as in "
-                "the paper's single-task runs) or sigma_schedule (e.g. LinearSigma(0.3, 0.03, 2500))."
+                "TrajectoryPerturbation: pass exactly one of sigma (constant, e.g. sigma=0.03 as "
+                "in the paper's single-task runs) or sigma_schedule (e.g. "
+                "LinearSigma(0.3, 0.03, 2500))."
             )
         if sigma_schedule is not None and not callable(sigma_schedule):
             raise TypeError(
@@ -308,15 +311,15 @@ class TrajectoryPerturbation(Transform):
         if self.generator is None and self._seed is not None:
             self.generator = torch.Generator(device=device)
             self.generator.manual_seed(self._seed)
-        if self.generator is not None and torch.device(self.generator.device) != torch.device(
-            device
+        if (
+            self.generator is not None
+            and torch.device(self.generator.device).type != torch.device(device).type
         ):
-            if torch.device(device).type != torch.device(self.generator.device).type:
-                raise RuntimeError(
-                    f"TrajectoryPerturbation: generator is on {self.generator.device} but the "
-                    f"action chunk is on {device}; pass a generator on the env device or use "
-                    "set_seed()."
-                )
+            raise RuntimeError(
+                f"TrajectoryPerturbation: generator is on {self.generator.device} but the "
+                f"action chunk is on {device}; pass a generator on the env device or use "
+                "set_seed()."
+            )
         return self.generator
 
     # ------------------------------------------------------------------ noise / refit
@@ -341,8 +344,8 @@ class TrajectoryPerturbation(Transform):
         n = batch_shape.numel()
         if self.mirrored and n % 2:
             raise ValueError(
-                "TrajectoryPerturbation(mirrored=True) pairs batch rows (2i, 2i+1) with ε / -ε and "
-                f"needs an even env batch, got batch_size={tuple(batch_shape)} ({n} rows)."
+                "TrajectoryPerturbation(mirrored=True) pairs batch rows (2i, 2i+1) with ε / -ε "
+                f"and needs an even env batch, got batch_size={tuple(batch_shape)} ({n} rows)."
             )
         rows = n // 2 if self.mirrored else n
         z = torch.randn(
@@ -440,7 +443,11 @@ class TrajectoryPerturbation(Transform):
             )
         # the chunk is data from here on: nothing downstream backpropagates into the policy
         noise, perturbed, executed = self.perturb(action.detach(), tensordict.batch_dims)
-        records = {self.noise_key: noise, self.perturbed_key: perturbed, self.executed_key: executed}
+        records = {
+            self.noise_key: noise,
+            self.perturbed_key: perturbed,
+            self.executed_key: executed,
+        }
         if self.mirrored:
             pair = tensordict.get(self.pair_key, None)
             if pair is None:
