@@ -86,6 +86,9 @@ class TrajectoryPerturbation(Transform):
     same ``Compose``, which is what nesting ``TransformedEnv`` s auto-unwraps to -- executes the
     chunk from its own inverse and replaces ``"next"``.)
 
+    If an episode ends mid-chunk (``ChunkedAction`` stops executing), the records still hold the
+    whole chunk; the unexecuted tail's ``ε`` is independent of ``J`` and only adds variance.
+
     The three keys are declared as observations (``Unbounded``, the chunk's shape), so
     ``check_env_specs`` passes and the root copies are zero right after a reset (like
     :class:`~torchrl.envs.transforms.LastAction`). :class:`~torchrl_oes.objectives.OnlineESLoss`
