@@ -1,0 +1,81 @@
+# Supervised fine-tuning (flow-matching behaviour cloning) of an action-chunk policy on ManiSkill
+# motion-planning demos: demos -> ActionChunkTransform targets -> FlowMatchingActor trained with
+# FlowMatchingBCLoss (Adam) -> periodic + final evaluation -> checkpoint (run dir + shared cache).
+#
+#   python recipes/sft_maniskill.py                                  # the default baseline
+#   python recipes/sft_maniskill.py train.steps=200 eval.final_episodes=20   # a quick run
+#
+# The default is a deliberately IMPERFECT baseline (the starting point Online-ES should improve):
+# few demos and few SFT steps. For a strong policy, give it more data and more steps, e.g.
+#   python recipes/sft_maniskill.py demos.num_demos=100 train.steps=10000 policy.mlp.hidden=512
+# (measured before this recipe existed: 40 demos + 3k steps already gave ~0.8 on a fixed scene;
+# see /work/shared/docs/measurements.md).
+#
+# The trained checkpoint is also stored at a cache path keyed by the env/demos/policy/train
+# sections (not eval/logger/cache): torchrl_oes.sft.load_or_train_sft(cfg) returns it without
+# training when it exists (the Online-ES recipe uses this).
+
+env:
+  env_id: PushCube-v1          # ManiSkill task id (needs a motion-planning solver in torchrl_oes.demos)
+  control_mode: pd_ee_delta_pos # controller of the demos and of the policy's actions
+  obs_mode: state              # observation mode (flat state vector)
+  sim_backend: cpu             # ManiSkill sim: cpu (one env per process) or physx_cuda
+  max_episode_steps: 100       # evaluation horizon in env steps; PushCube demos are 61-78 steps
+
+demos:
+  num_demos: 20                # number of successful expert demos (motion planning, cached on disk)
+  seed: 0                      # first scene seed of the demos (seeds seed, seed+1, ... are tried)
+  cache_dir: null              # demo cache folder; null = $TORCHRL_OES_CACHE or ~/.cache/torchrl_oes/demos
+
+policy:
+  net: mlp                     # velocity network: mlp or dit
+  chunk_size: 8                # H, actions per chunk (the env executes the whole chunk open loop)
+  num_steps: 10                # K, Euler (or midpoint) integration steps of the flow
+  integrator: euler            # euler or midpoint
+  mlp:                         # MLPVelocityNet options (used when net=mlp)
+    hidden: 256                # hidden width
+    depth: 3                   # hidden layers
+    time_embed_dim: 64         # sinusoidal time-embedding size
+  dit:                         # DiTVelocityNet options (used when net=dit)
+    width: 64                  # token width
+    depth: 2                   # transformer blocks
+    num_heads: 4               # attention heads (must divide width)
+    time_embed_dim: 64         # sinusoidal time-embedding size
+    mlp_ratio: 4               # block MLP width as a multiple of width
+
+train:
+  steps: 1000                  # gradient steps (Adam)
+  batch_size: 256              # chunks per step, sampled uniformly from all demo steps
+  lr: 3.0e-4                   # Adam learning rate
+  weight_decay: 0.0            # Adam weight decay
+  grad_clip: 1.0               # max gradient norm; null disables clipping
+  seed: 0                      # seeds initialization, minibatches and the flow-matching noise
+  log_every: 50                # log train/loss_flow every this many steps
+
+eval:
+  every: 500                   # periodic evaluation every this many steps; 0 disables it
+  episodes: 10                 # episodes per periodic evaluation (small: it is only a trend)
+  scenes: random               # scenes of the periodic evaluation: fixed, pool or random
+  final_episodes: 200          # episodes per final evaluation (per entry of final_scenes); 0 skips it
+  final_scenes: [fixed, random] # final evaluations to run, each with final_episodes episodes
+  fixed_scene_seed: 1000       # seed of the "fixed" scene (1000: not one of the demo scenes)
+  pool_seed: 0                 # first seed of the "pool" scenes
+  num_scenes: 50               # size of the "pool"
+  seed: 0                      # evaluation seed (random-scene draws and the latent z)
+  exploration: random          # random (sample z) or deterministic (z = 0)
+  num_envs: 1                  # envs per evaluation batch (CPU sim: one sim per env)
+  parallel: false              # ParallelEnv (true) or SerialEnv (false) for num_envs > 1; on 2 shared
+                               # cores ParallelEnv was slower (0.60 vs 0.34 s/episode, 2 envs)
+  progress: true               # tqdm bars for evaluation
+
+logger:
+  backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow, or none
+  exp_name: sft_maniskill      # experiment name (folder of the CSV logs under the run dir)
+  progress: true               # tqdm bar over training steps
+
+cache:
+  use: true                    # load_or_train_sft: reuse a cached checkpoint for this config
+  dir: null                    # checkpoint cache; null = $TORCHRL_OES_SFT_CACHE or ~/.cache/torchrl_oes/sft
+
+run_dir: null                  # where train_sft writes logs/checkpoint; null = Hydra's run dir
+                               # (under the recipe) or ./outputs/sft_maniskill/<time> otherwise
