@@ -1,0 +1,179 @@
+"""SFT pipeline: chunk targets per episode, train_sft end to end on a tiny config, the checkpoint
+cache, the Hydra recipe, and config errors raised before any work starts."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+import torchrl_oes.demos as demos_mod
+import torchrl_oes.sft as sft
+from torchrl_oes.evaluation import EvalResult
+from torchrl_oes.modules import FlowMatchingActor
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+# the tiny configs use a 16-step horizon on purpose (fast); train_sft warns that demos are longer
+pytestmark = pytest.mark.filterwarnings("ignore:env.max_episode_steps")
+
+
+@pytest.fixture(scope="module")
+def dirs(tmp_path_factory):
+    base = tmp_path_factory.mktemp("sft")
+    return {"demos": base / "demos", "cache": base / "cache", "runs": base / "runs"}
+
+
+def _tiny(dirs, run: str, **sections) -> dict:
+    cfg = {
+        "env": {"max_episode_steps": 16},
+        "demos": {"num_demos": 2, "cache_dir": str(dirs["demos"])},
+        "policy": {"chunk_size": 4, "num_steps": 2,
+                   "mlp": {"hidden": 32, "depth": 1, "time_embed_dim": 16}},
+        "train": {"steps": 6, "batch_size": 32, "log_every": 2},
+        "eval": {"every": 3, "episodes": 1, "final_episodes": 2, "final_scenes": ["fixed"],
+                 "progress": False},
+        "logger": {"backend": "csv", "progress": False},
+        "cache": {"dir": str(dirs["cache"])},
+        "run_dir": str(dirs["runs"] / run),
+    }
+    for name, values in sections.items():
+        cfg[name] = {**cfg.get(name, {}), **values}
+    return cfg
+
+
+# ----------------------------------------------------------------------------- targets
+def test_chunk_targets_never_cross_episodes():
+    lengths = [3, 5]
+    steps = torch.cat([torch.arange(n) for n in lengths])
+    episode = torch.cat([torch.full((n,), i) for i, n in enumerate(lengths)])
+    action = (episode * 100 + steps).float().unsqueeze(-1).repeat(1, 2)
+    flat = TensorDict(observation=torch.randn(8, 3), action=action, episode=episode, step=steps,
+                      batch_size=[8])
+    out = sft.chunk_targets(flat[torch.randperm(8)], 4)  # order of the steps does not matter
+    assert out.batch_size == (8,)
+    for i, n in enumerate(lengths):
+        ep = out[out["episode"] == i]
+        for t in range(n):
+            chunk = ep["action_chunk"][t, :, 0]
+            want = [i * 100 + min(t + k, n - 1) for k in range(4)]
+            assert chunk.tolist() == want  # past the end: the last action, flagged as padding
+            assert ep["action_is_pad"][t].tolist() == [t + k >= n for k in range(4)]
+    with pytest.raises(ValueError, match="chunk_size"):
+        sft.chunk_targets(flat, 0)
+
+
+# ----------------------------------------------------------------------------- config
+def test_cache_key_tracks_training_sections_only(dirs):
+    a = sft.make_config(_tiny(dirs, "k"))
+    b = sft.make_config(_tiny(dirs, "k", eval={"final_episodes": 7}, logger={"backend": "none"}))
+    c = sft.make_config(_tiny(dirs, "k", train={"steps": 7}))
+    d = sft.make_config(_tiny(dirs, "k", policy={"dit": {"width": 32}}))  # unused net's options
+    assert sft.cache_key(a) == sft.cache_key(b) == sft.cache_key(d) != sft.cache_key(c)
+    assert sft.cache_path(a).parent.parent == dirs["cache"]
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ({"policy": {"chunk_size": 0}}, "policy.chunk_size"),
+        ({"policy": {"net": "transformer"}}, "policy.net"),
+        ({"policy": {"num_steps": -1}}, "policy.num_steps"),
+        ({"train": {"lr": 0.0}}, "train.lr"),
+        ({"demos": {"num_demos": 0}}, "demos.num_demos"),
+        ({"env": {"env_id": "NoSuchTask-v0"}}, "env.env_id"),
+        ({"eval": {"final_scenes": ["fixed", "moon"]}}, "eval scenes"),
+        ({"logger": {"backend": "paper"}}, "logger.backend"),
+        ({"train": {"stepz": 3}}, "invalid SFT config"),
+    ],
+)
+def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):
+    def boom(*args, **kwargs):
+        raise AssertionError("demos were requested before the config was validated")
+
+    monkeypatch.setattr(demos_mod, "generate_demos", boom)
+    cfg = _tiny(dirs, "bad")
+    for name, values in override.items():
+        cfg[name] = {**cfg[name], **values}
+    with pytest.raises(ValueError, match=match):
+        sft.train_sft(cfg)
+    with pytest.raises(ValueError, match=match):
+        sft.load_or_train_sft(cfg)
+
+
+# ----------------------------------------------------------------------------- end to end
+@pytest.fixture(scope="module")
+def trained(dirs):
+    cfg = _tiny(dirs, "first")
+    return cfg, sft.load_or_train_sft(cfg)
+
+
+def test_train_sft_end_to_end(dirs, trained):
+    cfg, (actor, path, results) = trained
+    assert path == dirs["runs"] / "first" / "actor.pt" and path.is_file()
+    assert set(results) == {"fixed"} and isinstance(results["fixed"], EvalResult)
+    assert results["fixed"].num_episodes == 2
+    loaded = FlowMatchingActor.load_checkpoint(path)
+    extra = loaded.checkpoint_extra
+    assert (extra["env_id"], extra["control_mode"]) == ("PushCube-v1", "pd_ee_delta_pos")
+    assert (extra["chunk_size"], extra["max_episode_steps"]) == (4, 16)
+    assert extra["config"]["train"]["steps"] == 6 and extra["eval"]["fixed"]["num_episodes"] == 2
+    assert len(extra["eval_history"]) == 1 and extra["eval_history"][0]["step"] == 3
+    # weights and normalization round-trip; the actions were normalized from the demos
+    torch.testing.assert_close(loaded.action_loc, actor.action_loc)
+    assert not torch.equal(actor.action_scale, torch.ones_like(actor.action_scale))
+    obs = TensorDict(observation=torch.randn(3, 35), batch_size=[3])
+    torch.manual_seed(0)
+    a = actor(obs.clone())["action"]
+    torch.manual_seed(0)
+    torch.testing.assert_close(loaded(obs.clone())["action"], a)
+    # cached copy, and the CSV logs with the fixed metric names
+    assert sft.cache_path(cfg).is_file()
+    scalars = dirs["runs"] / "first" / "sft_maniskill" / "scalars"
+    for name in ("train/loss_flow", "eval/success_once", "eval/fixed/success_once",
+                 "time/train_s", "time/total_s"):
+        assert (scalars / f"{name}.csv").is_file(), name
+
+
+def test_second_call_hits_cache(dirs, trained, monkeypatch):
+    cfg, (actor, _, results) = trained
+
+    def boom(*args, **kwargs):
+        raise AssertionError("cache miss: training ran again")
+
+    monkeypatch.setattr(sft, "train_sft", boom)
+    monkeypatch.setattr(demos_mod, "generate_demos", boom)
+    # eval/logger/run_dir changes do not invalidate the cache
+    again, path, res = sft.load_or_train_sft(
+        _tiny(dirs, "second", eval={"final_episodes": 5}, logger={"backend": "none"})
+    )
+    assert path == sft.cache_path(cfg)
+    assert not (dirs["runs"] / "second").exists()
+    for p, q in zip(actor.state_dict().values(), again.state_dict().values()):
+        assert torch.equal(p, q)
+    assert res["fixed"].to_dict() == results["fixed"].to_dict()
+    # a training change is a miss
+    with pytest.raises(AssertionError, match="cache miss"):
+        sft.load_or_train_sft(_tiny(dirs, "third", train={"steps": 7}))
+
+
+def test_hydra_recipe(dirs, trained):
+    run_dir = dirs["runs"] / "hydra"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    cmd = [
+        sys.executable, str(ROOT / "recipes" / "sft_maniskill.py"),
+        "env.max_episode_steps=16", "demos.num_demos=2", f"demos.cache_dir={dirs['demos']}",
+        "policy.chunk_size=4", "policy.num_steps=2", "policy.mlp.hidden=32", "policy.mlp.depth=1",
+        "train.steps=3", "train.batch_size=16", "eval.every=0", "eval.final_episodes=0",
+        "logger.progress=false", f"cache.dir={dirs['cache']}", f"hydra.run.dir={run_dir}",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (run_dir / "actor.pt").is_file() and (run_dir / ".hydra" / "config.yaml").is_file()
+    bad = subprocess.run(cmd[:2] + ["policy.chunk_size=0", f"hydra.run.dir={run_dir}_bad"],
+                         capture_output=True, text=True, env=env, timeout=120, cwd=ROOT)
+    assert bad.returncode != 0 and "policy.chunk_size" in bad.stderr
