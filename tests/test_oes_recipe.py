@@ -1,0 +1,76 @@
+"""The Online-ES main recipe end to end on a tiny config, and its config validation."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from torchrl_oes.online_es import run_online_es, validate_oes_config
+
+CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "recipes" / "config")
+
+
+def _cfg(tmp_path, *overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose(config_name="oes_maniskill", overrides=[
+            f"sft.demos.cache_dir={tmp_path / 'demos'}", f"sft.cache.dir={tmp_path / 'sft'}",
+            "sft.demos.num_demos=4", "sft.train.steps=150", "sft.eval.every=0",
+            "sft.eval.final_episodes=0", "sft.logger.backend=none", "sft.logger.progress=false",
+            "sft.env.max_episode_steps=90", "env.parallel=false", "eval.num_envs=1",
+            "logger.progress=false", *overrides,
+        ])
+    return cfg
+
+
+def test_default_config_composes_with_the_sft_section():
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose(config_name="oes_maniskill")
+    assert cfg.sft.env.env_id == "PushCube-v1" and cfg.oes.omega_size == 10
+    assert cfg.env.max_episode_steps == cfg.sft.env.max_episode_steps
+    validate_oes_config(cfg)
+
+
+@pytest.mark.parametrize(
+    "override, match",
+    [
+        ("oes.sigma=0", "oes.sigma must be > 0"),
+        ("oes.feedback=binary", "oes.feedback must be"),
+        ("oes.optimizer=lbfgs", "oes.optimizer must be"),
+        ("oes.num_updates=0", "oes.num_updates must be"),
+        ("env.scenes.mode=sometimes", "env.scenes.mode must be"),
+    ],
+)
+def test_bad_config_fails_before_work(tmp_path, override, match):
+    cfg = _cfg(tmp_path, override)
+    with pytest.raises(ValueError, match=match):
+        run_online_es(cfg, run_dir=tmp_path / "run")
+    assert not (tmp_path / "demos").exists()  # nothing was generated
+
+
+def test_recipe_runs_end_to_end(tmp_path):
+    cfg = _cfg(
+        tmp_path, "oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0",
+        "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=1", "eval.episodes=2",
+        "eval.final_episodes=2", "logger.backend=csv",
+    )
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    run = tmp_path / "run"
+    assert (run / "summary.json").is_file() and Path(summary["plot"]).is_file()
+    assert json.loads((run / "summary.json").read_text())["updates"] == summary["updates"]
+    assert set(summary["final"]) == {"baseline", "adapted"}
+    for res in summary["final"].values():
+        assert res["num_episodes"] == 2
+    ckpt = torch.load(run / "oes_actor.pt", weights_only=True)
+    assert ckpt["extra"]["oes_updates"] == summary["updates"]
+    if summary["updates"]:
+        first = summary["train_stats"][0]
+        assert first["num_success"] == 1 and first["num_failure"] == 0
+        assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's
+        assert first["noise_norm"] > 0
+    csv_logs = list(run.rglob("*.csv"))
+    assert csv_logs, "the TorchRL CSV logger wrote nothing"
+    assert OmegaConf.select(cfg, "oes.sigma") == 0.05
