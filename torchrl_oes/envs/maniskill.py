@@ -283,11 +283,9 @@ class ManiSkillWrapper(_EnvWrapper):
         n = self.batch_size
         obs_space = base.single_observation_space
         obs_spec = _space_to_spec(obs_space, n, self.device)
-        if not isinstance(obs_spec, Composite):
+        self._dict_obs = isinstance(obs_spec, Composite)
+        if not self._dict_obs:
             obs_spec = Composite(observation=obs_spec, shape=n, device=self.device)
-        self._dict_obs = not isinstance(obs_spec.get("observation", None), TensorSpec) or (
-            len(obs_spec.keys()) > 1
-        )
         bool_spec = Categorical(n=2, shape=(*n, 1), dtype=torch.bool, device=self.device)
         self._row_batch = torch.Size([self._num_rows])
         info = base.get_info()
@@ -317,11 +315,6 @@ class ManiSkillWrapper(_EnvWrapper):
     @property
     def scene_config(self) -> SceneConfig:
         return self._scene_config
-
-    def _obs_dict(self, obs: Any) -> dict:
-        if isinstance(obs, Mapping):
-            return _map_obs(obs)
-        return {"observation": obs}
 
     def _scene_state(self, seed: int) -> Any:
         """The initial sim state of the scene with this seed (captured once, on all rows)."""
@@ -395,10 +388,11 @@ class ManiSkillWrapper(_EnvWrapper):
         self._last_next = None
         return td
 
-    def _make_output(self, obs: Any, info: Mapping) -> TensorDictBase:
+    def _make_output(self, obs: Any, info: Mapping, **entries: torch.Tensor) -> TensorDictBase:
+        """One step's (or reset's) output; ``entries`` are extra ``[rows, 1]`` columns."""
         n = self._num_rows
-        source = self._obs_dict(obs)
         success = _flat_bool(info["success"], n, self.device)
+        source = {} if self._dict_obs else {"observation": obs}
         source["success"] = success
         if self._has_fail:
             source["fail"] = _flat_bool(info["fail"], n, self.device)
@@ -407,8 +401,15 @@ class ManiSkillWrapper(_EnvWrapper):
             source["success_at_end"] = success
         source["scene_id"] = self._scene_id
         source["scene_seed"] = self._scene_seed
-        td = TensorDict(source, batch_size=self._row_batch, device=self.device)
-        return td.squeeze(0) if self._squeeze else td
+        source.update(entries)
+        if self._dict_obs:
+            source.update(_map_obs(obs))
+            td = TensorDict(source, batch_size=self._row_batch, device=self.device)
+            return td.squeeze(0) if self._squeeze else td
+        if self._squeeze:
+            source = {k: v[0] for k, v in source.items()}
+        # flat state obs (the hot path): every entry is a tensor of the right shape and device
+        return TensorDict._new_unsafe(source, batch_size=self.batch_size, device=self.device)
 
     def _check_action(self, action: torch.Tensor) -> torch.Tensor:
         if tuple(action.shape) != self._action_shape:
@@ -448,13 +449,12 @@ class ManiSkillWrapper(_EnvWrapper):
             terminated = torch.zeros_like(truncated)
         else:
             terminated = _flat_bool(terminated, n, self.device)
-        td = self._make_output(obs, info)
+        reward = torch.as_tensor(reward, device=self.device).to(torch.float32).reshape(n, 1)
+        td = self._make_output(
+            obs, info, reward=reward, terminated=terminated, truncated=truncated,
+            done=terminated | truncated,
+        )
         self._success_once = self._success_once | success
-        shape = self.done_spec["done"].shape
-        td.set("reward", torch.as_tensor(reward, device=self.device).to(torch.float32).reshape(shape))
-        td.set("terminated", terminated.reshape(shape))
-        td.set("truncated", truncated.reshape(shape))
-        td.set("done", (terminated | truncated).reshape(shape))
         if active is not None and self._last_next is not None and not active.all():
             td = _masked_merge(td, self._last_next, active)
         self._last_next = td
