@@ -52,15 +52,17 @@ def torchrl_rollout(env, policy, steps: int) -> float:
 
 
 def collector_run(make_env, policy, steps: int) -> float:
-    env = make_env()  # the collector closes its env when it is done: a fresh one per round
+    env = make_env()
     frames = steps * env.batch_size.numel()
-    collector = Collector(env, policy, frames_per_batch=frames // 4, total_frames=frames)
+    batches = 4
+    collector = Collector(env, policy, frames_per_batch=frames // batches, total_frames=-1)
     start = time.perf_counter()
-    for _ in collector:
-        pass
+    for i, _ in enumerate(collector):
+        if i + 1 == batches:
+            break
     sync(env.device)
     rate = frames / (time.perf_counter() - start)
-    collector.shutdown()
+    collector.shutdown()  # teardown (closes the env, ~0.2 s) is not throughput: not timed
     return rate
 
 
