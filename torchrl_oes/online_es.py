@@ -49,6 +49,11 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(
             f"env.num_envs={cfg.env.num_envs} must be >= 1 (and even with oes.mirrored=true)."
         )
+    if oes.mirrored and cfg.env.scenes.mode != "fixed":
+        raise ValueError(
+            "oes.mirrored=true needs env.scenes.mode=fixed: a mirrored pair must share its scene, "
+            "and the per-worker scene draws of pools / random scenes are not paired yet."
+        )
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
 
@@ -152,6 +157,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         control_mode=control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
     )
     env = add_action_scaling(env, actor)
+    # mirrored pairs (rows 2i, 2i+1) share the latent z and get +eps / -eps
+    actor.mirror_noise = bool(oes.mirrored)
     perturbation = _make_perturbation(cfg)
     env.append_transform(perturbation)
     env.set_seed(int(oes.seed))
@@ -162,10 +169,15 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     )
 
     def evaluate(policy, episodes: int, label: str):
-        return evaluate_policy(
-            policy, eval_env, num_episodes=episodes, seed=int(ev.seed),
-            progress=bool(cfg.logger.progress), label=label,
-        )
+        # evaluation episodes are independent: no latent shared between rows
+        mirror, policy.mirror_noise = policy.mirror_noise, False
+        try:
+            return evaluate_policy(
+                policy, eval_env, num_episodes=episodes, seed=int(ev.seed),
+                progress=bool(cfg.logger.progress), label=label,
+            )
+        finally:
+            policy.mirror_noise = mirror
 
     # ---- 3-4. collector, replay buffer with the ratio-aware sampler, loss, optimizer
     chunks_per_episode = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
