@@ -1,4 +1,4 @@
-"""Policy modules: the flow-matching action-chunk actor and its velocity networks."""
+"""Policy modules: the flow-matching action-chunk actor, its velocity networks, its SDE sampler."""
 from __future__ import annotations
 
 from torchrl_oes.modules.flow_matching import (
@@ -9,10 +9,13 @@ from torchrl_oes.modules.flow_matching import (
     MLPVelocityNet,
     sinusoidal_time_embedding,
 )
+from torchrl_oes.modules.flow_sde import FlowChainDistribution, FlowSDEActor
 
 __all__ = [
     "DiTVelocityNet",
+    "FlowChainDistribution",
     "FlowMatchingActor",
+    "FlowSDEActor",
     "MLPVelocityNet",
     "fit_normalization",
     "make_flow_actor",
