@@ -1,0 +1,395 @@
+"""Shared pieces of the RL baselines (``recipes/ppo_maniskill.py``, ``recipes/grpo_maniskill.py``).
+
+The baselines fine-tune the *same* flow policy as Online-ES, from the same SFT checkpoint, on
+the same chunked ManiSkill env stack, and are evaluated the same way (the deterministic-ODE
+policy ``FlowMatchingActor`` with the fine-tuned weights, against the frozen SFT baseline, with
+:func:`~torchrl_oes.evaluation.evaluate_policy` at the same seeds). What differs is the update:
+a likelihood for the flow policy (:class:`~torchrl_oes.modules.FlowSDEActor`) and TorchRL's
+``ClipPPOLoss`` with GAE advantages (PPO) or group-normalized episode returns (GRPO).
+
+Contents:
+
+* config → objects: :func:`scenes_from_cfg`, :func:`make_sde_actor`, :func:`make_critic`,
+  :func:`make_train_env`, :func:`make_optimizer`;
+* GRPO data: :func:`group_scene_config` (``G`` envs / episodes reset to the same scene),
+  :func:`valid_steps` (the steps of ``rollout(break_when_all_done=True)`` before padding),
+  :func:`episode_returns`, :func:`group_normalized_advantages`;
+* the bookkeeping every recipe shares: :class:`RunRecorder` (TorchRL logger, evaluation of the
+  adapted and the baseline policy at the same points and seeds, the final before/after table,
+  the success curve PNG, ``summary.json``).
+"""
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
+from torch import nn
+
+__all__ = [
+    "RunRecorder",
+    "episode_returns",
+    "group_ids_for_rollout",
+    "group_normalized_advantages",
+    "group_scene_config",
+    "make_critic",
+    "make_optimizer",
+    "make_sde_actor",
+    "make_train_env",
+    "scenes_from_cfg",
+    "valid_steps",
+]
+
+
+# --------------------------------------------------------------------------------------------- #
+# config -> objects
+# --------------------------------------------------------------------------------------------- #
+def scenes_from_cfg(env_cfg: DictConfig) -> dict:
+    """The ``env.scenes`` section as a :class:`~torchrl_oes.envs.SceneConfig` dict (as Online-ES)."""
+    s = env_cfg.scenes
+    if s.mode == "fixed":
+        return {"mode": "fixed", "seed": int(s.seed)}
+    if s.mode == "pool":
+        return {"mode": "pool", "seed": int(s.seed), "num_scenes": int(s.num_scenes), "order": s.order}
+    if s.mode == "random":
+        return {"mode": "random"}
+    raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {s.mode!r}.")
+
+
+def make_sde_actor(actor, sde_cfg: DictConfig):
+    """:class:`~torchrl_oes.modules.FlowSDEActor` around ``actor`` from the ``sde`` config section."""
+    from torchrl_oes.modules import FlowSDEActor
+
+    sigma = sde_cfg.sigma
+    sigma = list(sigma) if OmegaConf.is_list(sigma) else float(sigma)
+    return FlowSDEActor(
+        actor, sigma=sigma, learn_sigma=bool(sde_cfg.learn_sigma),
+        sigma_bounds=(float(sde_cfg.sigma_min), float(sde_cfg.sigma_max)),
+        include_prior=bool(sde_cfg.include_prior),
+    )
+
+
+class _Normalize(nn.Module):
+    """``(obs - loc) / scale`` with fixed buffers (the SFT actor's observation statistics)."""
+
+    def __init__(self, loc: torch.Tensor, scale: torch.Tensor) -> None:
+        super().__init__()
+        self.register_buffer("loc", loc.detach().clone())
+        self.register_buffer("scale", scale.detach().clone())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs.to(self.loc.dtype) - self.loc) / self.scale
+
+
+def make_critic(
+    actor, *, hidden: int = 256, depth: int = 2, in_keys: Sequence[NestedKey] | None = None
+):
+    """A state-value MLP ``V(o)`` on the observation, normalized with the actor's statistics.
+
+    A TorchRL :class:`~torchrl.modules.ValueOperator` (reads ``in_keys``, default the actor's,
+    writes ``"state_value"`` ``[*B, 1]``); the last layer starts at zero so that ``V = 0`` at
+    initialization (no spurious advantages from a random critic in the first iterations).
+    """
+    from torchrl.modules import MLP, ValueOperator
+
+    if len(actor.obs_shape) != 1:
+        raise ValueError("make_critic builds an MLP on flat observations; got obs shape "
+                         f"{actor.obs_shape}.")
+    mlp = MLP(in_features=actor.obs_shape[0], out_features=1, num_cells=[int(hidden)] * int(depth),
+              activation_class=nn.Tanh)
+    last = [m for m in mlp.modules() if isinstance(m, nn.Linear)][-1]
+    nn.init.zeros_(last.weight)
+    nn.init.zeros_(last.bias)
+    net = nn.Sequential(_Normalize(actor.obs_loc, actor.obs_scale), mlp)
+    return ValueOperator(net, in_keys=list(in_keys or actor.in_keys))
+
+
+def make_train_env(actor, sft_env_cfg: DictConfig, env_cfg: DictConfig, *, scenes, seed: int):
+    """The training env: chunked ManiSkill env + ``ActionScaling``; episodes end at first success.
+
+    ``env.reward_mode``: ``sparse`` (1 at success: the signal Online-ES gets), ``dense`` or
+    ``normalized_dense`` (ManiSkill's shaped rewards, summed over the executed steps of a chunk).
+    """
+    from torchrl_oes.envs import make_maniskill_env
+    from torchrl_oes.evaluation import add_action_scaling
+
+    env = make_maniskill_env(
+        sft_env_cfg.env_id, num_envs=int(env_cfg.num_envs), sim_backend=env_cfg.sim_backend,
+        chunk_size=actor.chunk_size, parallel=bool(env_cfg.parallel), scenes=scenes,
+        control_mode=sft_env_cfg.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
+        reward_mode=str(env_cfg.reward_mode),
+    )
+    env = add_action_scaling(env, actor)
+    env.set_seed(int(seed))
+    return env
+
+
+def make_optimizer(actor_params, critic_params, cfg: DictConfig) -> torch.optim.Optimizer:
+    """Adam with separate learning rates for the policy (``cfg.actor_lr``) and critic (``cfg.critic_lr``)."""
+    groups = [{"params": [p for p in actor_params if p.requires_grad], "lr": float(cfg.actor_lr)}]
+    critic_params = [p for p in critic_params if p.requires_grad]
+    if critic_params:
+        groups.append({"params": critic_params, "lr": float(cfg.critic_lr)})
+    return torch.optim.Adam(groups)
+
+
+# --------------------------------------------------------------------------------------------- #
+# GRPO data
+# --------------------------------------------------------------------------------------------- #
+def group_scene_config(
+    scenes: Mapping, group_size: int, *, num_groups: int, seed: int = 0
+):
+    """A scene schedule that resets ``group_size`` consecutive episodes to the same scene.
+
+    The env's scene pool is each scene seed repeated ``group_size`` times, cycled
+    (``SceneConfig(mode="pool", seeds=[s0]*G + [s1]*G + ..., order="cycle")``): with ``N`` env
+    rows, row ``i``'s ``c``-th reset gets pool position ``p = i + c·N``, hence scene block
+    ``p // G``, for every env kind (GPU batch, ``SerialEnv`` / ``ParallelEnv`` workers). So the
+    ``G`` episodes of group ``g`` are those with ``(i + c·N) // G == g``, whatever order they
+    finish in (:func:`group_ids_for_rollout`).
+
+    * ``fixed``: one scene, every group on it;
+    * ``pool``: the pool's scenes, block order shuffled once with ``seed`` (the pool is cycled);
+    * ``random``: ``num_groups`` fresh scene seeds drawn with ``seed``.
+    """
+    from torchrl_oes.envs import SceneConfig
+
+    group_size = int(group_size)
+    if group_size < 1:
+        raise ValueError(f"group_size must be >= 1, got {group_size}.")
+    cfg = SceneConfig.from_any(dict(scenes))
+    gen = torch.Generator().manual_seed(int(seed))
+    if cfg.mode == "random":
+        base = torch.randint(0, 2**31 - 1, (max(1, int(num_groups)),), generator=gen).tolist()
+    elif cfg.mode == "pool":
+        pool = cfg.pool
+        base = [pool[i] for i in torch.randperm(len(pool), generator=gen).tolist()]
+    else:
+        base = cfg.pool
+    return SceneConfig(mode="pool", seeds=[s for s in base for _ in range(group_size)], order="cycle")
+
+
+def group_ids_for_rollout(num_rows: int, reset_index: int, group_size: int) -> torch.Tensor:
+    """Group of each row's episode in the ``reset_index``-th full reset (see :func:`group_scene_config`)."""
+    rows = torch.arange(int(num_rows))
+    return (rows + int(reset_index) * int(num_rows)) // int(group_size)
+
+
+def valid_steps(data: TensorDictBase, done_key: NestedKey = ("next", "done")) -> torch.Tensor:
+    """Mask ``[N, T]`` of the steps up to and including each row's first ``done``.
+
+    ``env.rollout(..., break_when_all_done=True)`` keeps stepping until every row is done and
+    pads a finished row with copies of its last step; those copies are ``False`` here.
+    """
+    done = data.get(done_key).reshape(*data.shape[:2], -1).any(-1)
+    done_before = torch.cumsum(done.long(), dim=1) - done.long()
+    return done_before == 0
+
+
+def episode_returns(
+    data: TensorDictBase, valid: torch.Tensor, reward_key: NestedKey = ("next", "reward")
+) -> torch.Tensor:
+    """Undiscounted return of each row's episode, ``[N]`` (sum of rewards over valid steps)."""
+    reward = data.get(reward_key).reshape(*data.shape[:2], -1).sum(-1)
+    return (reward * valid.to(reward.dtype)).sum(1)
+
+
+def group_normalized_advantages(
+    returns: torch.Tensor, group_ids: torch.Tensor, *, eps: float = 1e-6
+) -> torch.Tensor:
+    """GRPO advantages ``(R - mean_g) / (std_g + eps)``, statistics within each group.
+
+    The std is the population std (``unbiased=False``); a group whose returns are all equal
+    (all successes or all failures) carries no preference and gets advantage 0.
+
+    Examples:
+        >>> group_normalized_advantages(torch.tensor([1., 0., 1., 1.]), torch.tensor([0, 0, 1, 1]))
+        tensor([ 1.0000, -1.0000,  0.0000,  0.0000])
+    """
+    returns = returns.reshape(-1).to(torch.get_default_dtype())
+    group_ids = group_ids.reshape(-1)
+    if returns.shape != group_ids.shape:
+        raise ValueError(
+            f"returns {tuple(returns.shape)} and group_ids {tuple(group_ids.shape)} must match."
+        )
+    _, inverse, counts = torch.unique(group_ids, return_inverse=True, return_counts=True)
+    num = counts.numel()
+    sums = torch.zeros(num, dtype=returns.dtype).index_add_(0, inverse, returns)
+    mean = sums / counts
+    centred = returns - mean[inverse]
+    var = torch.zeros(num, dtype=returns.dtype).index_add_(0, inverse, centred**2) / counts
+    std = var.sqrt()[inverse]
+    return torch.where(std > eps, centred / (std + eps), torch.zeros_like(centred))
+
+
+# --------------------------------------------------------------------------------------------- #
+# bookkeeping shared by the recipes
+# --------------------------------------------------------------------------------------------- #
+def _plot(curve: list[dict], path: Path, title: str, label: str, x: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, color, lab in (("adapted", "tab:blue", label),
+                             ("baseline", "tab:gray", "SFT baseline (no updates)")):
+        pts = [p for p in curve if name in p]
+        xs = [p[x] for p in pts]
+        ax.plot(xs, [p[name]["success_once"] for p in pts], marker="o", color=color, label=lab)
+        ax.fill_between(xs, [p[name]["success_once_ci"][0] for p in pts],
+                        [p[name]["success_once_ci"][1] for p in pts], color=color, alpha=0.2)
+    ax.set_xlabel({"chunks": "env chunk steps", "update": "updates"}.get(x, x))
+    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+class RunRecorder:
+    """Logger, evaluation schedule, final table, curve and summary of one fine-tuning run.
+
+    Evaluates the fine-tuned policy ``policy`` and a frozen copy of it taken at construction
+    (the SFT baseline, the no-update control) on the same evaluation env and seed, as
+    ``torchrl_oes.online_es`` does, and times training separately from evaluation.
+
+    Args:
+        cfg: the recipe config (reads ``logger``, ``eval``, ``env``, ``sft``).
+        run_dir: output folder.
+        policy: the policy to evaluate (the deterministic-ODE flow actor).
+        method: the method's name in tables / plots (``"PPO"``, ``"GRPO"``).
+    """
+
+    def __init__(self, cfg: DictConfig, run_dir: Path, policy, *, method: str, eval_policy=None) -> None:
+        from torchrl.record.loggers import get_logger
+
+        from torchrl_oes.evaluation import make_policy_env
+
+        self.cfg, self.run_dir, self.method = cfg, Path(run_dir), method
+        self.policy = policy
+        self.eval_policy = policy if eval_policy is None else eval_policy
+        self.baseline = copy.deepcopy(self.eval_policy).eval()
+        for p in self.baseline.parameters():
+            p.requires_grad_(False)
+        self.logger = None
+        if cfg.logger.backend not in (None, "none", ""):
+            self.logger = get_logger(cfg.logger.backend, logger_name=str(self.run_dir),
+                                     experiment_name=cfg.logger.exp_name)
+        ev, env_cfg, sft_env = cfg.eval, cfg.env, cfg.sft.env
+        self.scenes = scenes_from_cfg(env_cfg)
+        self.eval_env = make_policy_env(
+            policy, sft_env.env_id, num_envs=int(ev.num_envs), scenes=self.scenes,
+            control_mode=sft_env.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
+            sim_backend=env_cfg.sim_backend, parallel=bool(env_cfg.parallel),
+        )
+        self.curve: list[dict] = []
+        self.stats: list[dict] = []
+        self.final: dict = {}
+        self.eval_time = 0.0  # all evaluation time
+        self._eval_in_training = 0.0  # evaluation time after start_training (not training time)
+        self.t_start = time.perf_counter()
+        self.t_train = None
+
+    # -- logging
+    def log(self, metrics: Mapping[str, float], step: int) -> None:
+        if self.logger is not None:
+            for name, value in metrics.items():
+                self.logger.log_scalar(name, float(value), step=step)
+
+    def record(self, row: dict, step: int, prefixed: Mapping[str, float]) -> None:
+        """Keeps ``row`` in the summary's ``train_stats`` and logs ``prefixed`` metrics."""
+        self.stats.append(row)
+        self.log(prefixed, step)
+
+    # -- evaluation
+    def _evaluate(self, policy, episodes: int, label: str):
+        from torchrl_oes.evaluation import evaluate_policy
+
+        ev = self.cfg.eval
+        return evaluate_policy(policy, self.eval_env, num_episodes=episodes, seed=int(ev.seed),
+                               progress=bool(self.cfg.logger.progress), label=label)
+
+    def start_training(self) -> None:
+        self.t_train = time.perf_counter()
+
+    def train_time(self) -> float:
+        if self.t_train is None:
+            return 0.0
+        return time.perf_counter() - self.t_train - self._eval_in_training
+
+    def eval_point(self, update: int, *, chunks: int, episodes_run: int) -> dict:
+        """Adapted and baseline at the same seed; a point of the curve (and logger entries)."""
+        t0 = time.perf_counter()
+        n = int(self.cfg.eval.episodes)
+        adapted = self._evaluate(self.eval_policy, n, f"adapted@{update}")
+        base = self._evaluate(self.baseline, n, f"baseline@{update}")
+        train_s = self.train_time()
+        elapsed = time.perf_counter() - t0
+        self.eval_time += elapsed
+        if self.t_train is not None:
+            self._eval_in_training += elapsed
+        point = {"update": update, "chunks": chunks, "episodes": episodes_run, "train_s": train_s,
+                 "adapted": adapted.to_dict(episodes=False), "baseline": base.to_dict(episodes=False)}
+        self.log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/")}, update)
+        self.curve.append(point)
+        return point
+
+    def maybe_eval(self, update: int, *, chunks: int, episodes_run: int) -> None:
+        every = int(self.cfg.eval.every)
+        if every and update % every == 0:
+            self.eval_point(update, chunks=chunks, episodes_run=episodes_run)
+
+    # -- the end of the run
+    def finish(self, *, updates: int, chunks: int, episodes_run: int, checkpoint: Path,
+               sft_path: Path, extra: Mapping[str, Any] | None = None) -> dict:
+        train_s = self.train_time()
+        self.t_train = None
+        t0 = time.perf_counter()
+        ev = self.cfg.eval
+        n = int(ev.final_episodes)
+        if n:
+            self.final["baseline"] = self._evaluate(self.baseline, n, "baseline (SFT, no updates)")
+            self.final["adapted"] = self._evaluate(self.eval_policy, n, f"{self.method} ({updates} updates)")
+        self.eval_env.close()
+        self.eval_time += time.perf_counter() - t0
+        if ev.every and (not self.curve or self.curve[-1]["update"] != updates) and self.final:
+            self.curve.append({"update": updates, "chunks": chunks, "episodes": episodes_run,
+                               "train_s": train_s,
+                               **{k: v.to_dict(episodes=False) for k, v in self.final.items()}})
+        sft_env = self.cfg.sft.env
+        lines = [f"{self.method} on {sft_env.env_id} ({sft_env.control_mode}), scenes={self.scenes}, "
+                 f"{updates} updates, {episodes_run} training episodes, {chunks} chunks",
+                 f"{'policy':34s}{'n':>6s}{'success_once':>14s}{'95% CI':>18s}{'success_at_end':>16s}"]
+        for res in self.final.values():
+            lo, hi = res.success_once_ci
+            lines.append(f"{res.label:34s}{res.num_episodes:6d}{res.success_once:14.3f}"
+                         f"{f'[{lo:.3f}, {hi:.3f}]':>18s}{res.success_at_end:16.3f}")
+        table = "\n".join(lines)
+        plot = None
+        if self.curve:
+            plot = str(_plot(self.curve, self.run_dir / "success_curve.png",
+                             f"{self.method}, {sft_env.env_id}, {self.scenes['mode']} scene",
+                             self.method, x="chunks"))
+        summary = {
+            "method": self.method, "env_id": sft_env.env_id, "control_mode": sft_env.control_mode,
+            "scenes": self.scenes, "updates": updates, "episodes": episodes_run, "chunks": chunks,
+            "final": {k: v.to_dict(episodes=False) for k, v in self.final.items()},
+            "curve": self.curve, "train_stats": self.stats, "table": table, "plot": plot,
+            "time": {"train_s": train_s, "eval_s": self.eval_time,
+                     "total_s": time.perf_counter() - self.t_start},
+            "checkpoint": str(checkpoint), "sft_checkpoint": str(sft_path), **dict(extra or {}),
+        }
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+        return summary
