@@ -1,0 +1,192 @@
+"""PPO on ManiSkill for the flow policy: the RL baseline of Online-ES (same policy, same SFT start).
+
+Reads top to bottom: config -> SFT baseline (cached) -> FlowSDEActor on its weights (a
+log-likelihood for the chunk) + critic V(o) -> envs (chunked ManiSkill env + ActionScaling; one env
+step = one chunk) -> Collector -> GAE over chunk steps -> ClipPPOLoss (TorchRL's, unchanged) ->
+Adam -> loop (collect, advantages, epochs of minibatches) -> evaluation as in Online-ES.
+
+    python recipes/ppo_maniskill.py        # embedded default (recipes/config/ppo_maniskill.yaml)
+    python recipes/ppo_maniskill.py ppo.iterations=200 env.reward_mode=normalized_dense
+
+Bootstrapping: an episode that ends by success is ``terminated`` (V(next) = 0); one that hits the
+time limit is ``truncated`` only, and GAE bootstraps it with V(next observation) (TorchRL's GAE
+reads ``("next", "terminated")`` for the bootstrap and ``("next", "done")`` for the trace cut).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+_REWARD_MODES = ("sparse", "dense", "normalized_dense")
+
+
+def validate_ppo_config(cfg: DictConfig) -> None:
+    """Checks the `ppo` / `sde` / `env` / `eval` sections; one clear error before any work starts."""
+    ppo, env = cfg.ppo, cfg.env
+    for name in ("iterations", "chunks_per_iteration", "epochs", "minibatch_size"):
+        value = ppo[name]
+        if not (isinstance(value, int) and value >= 1):
+            raise ValueError(f"ppo.{name} must be an int >= 1, got {value!r}.")
+    if int(env.num_envs) < 1 or ppo.chunks_per_iteration % int(env.num_envs):
+        raise ValueError(
+            f"ppo.chunks_per_iteration={ppo.chunks_per_iteration} must be a multiple of "
+            f"env.num_envs={env.num_envs} (>= 1)."
+        )
+    if not (0 < float(ppo.gamma) <= 1 and 0 <= float(ppo.lmbda) <= 1):
+        raise ValueError(f"ppo.gamma must lie in (0, 1] and ppo.lmbda in [0, 1], got "
+                         f"{ppo.gamma!r}, {ppo.lmbda!r}.")
+    if not float(ppo.clip_epsilon) > 0 or not float(ppo.actor_lr) > 0 or not float(ppo.critic_lr) > 0:
+        raise ValueError("ppo.clip_epsilon, ppo.actor_lr and ppo.critic_lr must be > 0.")
+    if env.reward_mode not in _REWARD_MODES:
+        raise ValueError(f"env.reward_mode must be one of {_REWARD_MODES}, got {env.reward_mode!r}.")
+    if env.scenes.mode not in ("fixed", "pool", "random"):
+        raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {env.scenes.mode!r}.")
+    sigma = cfg.sde.sigma
+    values = list(sigma) if OmegaConf.is_list(sigma) else [sigma]
+    if not all(float(s) > 0 for s in values):
+        raise ValueError(f"sde.sigma must be > 0, got {sigma!r}.")
+    if cfg.eval.policy not in ("ode", "sde"):
+        raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
+    if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
+        raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+
+
+def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
+    """Runs the PPO job described by ``cfg``; returns the summary (also in ``run_dir/summary.json``)."""
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers import SamplerWithoutReplacement
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+    from tqdm.auto import tqdm
+
+    from torchrl_oes.rl import (
+        RunRecorder, make_critic, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
+    )
+    from torchrl_oes.sft import load_or_train_sft, validate_config
+
+    validate_ppo_config(cfg)
+    validate_config(cfg.sft)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ppo, env_cfg = cfg.ppo, cfg.env
+    torch.manual_seed(int(ppo.seed))
+
+    # ---- 1. models: the SFT flow policy (cached), its SDE sampler (same weights), a critic
+    actor, sft_path, _ = load_or_train_sft(cfg.sft, run_dir=run_dir / "sft")
+    policy = make_sde_actor(actor, cfg.sde)
+    critic = make_critic(actor, hidden=int(ppo.critic_hidden), depth=int(ppo.critic_depth))
+
+    # ---- 2. envs: training env (episodes end at first success) and the evaluation bookkeeping
+    scenes = scenes_from_cfg(env_cfg)
+    env = make_train_env(actor, cfg.sft.env, env_cfg, scenes=scenes, seed=int(ppo.seed))
+    recorder = RunRecorder(cfg, run_dir, actor, method="PPO",
+                           eval_policy=actor if cfg.eval.policy == "ode" else policy)
+
+    # ---- 3. collector, on-policy buffer, advantages, loss, optimizer
+    frames = int(ppo.chunks_per_iteration)
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    rb = ReplayBuffer(storage=LazyTensorStorage(frames), sampler=SamplerWithoutReplacement(),
+                      batch_size=int(ppo.minibatch_size))
+    advantage = GAE(gamma=float(ppo.gamma), lmbda=float(ppo.lmbda), value_network=critic,
+                    average_gae=False)
+    entropy_bonus = bool(cfg.sde.learn_sigma) and float(ppo.entropy_coeff) > 0
+    loss_fn = ClipPPOLoss(
+        policy, critic, clip_epsilon=float(ppo.clip_epsilon), entropy_bonus=entropy_bonus,
+        entropy_coeff=float(ppo.entropy_coeff), critic_coeff=float(ppo.critic_coeff),
+        loss_critic_type=str(ppo.loss_critic_type), normalize_advantage=bool(ppo.normalize_advantage),
+    )
+    optim = make_optimizer(policy.parameters(), critic.parameters(), ppo)
+    params = [p for group in optim.param_groups for p in group["params"]]
+    minibatches = -(-frames // int(ppo.minibatch_size))
+
+    # ---- 4. loop: collect a batch of chunks, GAE, epochs of ClipPPOLoss steps, evaluate
+    if cfg.eval.every:
+        recorder.eval_point(0, chunks=0, episodes_run=0)
+    updates, episodes_run, successes_run, chunks = 0, 0, 0, 0
+    bar = tqdm(total=int(ppo.iterations), desc="PPO iterations", disable=not cfg.logger.progress)
+    recorder.start_training()
+    try:
+        for iteration, data in enumerate(collector, start=1):
+            t0 = time.perf_counter()
+            chunks += data.numel()
+            done = data["next", "done"].squeeze(-1)
+            episodes = int(done.sum())
+            successes = int((done & data["next", "success"].squeeze(-1)).sum())
+            episodes_run, successes_run = episodes_run + episodes, successes_run + successes
+            with torch.no_grad():
+                advantage(data)  # [num_envs, T]: time is the last batch dim
+            rb.empty()
+            rb.extend(data.reshape(-1))
+            metrics: dict[str, list[float]] = {}
+            first_ratio = None
+            for _ in range(int(ppo.epochs)):
+                for _ in range(minibatches):
+                    out = loss_fn(rb.sample())
+                    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+                    optim.zero_grad()
+                    loss.backward()
+                    if ppo.grad_clip is not None:
+                        torch.nn.utils.clip_grad_norm_(params, float(ppo.grad_clip))
+                    optim.step()
+                    updates += 1
+                    if first_ratio is None:
+                        first_ratio = float(out["mean_ratio"])
+                    for k, v in out.items():
+                        metrics.setdefault(k, []).append(float(v.detach().float().mean()))
+            collector.update_policy_weights_()
+            row = {k: sum(v) / len(v) for k, v in metrics.items()}
+            row.update(iteration=iteration, updates=updates, chunks=chunks, episodes=episodes_run,
+                       first_mean_ratio=first_ratio, batch_episodes=episodes,
+                       batch_success_rate=successes / episodes if episodes else float("nan"),
+                       reward_per_chunk=float(data["next", "reward"].mean()),
+                       sigma_mean=float(policy.sigma.detach().mean()),
+                       update_s=time.perf_counter() - t0)
+            recorder.record(row, iteration, {
+                "loss/objective": row["loss_objective"], "loss/critic": row.get("loss_critic", 0.0),
+                "train/kl_approx": row["kl_approx"], "train/clip_fraction": row["clip_fraction"],
+                "train/mean_ratio": row["mean_ratio"], "train/episodes": episodes_run,
+                "train/chunks": chunks, "train/success_rate": row["batch_success_rate"]
+                if episodes else 0.0, "train/reward_per_chunk": row["reward_per_chunk"],
+                "train/sigma": row["sigma_mean"],
+                "train/explained_variance": row.get("explained_variance", 0.0)})
+            bar.update(1)
+            bar.set_postfix(eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
+            recorder.maybe_eval(iteration, chunks=chunks, episodes_run=episodes_run)
+            if iteration >= int(ppo.iterations):
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+
+    # ---- 5. final before/after evaluation (same seed, same scenes), checkpoint, summary
+    ckpt = run_dir / "ppo_actor.pt"
+    actor.save_checkpoint(ckpt, extra={
+        **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
+        "ppo_config": OmegaConf.to_container(cfg.ppo, resolve=True),
+        "sde_config": OmegaConf.to_container(cfg.sde, resolve=True),
+        "sigma": policy.sigma.detach().tolist(), "ppo_iterations": len(recorder.stats),
+        "sft_checkpoint": str(sft_path),
+    })
+    torch.save(critic.state_dict(), run_dir / "ppo_critic.pt")
+    return recorder.finish(updates=len(recorder.stats), chunks=chunks, episodes_run=episodes_run,
+                           checkpoint=ckpt, sft_path=sft_path,
+                           extra={"gradient_steps": updates, "train_successes": successes_run})
+
+
+@hydra.main(config_path="config", config_name="ppo_maniskill", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(1)
+    run_dir = Path(cfg.run_dir or hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    summary = run_ppo(cfg, run_dir=run_dir)
+    print(summary["table"])
+    print(f"curve: {summary['plot']}\nlogs and checkpoint: {run_dir}")
+
+
+if __name__ == "__main__":
+    main()
