@@ -1,0 +1,232 @@
+"""GRPO on ManiSkill for the flow policy: the critic-free RL baseline of Online-ES.
+
+Reads top to bottom: config -> SFT baseline (cached) -> FlowSDEActor on its weights (a
+log-likelihood for the chunk) -> envs (chunked ManiSkill env + ActionScaling, a scene schedule
+that resets G consecutive episodes to the same scene) -> ClipPPOLoss without a critic ->
+Adam -> loop (G rollouts per scene, episode return, advantage normalized within the group and
+broadcast to the episode's chunks, epochs of minibatches) -> evaluation as in Online-ES.
+
+    python recipes/grpo_maniskill.py       # embedded default (recipes/config/grpo_maniskill.yaml)
+    python recipes/grpo_maniskill.py grpo.iterations=100 env.scenes.mode=pool
+
+GRPO (`DeepSeekMath <https://arxiv.org/abs/2402.03300>`_) for an action-chunk policy: a group is
+``G`` episodes from the same initial scene (the "prompt"); the advantage of every chunk of an
+episode is ``(R - mean_group) / std_group`` of the episode returns. TorchRL's ``ClipPPOLoss``
+reads a precomputed ``"advantage"`` entry and then needs no critic, so it is used as is
+(``normalize_advantage=False``: the group normalization is the only one). The loss averages over
+chunks (token-level, as DAPO), and there is no KL term to the reference policy (β = 0).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+_REWARD_MODES = ("sparse", "dense", "normalized_dense")
+
+
+def validate_grpo_config(cfg: DictConfig) -> None:
+    """Checks the `grpo` / `sde` / `env` / `eval` sections; one clear error before any work starts."""
+    grpo, env = cfg.grpo, cfg.env
+    for name in ("iterations", "group_size", "groups_per_iteration", "epochs", "minibatch_size"):
+        value = grpo[name]
+        if not (isinstance(value, int) and value >= 1):
+            raise ValueError(f"grpo.{name} must be an int >= 1, got {value!r}.")
+    if grpo.group_size < 2:
+        raise ValueError(f"grpo.group_size must be >= 2 (advantages are relative to the group), "
+                         f"got {grpo.group_size}.")
+    n, g = int(env.num_envs), int(grpo.group_size)
+    if n < 1 or (g * int(grpo.groups_per_iteration)) % n or (g % n and n % g):
+        raise ValueError(
+            f"env.num_envs={env.num_envs} must divide group_size * groups_per_iteration = "
+            f"{g * int(grpo.groups_per_iteration)}, and group_size={g} and num_envs must divide one "
+            "another (each reset round then covers whole groups or a whole fraction of one)."
+        )
+    if not float(grpo.clip_epsilon) > 0 or not float(grpo.actor_lr) > 0:
+        raise ValueError("grpo.clip_epsilon and grpo.actor_lr must be > 0.")
+    if env.reward_mode not in _REWARD_MODES:
+        raise ValueError(f"env.reward_mode must be one of {_REWARD_MODES}, got {env.reward_mode!r}.")
+    if env.scenes.mode not in ("fixed", "pool", "random"):
+        raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {env.scenes.mode!r}.")
+    sigma = cfg.sde.sigma
+    values = list(sigma) if OmegaConf.is_list(sigma) else [sigma]
+    if not all(float(s) > 0 for s in values):
+        raise ValueError(f"sde.sigma must be > 0, got {sigma!r}.")
+    if cfg.eval.policy not in ("ode", "sde"):
+        raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
+    if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
+        raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+
+
+def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
+    """Runs the GRPO job described by ``cfg``; returns the summary (also in ``run_dir/summary.json``)."""
+    from tensordict import TensorDict
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers import SamplerWithoutReplacement
+    from torchrl.objectives import ClipPPOLoss
+    from tqdm.auto import tqdm
+
+    from torchrl_oes.rl import (
+        RunRecorder, episode_returns, group_ids_for_rollout, group_normalized_advantages,
+        group_scene_config, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
+        valid_steps,
+    )
+    from torchrl_oes.sft import load_or_train_sft, validate_config
+
+    validate_grpo_config(cfg)
+    validate_config(cfg.sft)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    grpo, env_cfg = cfg.grpo, cfg.env
+    torch.manual_seed(int(grpo.seed))
+    G, num_envs = int(grpo.group_size), int(env_cfg.num_envs)
+
+    # ---- 1. models: the SFT flow policy (cached) and its SDE sampler (same weights); no critic
+    actor, sft_path, _ = load_or_train_sft(cfg.sft, run_dir=run_dir / "sft")
+    policy = make_sde_actor(actor, cfg.sde)
+
+    # ---- 2. envs: G consecutive episodes per scene (training), evaluation as Online-ES
+    scenes = scenes_from_cfg(env_cfg)
+    group_scenes = group_scene_config(
+        scenes, G, num_groups=int(grpo.iterations) * int(grpo.groups_per_iteration),
+        seed=int(grpo.seed),
+    )
+    env = make_train_env(actor, cfg.sft.env, env_cfg, scenes=group_scenes, seed=int(grpo.seed))
+    recorder = RunRecorder(cfg, run_dir, actor, method="GRPO",
+                           eval_policy=actor if cfg.eval.policy == "ode" else policy)
+
+    # ---- 3. loss (ClipPPOLoss, no critic: the advantage is precomputed), buffer, optimizer
+    entropy_bonus = bool(cfg.sde.learn_sigma) and float(grpo.entropy_coeff) > 0
+    loss_fn = ClipPPOLoss(policy, None, clip_epsilon=float(grpo.clip_epsilon),
+                          entropy_bonus=entropy_bonus, entropy_coeff=float(grpo.entropy_coeff),
+                          normalize_advantage=False)
+    optim = make_optimizer(policy.parameters(), [], grpo)
+    params = [p for group in optim.param_groups for p in group["params"]]
+    max_chunks = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
+    rounds = G * int(grpo.groups_per_iteration) // num_envs  # one episode per env row per round
+
+    def collect_groups(reset_index: int) -> tuple[TensorDict, dict]:
+        """``rounds`` synchronous rounds (every row runs one episode); chunks with advantages."""
+        chunks, returns, groups, seeds, successes = [], [], [], [], []
+        for r in range(rounds):
+            with torch.no_grad():
+                data = env.rollout(max_chunks + 1, policy, break_when_any_done=False,
+                                   break_when_all_done=True, auto_reset=True)
+            valid = valid_steps(data)
+            if not data["next", "done"][:, -1].all():
+                raise RuntimeError("a GRPO rollout ended before every episode was done.")
+            returns.append(episode_returns(data, valid))
+            groups.append(group_ids_for_rollout(num_envs, reset_index + r, G))
+            seeds.append(data["scene_seed"][:, 0].reshape(-1))
+            successes.append((data["next", "success"].reshape(*data.shape[:2], -1).any(-1)
+                              & valid).any(1))
+            chunks.append((data, valid))
+        returns_t, groups_t, seeds_t = torch.cat(returns), torch.cat(groups), torch.cat(seeds)
+        no_signal = 0  # groups whose returns are all equal: advantage 0, no gradient
+        for g in torch.unique(groups_t):
+            members = groups_t == g
+            if torch.unique(seeds_t[members]).numel() != 1:
+                raise RuntimeError(f"GRPO group {int(g)} spans several scenes: {seeds_t[members]}.")
+            no_signal += int(torch.unique(returns_t[members]).numel() == 1)
+        adv = group_normalized_advantages(returns_t, groups_t, eps=float(grpo.adv_eps))
+        flat, offset = [], 0
+        for data, valid in chunks:
+            rows = data.shape[0]
+            data.set("advantage", adv[offset:offset + rows].view(rows, 1, 1).expand(*data.shape, 1)
+                     .to(data["next", "reward"].dtype).clone())
+            flat.append(data[valid])
+            offset += rows
+        batch = torch.cat(flat)
+        info = {"episodes": int(returns_t.numel()), "successes": int(torch.cat(successes).sum()),
+                "return_mean": float(returns_t.mean()),
+                "groups": int(torch.unique(groups_t).numel()), "groups_without_signal": no_signal,
+                "scene_seeds": sorted({int(s) for s in seeds_t})}
+        return batch, info
+
+    # ---- 4. loop: G rollouts per scene, group-normalized advantages, epochs of ClipPPOLoss steps
+    if cfg.eval.every:
+        recorder.eval_point(0, chunks=0, episodes_run=0)
+    updates, episodes_run, successes_run, chunks_run, resets = 0, 0, 0, 0, 0
+    bar = tqdm(total=int(grpo.iterations), desc="GRPO iterations", disable=not cfg.logger.progress)
+    recorder.start_training()
+    try:
+        for iteration in range(1, int(grpo.iterations) + 1):
+            t0 = time.perf_counter()
+            batch, info = collect_groups(resets)
+            resets += rounds
+            chunks_run += batch.numel()
+            episodes_run += info["episodes"]
+            successes_run += info["successes"]
+            t_collect = time.perf_counter() - t0
+            rb = ReplayBuffer(storage=LazyTensorStorage(batch.numel()),
+                              sampler=SamplerWithoutReplacement(),
+                              batch_size=min(int(grpo.minibatch_size), batch.numel()))
+            rb.extend(batch)
+            minibatches = -(-batch.numel() // int(grpo.minibatch_size))
+            metrics: dict[str, list[float]] = {}
+            first_ratio = None
+            for _ in range(int(grpo.epochs)):
+                for _ in range(minibatches):
+                    out = loss_fn(rb.sample())
+                    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+                    optim.zero_grad()
+                    loss.backward()
+                    if grpo.grad_clip is not None:
+                        torch.nn.utils.clip_grad_norm_(params, float(grpo.grad_clip))
+                    optim.step()
+                    updates += 1
+                    if first_ratio is None:
+                        first_ratio = float(out["mean_ratio"])
+                    for k, v in out.items():
+                        metrics.setdefault(k, []).append(float(v.detach().float().mean()))
+            row = {k: sum(v) / len(v) for k, v in metrics.items()}
+            row.update(iteration=iteration, updates=updates, chunks=chunks_run,
+                       episodes=episodes_run, first_mean_ratio=first_ratio,
+                       batch_success_rate=info["successes"] / info["episodes"],
+                       batch_return_mean=info["return_mean"], groups=info["groups"],
+                       groups_without_signal=info["groups_without_signal"],
+                       scene_seeds=info["scene_seeds"], sigma_mean=float(policy.sigma.detach().mean()),
+                       collect_s=t_collect, update_s=time.perf_counter() - t0 - t_collect)
+            recorder.record(row, iteration, {
+                "loss/objective": row["loss_objective"], "train/kl_approx": row["kl_approx"],
+                "train/clip_fraction": row["clip_fraction"], "train/mean_ratio": row["mean_ratio"],
+                "train/episodes": episodes_run, "train/chunks": chunks_run,
+                "train/success_rate": row["batch_success_rate"],
+                "train/return_mean": row["batch_return_mean"],
+                "train/groups_without_signal": row["groups_without_signal"],
+                "train/sigma": row["sigma_mean"]})
+            bar.update(1)
+            bar.set_postfix(eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
+            recorder.maybe_eval(iteration, chunks=chunks_run, episodes_run=episodes_run)
+    finally:
+        bar.close()
+        env.close()
+
+    # ---- 5. final before/after evaluation (same seed, same scenes), checkpoint, summary
+    ckpt = run_dir / "grpo_actor.pt"
+    actor.save_checkpoint(ckpt, extra={
+        **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
+        "grpo_config": OmegaConf.to_container(cfg.grpo, resolve=True),
+        "sde_config": OmegaConf.to_container(cfg.sde, resolve=True),
+        "sigma": policy.sigma.detach().tolist(), "grpo_iterations": len(recorder.stats),
+        "sft_checkpoint": str(sft_path),
+    })
+    return recorder.finish(updates=len(recorder.stats), chunks=chunks_run, episodes_run=episodes_run,
+                           checkpoint=ckpt, sft_path=sft_path,
+                           extra={"gradient_steps": updates, "train_successes": successes_run})
+
+
+@hydra.main(config_path="config", config_name="grpo_maniskill", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    torch.set_num_threads(1)
+    run_dir = Path(cfg.run_dir or hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    summary = run_grpo(cfg, run_dir=run_dir)
+    print(summary["table"])
+    print(f"curve: {summary['plot']}\nlogs and checkpoint: {run_dir}")
+
+
+if __name__ == "__main__":
+    main()
