@@ -1,0 +1,348 @@
+"""The RL baselines: FlowSDEActor's chain log-prob, PPO / GRPO pieces, and both recipes end to end."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torch.distributions import Normal
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from torchrl_oes.envs.scenes import SceneScheduler
+from torchrl_oes.modules import FlowChainDistribution, FlowSDEActor, make_flow_actor
+from torchrl_oes.rl import (
+    episode_returns,
+    group_ids_for_rollout,
+    group_normalized_advantages,
+    group_scene_config,
+    make_critic,
+    valid_steps,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = str(ROOT / "recipes" / "config")
+
+
+def _recipe(name: str):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _actor(integrator="euler", num_steps=5, **kwargs):
+    torch.manual_seed(0)
+    flow = make_flow_actor(3, 2, 4, hidden=16, depth=1, num_steps=num_steps,
+                           integrator=integrator, obs_loc=0.5, obs_scale=2.0)
+    return FlowSDEActor(flow, **kwargs)
+
+
+def _batch(n=6, key="observation"):
+    return TensorDict({key: torch.randn(n, 3)}, batch_size=[n])
+
+
+# --------------------------------------------------------------------------------------------- #
+# FlowSDEActor: the chain and its log-prob
+# --------------------------------------------------------------------------------------------- #
+@pytest.mark.parametrize("integrator", ["euler", "midpoint"])
+@pytest.mark.parametrize("include_prior", [False, True])
+def test_chain_log_prob_matches_a_direct_gaussian_computation(integrator, include_prior):
+    sigma = [0.3, 0.2, 0.1, 0.05, 0.02]
+    sde = _actor(integrator, sigma=sigma, include_prior=include_prior)
+    with torch.no_grad():
+        td = sde(_batch())
+    chain = td["flow_chain"]
+    assert chain.shape == (6, 6, 4, 2) and td["action_log_prob"].shape == (6,)
+    assert torch.equal(chain[:, 0], td["flow_noise"]) and torch.equal(chain[:, -1], td["action"])
+    # direct: each transition is N(A_k + dt * v(A_k, t_k, o), sigma_k^2 I)  (Euler) or the
+    # midpoint step's mean; summed over the chain with torch.distributions.Normal
+    flow, dt = sde.flow, 1.0 / 5
+    feat = (td["observation"] - 0.5) / 2.0
+    v = flow.action_expert
+    expected = torch.zeros(6)
+    for k in range(5):
+        a, t = chain[:, k], torch.full((6,), k * dt)
+        if integrator == "euler":
+            mean = a + dt * v(a, t, feat)
+        else:
+            mean = a + dt * v(a + 0.5 * dt * v(a, t, feat), t + 0.5 * dt, feat)
+        expected += Normal(mean, sigma[k]).log_prob(chain[:, k + 1]).sum((-2, -1)).detach()
+    if include_prior:
+        expected += Normal(0.0, 1.0).log_prob(chain[:, 0]).sum((-2, -1))
+    torch.testing.assert_close(td["action_log_prob"], expected, rtol=1e-5, atol=1e-3)
+    dist = sde.get_dist(td)
+    assert isinstance(dist, FlowChainDistribution)
+    torch.testing.assert_close(dist.log_prob(chain), expected, rtol=1e-5, atol=1e-3)
+    # the closed-form entropy is the sum of the transitions' Gaussian entropies
+    ent = sum(Normal(0.0, s).entropy() * 8 for s in sigma) + (
+        Normal(0.0, 1.0).entropy() * 8 if include_prior else 0.0)
+    torch.testing.assert_close(dist.entropy(), torch.full((6,), float(ent)))
+
+
+def test_log_prob_is_bit_identical_when_recomputed_on_the_same_batch():
+    sde = _actor(sigma=0.05)
+    with torch.no_grad():
+        td = sde(_batch(8))
+    lp = sde.log_prob(td)  # with gradients, as a loss computes it
+    assert lp.requires_grad and torch.equal(lp.detach(), td["action_log_prob"])
+
+
+def test_deterministic_exploration_gives_the_ode_chunk_and_same_weights():
+    sde = _actor(sigma=0.1)
+    assert {id(p) for p in sde.flow.parameters()} == {id(p) for p in sde.parameters()}
+    obs = _batch()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        ode = sde.flow(obs.clone())["action"]
+        chunk = sde(obs.clone())["action"]
+    assert torch.equal(ode, chunk)
+    # random exploration: the chunk is the ODE's of the same z plus noise of about sigma's size
+    with torch.no_grad():
+        td = sde(obs.clone())
+        gap = (td["action"] - sde.flow.regenerate(td)).pow(2).mean().sqrt()
+    assert 0.01 < float(gap) < 0.5
+
+
+def test_learned_sigma_gets_gradients_through_ppo_entropy():
+    sde = _actor(sigma=0.1, learn_sigma=True)
+    with torch.no_grad():
+        td = sde(_batch())
+    td["advantage"] = torch.randn(6, 1)
+    loss = ClipPPOLoss(sde, None, entropy_bonus=True, entropy_coeff=0.01)
+    out = loss(td)
+    per_dim = math.log(0.1) + 0.5 * math.log(2 * math.pi * math.e)
+    assert float(out["entropy"]) == pytest.approx(5 * 8 * per_dim, rel=1e-5)  # K=5, H*A=8
+    (out["loss_objective"] + out["loss_entropy"]).backward()
+    assert sde.log_sigma.grad is not None and sde.log_sigma.grad.abs().sum() > 0
+
+
+def test_nested_keys():
+    torch.manual_seed(0)
+    flow = make_flow_actor(3, 2, 4, hidden=16, depth=1, num_steps=3, in_keys=[("agent", "obs")],
+                           action_key=("agent", "action"), noise_key=("agent", "z"))
+    sde = FlowSDEActor(flow, chain_key=("agent", "chain"), log_prob_key=("agent", "action_log_prob"))
+    with torch.no_grad():
+        td = sde(TensorDict({"agent": {"obs": torch.randn(5, 3)}}, batch_size=[5]))
+    assert td["agent", "chain"].shape == (5, 4, 4, 2)
+    loss = ClipPPOLoss(sde, None)
+    assert loss.tensor_keys.sample_log_prob == ("agent", "action_log_prob")
+    assert loss.tensor_keys.action == ("agent", "chain")
+    td["advantage"] = torch.randn(5, 1)
+    assert float(loss(td)["mean_ratio"]) == 1.0
+
+
+def test_bad_inputs():
+    flow = make_flow_actor(3, 2, 4, hidden=16, depth=1, num_steps=3)
+    with pytest.raises(ValueError, match="sigma must be one value or num_steps=3"):
+        FlowSDEActor(flow, sigma=[0.1, 0.2])
+    with pytest.raises(ValueError, match="positive"):
+        FlowSDEActor(flow, sigma=0.0)
+    with pytest.raises(TypeError, match="wraps a FlowMatchingActor"):
+        FlowSDEActor(nn.Linear(2, 2))
+    sde = FlowSDEActor(flow)
+    with pytest.raises(KeyError, match="flow_chain"):
+        sde.get_dist(_batch())
+    with torch.no_grad():
+        td = sde(_batch())
+    other = td["flow_chain"].clone()
+    other[:, 1] += 1.0
+    with pytest.raises(ValueError, match="another chain"):
+        sde.get_dist(td).log_prob(other)
+    td["flow_chain"] = td["flow_chain"][:, :-1]
+    with pytest.raises(ValueError, match="num_steps \\+ 1"):
+        sde.get_dist(td)
+
+
+# --------------------------------------------------------------------------------------------- #
+# PPO pieces: the ratio on fresh data, GAE on truncation vs termination
+# --------------------------------------------------------------------------------------------- #
+def test_ppo_ratio_is_one_on_the_first_epoch_over_fresh_data():
+    sde = _actor(sigma=0.05)
+    critic = make_critic(sde.flow, hidden=16, depth=1)
+    with torch.no_grad():
+        data = sde(_batch(32))
+    data["advantage"] = torch.randn(32, 1)
+    data["value_target"] = torch.randn(32, 1)
+    loss = ClipPPOLoss(sde, critic, clip_epsilon=0.2)
+    out = loss(data)
+    # the whole fresh batch: the recomputed log-prob is the stored one, bit for bit
+    assert float(out["mean_ratio"]) == 1.0 and float(out["max_ratio"]) == 1.0
+    assert float(out["kl_approx"]) == 0.0 and float(out["clip_fraction"]) == 0.0
+    # a minibatch of it: other matmul shapes, the same ratio up to float rounding
+    sub = loss(data[torch.randperm(32)[:7]])
+    assert abs(float(sub["mean_ratio"]) - 1.0) < 1e-4
+    # the ratio moves once the weights do
+    optim = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    optim.zero_grad()
+    (out["loss_objective"] + out["loss_critic"]).backward()
+    assert all(p.grad is not None for p in critic.parameters())
+    optim.step()
+    assert abs(float(loss(data)["mean_ratio"]) - 1.0) > 1e-3
+
+
+def test_gae_bootstraps_on_truncation_but_not_on_termination():
+    # two rows of 3 chunk steps; reward 0; V(o) = 1 everywhere; gamma = 0.5, lambda = 1
+    value = TensorDictModule(lambda obs: torch.ones(*obs.shape[:-1], 1), in_keys=["observation"],
+                             out_keys=["state_value"])
+    gae = GAE(gamma=0.5, lmbda=1.0, value_network=value, average_gae=False)
+    terminated = torch.zeros(2, 3, 1, dtype=torch.bool)
+    truncated = torch.zeros(2, 3, 1, dtype=torch.bool)
+    terminated[0, 1] = True  # row 0: success at step 1 (terminated), then a new episode
+    truncated[1, 1] = True  # row 1: time limit at step 1 (truncated only), then a new episode
+    data = TensorDict({
+        "observation": torch.randn(2, 3, 4),
+        "next": {"observation": torch.randn(2, 3, 4), "reward": torch.zeros(2, 3, 1),
+                 "terminated": terminated, "truncated": truncated, "done": terminated | truncated},
+    }, batch_size=[2, 3])
+    gae(data)
+    adv = data["advantage"].squeeze(-1)
+    # terminated: A_1 = r - V = -1 (no bootstrap); A_0 = (r + 0.5 V(o_1) - V) + 0.5 A_1 = -0.5 - 0.5
+    assert adv[0, 1].item() == pytest.approx(-1.0) and adv[0, 0].item() == pytest.approx(-1.0)
+    # truncated: A_1 = r + 0.5 V(next o) - V = -0.5 (bootstrapped); A_0 = -0.5 - 0.25
+    assert adv[1, 1].item() == pytest.approx(-0.5) and adv[1, 0].item() == pytest.approx(-0.75)
+    # the next episode (step 2) is not mixed into either: the batch end is not done: bootstrap
+    assert adv[0, 2].item() == pytest.approx(-0.5) and adv[1, 2].item() == pytest.approx(-0.5)
+
+
+# --------------------------------------------------------------------------------------------- #
+# GRPO pieces: group-normalized advantages, valid steps, scene groups
+# --------------------------------------------------------------------------------------------- #
+def test_grpo_advantages_are_zero_mean_unit_std_per_group():
+    torch.manual_seed(0)
+    groups = torch.tensor([0] * 8 + [3] * 5 + [7] * 4)
+    returns = torch.rand(17)
+    returns[13:] = 1.0  # group 7: all successes, no signal
+    adv = group_normalized_advantages(returns, groups)
+    for g in (0, 3):
+        a = adv[groups == g]
+        assert abs(float(a.mean())) < 1e-6
+        assert float(a.std(unbiased=False)) == pytest.approx(1.0, abs=1e-4)
+    assert torch.equal(adv[groups == 7], torch.zeros(4))
+    binary = group_normalized_advantages(torch.tensor([1.0, 0.0, 0.0, 0.0]), torch.zeros(4))
+    expected = torch.tensor([3.0, -1.0, -1.0, -1.0]) / math.sqrt(3)  # one success in four
+    torch.testing.assert_close(binary, expected, atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="must match"):
+        group_normalized_advantages(torch.zeros(3), torch.zeros(4))
+
+
+def test_valid_steps_and_episode_returns_drop_the_rollout_padding():
+    done = torch.tensor([[0, 1, 1, 1], [0, 0, 0, 1]], dtype=torch.bool).unsqueeze(-1)
+    reward = torch.tensor([[0.0, 1.0, 1.0, 1.0], [0.5, 0.0, 0.0, 0.0]]).unsqueeze(-1)
+    data = TensorDict({"next": {"done": done, "reward": reward}}, batch_size=[2, 4])
+    valid = valid_steps(data)
+    assert valid.tolist() == [[True, True, False, False], [True, True, True, True]]
+    assert episode_returns(data, valid).tolist() == [1.0, 0.5]
+
+
+@pytest.mark.parametrize("num_rows, group_size", [(1, 4), (2, 4), (4, 2), (4, 4)])
+def test_group_scenes_put_each_group_on_one_scene(num_rows, group_size):
+    cfg = group_scene_config({"mode": "pool", "seed": 100, "num_scenes": 5}, group_size,
+                             num_groups=0, seed=1)
+    # one scheduler per CPU worker, as ManiSkillWrapper builds them (row offset i, stride N)
+    workers = [SceneScheduler(cfg, 1, row_offset=i, row_stride=num_rows) for i in range(num_rows)]
+    by_group: dict[int, set] = {}
+    for reset in range(6 * group_size // num_rows):  # six groups
+        seeds = [int(w.next(torch.tensor([0]))[1]) for w in workers]
+        for g, s in zip(group_ids_for_rollout(num_rows, reset, group_size).tolist(), seeds):
+            by_group.setdefault(g, set()).add(s)
+    assert all(len(s) == 1 for s in by_group.values())
+    visited = [next(iter(by_group[g])) for g in sorted(by_group)]
+    assert set(visited[:5]) == set(range(100, 105))  # the whole pool, shuffled, then cycled
+    fixed = group_scene_config({"mode": "fixed", "seed": 7}, 3, num_groups=0)
+    assert fixed.pool == [7, 7, 7]
+    fresh = group_scene_config({"mode": "random"}, 2, num_groups=3, seed=0)
+    assert len(fresh.pool) == 6 and fresh.pool[0] == fresh.pool[1] != fresh.pool[2]
+
+
+# --------------------------------------------------------------------------------------------- #
+# the recipes end to end (ManiSkill CPU sim, tiny SFT shared by both)
+# --------------------------------------------------------------------------------------------- #
+@pytest.fixture(scope="module")
+def caches(tmp_path_factory):
+    return tmp_path_factory.mktemp("rl_caches")
+
+
+def _cfg(name, caches, *overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        return compose(config_name=name, overrides=[
+            f"sft.demos.cache_dir={caches / 'demos'}", f"sft.cache.dir={caches / 'sft'}",
+            "sft.demos.num_demos=4", "sft.train.steps=150", "sft.eval.every=0",
+            "sft.eval.final_episodes=0", "sft.logger.backend=none", "sft.logger.progress=false",
+            "sft.env.max_episode_steps=40", "env.parallel=false", "eval.num_envs=1",
+            "logger.progress=false", "eval.every=1", "eval.episodes=1", "eval.final_episodes=2",
+            *overrides,
+        ])
+
+
+def test_default_configs_compose():
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        ppo = compose(config_name="ppo_maniskill")
+        grpo = compose(config_name="grpo_maniskill")
+    _recipe("ppo_maniskill").validate_ppo_config(ppo)
+    _recipe("grpo_maniskill").validate_grpo_config(grpo)
+    assert ppo.env.reward_mode == grpo.env.reward_mode == "sparse"
+    assert ppo.env.scenes.seed == ppo.sft.eval.fixed_scene_seed
+
+
+@pytest.mark.parametrize(
+    "name, override, match",
+    [
+        ("ppo_maniskill", "ppo.chunks_per_iteration=7", "multiple of env.num_envs"),
+        ("ppo_maniskill", "env.reward_mode=shaped", "env.reward_mode must be"),
+        ("ppo_maniskill", "sde.sigma=0", "sde.sigma must be > 0"),
+        ("grpo_maniskill", "grpo.group_size=1", "group_size must be >= 2"),
+        ("grpo_maniskill", "grpo.group_size=3", "must divide"),
+        ("grpo_maniskill", "eval.policy=both", "eval.policy must be"),
+    ],
+)
+def test_bad_config_fails_before_work(tmp_path, name, override, match):
+    cfg = _cfg(name, tmp_path, "env.num_envs=2", override)
+    run = getattr(_recipe(name), "run_ppo" if name.startswith("ppo") else "run_grpo")
+    with pytest.raises(ValueError, match=match):
+        run(cfg, run_dir=tmp_path / "run")
+    assert not (tmp_path / "demos").exists()
+
+
+def _check_summary(summary, run, method):
+    assert (run / "summary.json").is_file() and Path(summary["plot"]).is_file()
+    assert json.loads((run / "summary.json").read_text())["method"] == method
+    assert set(summary["final"]) == {"baseline", "adapted"}
+    assert all(r["num_episodes"] == 2 for r in summary["final"].values())
+    assert [p["update"] for p in summary["curve"]] == [0, 1, 2]
+    assert list(run.rglob("*.csv")), "the TorchRL CSV logger wrote nothing"
+
+
+def test_ppo_recipe_runs(caches, tmp_path):
+    cfg = _cfg("ppo_maniskill", caches, "env.num_envs=2", "env.reward_mode=normalized_dense",
+               "ppo.iterations=2", "ppo.chunks_per_iteration=10", "ppo.epochs=2",
+               "ppo.minibatch_size=5", "ppo.actor_lr=1e-4")
+    summary = _recipe("ppo_maniskill").run_ppo(cfg, run_dir=tmp_path / "run")
+    _check_summary(summary, tmp_path / "run", "PPO")
+    first = summary["train_stats"][0]
+    assert abs(first["first_mean_ratio"] - 1.0) < 1e-3  # fresh data, first minibatch
+    assert summary["chunks"] == 20 and summary["gradient_steps"] == 8
+    assert first["reward_per_chunk"] > 0  # dense reward reaches GAE
+    sft = torch.load(summary["sft_checkpoint"], weights_only=True)["state_dict"]
+    tuned = torch.load(summary["checkpoint"], weights_only=True)["state_dict"]
+    assert any(not torch.equal(sft[k], tuned[k]) for k in sft if "action_expert" in k)
+
+
+def test_grpo_recipe_runs(caches, tmp_path):
+    cfg = _cfg("grpo_maniskill", caches, "env.num_envs=1", "env.reward_mode=normalized_dense",
+               "env.scenes.mode=pool", "env.scenes.num_scenes=3", "grpo.iterations=2",
+               "grpo.group_size=2", "grpo.groups_per_iteration=1", "grpo.minibatch_size=8")
+    summary = _recipe("grpo_maniskill").run_grpo(cfg, run_dir=tmp_path / "run")
+    _check_summary(summary, tmp_path / "run", "GRPO")
+    stats = summary["train_stats"]
+    assert [len(s["scene_seeds"]) for s in stats] == [1, 1]  # one scene per group
+    assert stats[0]["scene_seeds"] != stats[1]["scene_seeds"]  # the next group, the next scene
+    assert summary["episodes"] == 4
+    assert abs(stats[0]["first_mean_ratio"] - 1.0) < 1e-3
