@@ -155,6 +155,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         env_id, num_envs=int(env_cfg.num_envs), sim_backend=env_cfg.sim_backend,
         chunk_size=actor.chunk_size, parallel=bool(env_cfg.parallel), scenes=scenes,
         control_mode=control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
+        # mirrored pairs must stay in lock step (reset together, same length): episodes then run
+        # to the horizon and J comes from success_once
+        ignore_terminations=bool(oes.mirrored),
     )
     env = add_action_scaling(env, actor)
     # mirrored pairs (rows 2i, 2i+1) share the latent z and get +eps / -eps
@@ -189,6 +192,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         int(oes.omega_size), float(oes.success_fraction), feedback=oes.feedback,
         max_staleness=oes.max_staleness, mirrored=bool(oes.mirrored),
         max_episodes_without_fill=oes.max_episodes_without_fill,
+        success_key=("next", "success_once") if oes.mirrored else ("next", "success"),
     )
     storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
     rb = ReplayBuffer(storage=LazyTensorStorage(storage_size), sampler=sampler, batch_size=int(oes.omega_size))
