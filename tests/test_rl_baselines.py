@@ -9,10 +9,12 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torch.distributions import Normal
+from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -25,6 +27,7 @@ from torchrl_oes.rl import (
     group_normalized_advantages,
     group_scene_config,
     make_critic,
+    make_train_env,
     valid_steps,
 )
 
@@ -346,3 +349,28 @@ def test_grpo_recipe_runs(caches, tmp_path):
     assert stats[0]["scene_seeds"] != stats[1]["scene_seeds"]  # the next group, the next scene
     assert summary["episodes"] == 4
     assert abs(stats[0]["first_mean_ratio"] - 1.0) < 1e-3
+
+
+def test_training_env_truncates_at_the_time_limit_and_gae_bootstraps_there():
+    torch.manual_seed(0)
+    flow = make_flow_actor(35, 4, 8, hidden=16, depth=1, num_steps=2)  # PushCube state / ee-delta
+    policy = FlowSDEActor(flow, sigma=0.01)
+    env_cfg = OmegaConf.create({"num_envs": 1, "sim_backend": "cpu", "parallel": False,
+                                "max_episode_steps": 16, "reward_mode": "sparse"})
+    sft_env = OmegaConf.create({"env_id": "PushCube-v1", "control_mode": "pd_ee_delta_pos"})
+    env = make_train_env(flow, sft_env, env_cfg, scenes={"mode": "fixed", "seed": 1000}, seed=0)
+    collector = Collector(env, policy, frames_per_batch=3, total_frames=3,
+                          auto_register_policy_transforms=False)
+    data = next(iter(collector))
+    collector.shutdown()
+    # 16 steps = 2 chunks: chunk 1 hits the time limit (truncated, not terminated), chunk 2 is the
+    # next episode; the "next" observation of chunk 1 is the pre-reset one (what GAE bootstraps on)
+    assert data["next", "truncated"].flatten().tolist() == [False, True, False]
+    assert not data["next", "terminated"].any() and not data["next", "success"].any()
+    assert not torch.equal(data["next", "observation"][..., 1, :], data["observation"][..., 2, :])
+    critic = make_critic(flow, hidden=8, depth=1)
+    last = [m for m in critic.modules() if isinstance(m, nn.Linear)][-1]
+    nn.init.constant_(last.bias, 1.0)  # V = 1 everywhere
+    GAE(gamma=0.5, lmbda=1.0, value_network=critic, average_gae=False)(data)
+    # truncation: A = r + 0.5 V(next) - V = -0.5 (bootstrapped); termination would give -1
+    assert data["advantage"][..., 1, 0].item() == pytest.approx(-0.5)
