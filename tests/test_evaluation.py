@@ -182,6 +182,17 @@ def test_evaluate_same_seed_same_result(pool_env):
     assert torch.equal(rng, torch.get_rng_state())  # the caller's RNG is untouched
 
 
+def test_evaluate_parallel_env_matches_serial():
+    """ParallelEnv workers (separate processes) count the same episodes as a SerialEnv."""
+    actor = _actor()
+    kw = dict(num_envs=2, control_mode=CM, max_episode_steps=HORIZON, seed=0, progress=False,
+              scenes={"mode": "pool", "seed": 0, "num_scenes": 3}, num_episodes=3)
+    serial = evaluate_policy(actor, ENV_ID, parallel=False, **kw)
+    parallel = evaluate_policy(actor, ENV_ID, parallel=True, **kw)
+    assert parallel.num_episodes == 3
+    assert parallel.episodes == serial.episodes
+
+
 def test_evaluate_deterministic_exploration_repeats_on_fixed_scene():
     actor = _actor()
     res = evaluate_policy(actor, ENV_ID, num_episodes=2, scenes="fixed", seed=0,

@@ -84,6 +84,7 @@ def test_cache_key_tracks_training_sections_only(dirs):
         ({"policy": {"net": "transformer"}}, "policy.net"),
         ({"policy": {"num_steps": -1}}, "policy.num_steps"),
         ({"train": {"lr": 0.0}}, "train.lr"),
+        ({"train": {"lr_schedule": "linear"}}, "train.lr_schedule"),
         ({"demos": {"num_demos": 0}}, "demos.num_demos"),
         ({"env": {"env_id": "NoSuchTask-v0"}}, "env.env_id"),
         ({"eval": {"final_scenes": ["fixed", "moon"]}}, "eval scenes"),

@@ -18,7 +18,8 @@ CLI (any checkpoint saved by the SFT recipe; env id, control mode, chunk size an
 read from the checkpoint's ``extra``)::
 
     python -m torchrl_oes.evaluation --checkpoint PATH --episodes 200 --scenes fixed
-    python -m torchrl_oes.evaluation --checkpoint PATH --episodes 200 --scenes random --num-envs 2
+    python -m torchrl_oes.evaluation --checkpoint PATH --episodes 200 --scenes random
+    python -m torchrl_oes.evaluation --checkpoint PATH --scenes pool --num-scenes 50 --num-envs 4 --parallel
 """
 from __future__ import annotations
 
@@ -652,7 +653,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--num-scenes", type=int, default=50, help="pool size (--scenes pool)")
     p.add_argument("--order", choices=["cycle", "random"], default="cycle", help="pool order")
     p.add_argument("--num-envs", type=int, default=1, help="envs in the batch (CPU: processes)")
-    p.add_argument("--serial", action="store_true", help="SerialEnv instead of ParallelEnv")
+    p.add_argument("--parallel", action="store_true",
+                   help="ParallelEnv workers for --num-envs > 1 (default: SerialEnv; on 2 shared "
+                   "cores ParallelEnv was slower)")
     p.add_argument("--seed", type=int, default=0, help="evaluation seed (scenes and latent z)")
     p.add_argument("--deterministic", action="store_true",
                    help="ExplorationType.DETERMINISTIC (z = 0) instead of RANDOM")
@@ -711,7 +714,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         max_episode_steps=horizon,
         obs_mode=extra.get("obs_mode", "state"),
         sim_backend=extra.get("sim_backend", "cpu"),
-        parallel=not args.serial,
+        parallel=args.parallel,
     )
     print(f"checkpoint: {path}\nenv: {env_id} ({control_mode}), chunk {actor.chunk_size}, "
           f"horizon {horizon}, scenes {scenes}")

@@ -144,6 +144,10 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
     _positive_int(tr.log_every, "train.log_every")
     if not float(tr.lr) > 0:
         raise ValueError(f"train.lr must be > 0, got {tr.lr!r}.")
+    if tr.lr_schedule not in ("cosine", "constant"):
+        raise ValueError(
+            f"train.lr_schedule must be 'cosine' or 'constant', got {tr.lr_schedule!r}."
+        )
     if tr.grad_clip is not None and not float(tr.grad_clip) > 0:
         raise ValueError(f"train.grad_clip must be > 0 or null, got {tr.grad_clip!r}.")
     ev = cfg.eval
@@ -447,6 +451,9 @@ def train_sft(
         actor.action_expert.parameters(), lr=float(cfg.train.lr),
         weight_decay=float(cfg.train.weight_decay),
     )
+    schedule = None
+    if cfg.train.lr_schedule == "cosine" and int(cfg.train.steps) > 0:
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(cfg.train.steps))
     buffer = TensorDictReplayBuffer(
         storage=LazyTensorStorage(data.batch_size[0]),
         sampler=RandomSampler(),
@@ -476,6 +483,8 @@ def train_sft(
                     actor.action_expert.parameters(), float(cfg.train.grad_clip)
                 )
             optim.step()
+            if schedule is not None:
+                schedule.step()
             train_time += time.perf_counter() - t0
             running += float(loss.detach())
             count += 1

@@ -23,7 +23,7 @@ env:
   max_episode_steps: 100       # evaluation horizon in env steps; PushCube demos are 61-78 steps
 
 demos:
-  num_demos: 20                # number of successful expert demos (motion planning, cached on disk)
+  num_demos: 20                # successful expert demos (motion planning, ~1.4 s each once, then cached)
   seed: 0                      # first scene seed of the demos (seeds seed, seed+1, ... are tried)
   cache_dir: null              # demo cache folder; null = $TORCHRL_OES_CACHE or ~/.cache/torchrl_oes/demos
 
@@ -44,9 +44,11 @@ policy:
     mlp_ratio: 4               # block MLP width as a multiple of width
 
 train:
-  steps: 1000                  # gradient steps (Adam)
+  steps: 2000                  # gradient steps (Adam)
   batch_size: 256              # chunks per step, sampled uniformly from all demo steps
-  lr: 3.0e-4                   # Adam learning rate
+  lr: 3.0e-4                   # Adam learning rate (peak)
+  lr_schedule: cosine          # cosine (decay to 0 over train.steps) or constant; with a constant
+                               # rate the success rate swung 0.6 -> 0.9 -> 0.7 between 1k/2k/3k steps
   weight_decay: 0.0            # Adam weight decay
   grad_clip: 1.0               # max gradient norm; null disables clipping
   seed: 0                      # seeds initialization, minibatches and the flow-matching noise
