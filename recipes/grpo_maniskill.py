@@ -201,6 +201,8 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             bar.update(1)
             bar.set_postfix(eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
             recorder.maybe_eval(iteration, chunks=chunks_run, episodes_run=episodes_run)
+            if grpo.max_chunks is not None and chunks_run >= int(grpo.max_chunks):
+                break
     finally:
         bar.close()
         env.close()

@@ -158,7 +158,9 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             bar.update(1)
             bar.set_postfix(eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
             recorder.maybe_eval(iteration, chunks=chunks, episodes_run=episodes_run)
-            if iteration >= int(ppo.iterations):
+            if iteration >= int(ppo.iterations) or (
+                ppo.max_chunks is not None and chunks >= int(ppo.max_chunks)
+            ):
                 break
     finally:
         bar.close()

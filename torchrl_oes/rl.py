@@ -347,6 +347,14 @@ class RunRecorder:
         return point
 
     def maybe_eval(self, update: int, *, chunks: int, episodes_run: int) -> None:
+        """Evaluates every ``eval.every`` updates, or each time ``chunks`` crosses a multiple of
+        ``eval.every_chunks`` when that is set (the comparison's schedule in env steps)."""
+        every_chunks = self.cfg.eval.get("every_chunks", None)
+        if every_chunks:
+            last = self.curve[-1]["chunks"] if self.curve else 0
+            if chunks // int(every_chunks) > last // int(every_chunks):
+                self.eval_point(update, chunks=chunks, episodes_run=episodes_run)
+            return
         every = int(self.cfg.eval.every)
         if every and update % every == 0:
             self.eval_point(update, chunks=chunks, episodes_run=episodes_run)
@@ -364,7 +372,8 @@ class RunRecorder:
             self.final["adapted"] = self._evaluate(self.eval_policy, n, f"{self.method} ({updates} updates)")
         self.eval_env.close()
         self.eval_time += time.perf_counter() - t0
-        if ev.every and (not self.curve or self.curve[-1]["update"] != updates) and self.final:
+        scheduled = ev.every or ev.get("every_chunks", None)
+        if scheduled and (not self.curve or self.curve[-1]["update"] != updates) and self.final:
             self.curve.append({"update": updates, "chunks": chunks, "episodes": episodes_run,
                                "train_s": train_s,
                                **{k: v.to_dict(episodes=False) for k, v in self.final.items()}})

@@ -47,10 +47,12 @@ grpo:
   adv_eps: 1.0e-6              # std floor of the group normalization; all-equal groups get advantage 0
   actor_lr: 1.0e-5             # Adam lr of the velocity net (and log sigma); same as Online-ES's lr
   grad_clip: 1.0               # max gradient norm; null disables
+  max_chunks: null             # stop once this many chunk steps were collected (an env-step budget); null: iterations only
   seed: 0                      # seeds the policy's noise, the envs and the group scene order
 
 eval:
   every: 10                    # evaluate adapted + baseline every this many iterations (0: only before/after)
+  every_chunks: null           # evaluate each time this many more chunk steps were collected (overrides every)
   episodes: 40                 # episodes per point of the curve
   final_episodes: 200          # episodes of the final before/after evaluation (per policy)
   num_envs: 2                  # evaluation envs
