@@ -374,3 +374,24 @@ def test_training_env_truncates_at_the_time_limit_and_gae_bootstraps_there():
     GAE(gamma=0.5, lmbda=1.0, value_network=critic, average_gae=False)(data)
     # truncation: A = r + 0.5 V(next) - V = -0.5 (bootstrapped); termination would give -1
     assert data["advantage"][..., 1, 0].item() == pytest.approx(-0.5)
+
+
+def test_compare_benchmark_smoke(caches, tmp_path):
+    spec = importlib.util.spec_from_file_location("compare", ROOT / "benchmarks" / "compare.py")
+    compare = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(compare)
+    result = compare.main([
+        "--seeds", "0", "--scenes", "fixed", "--budget-chunks", "20", "--evals", "1",
+        "--eval-episodes", "1", "--final-episodes", "1", "--num-envs", "1", "--out", str(tmp_path),
+        "--sft", f"demos.cache_dir={caches / 'demos'}", f"cache.dir={caches / 'sft'}",
+        "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
+        "logger.backend=none", "logger.progress=false", "env.max_episode_steps=40",
+        "--oes", "oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=3",
+        "--ppo", "ppo.chunks_per_iteration=10", "ppo.minibatch_size=5",
+        "--grpo", "grpo.group_size=2", "grpo.groups_per_iteration=1",
+    ])
+    agg = result["aggregate"]["fixed"]
+    assert set(agg) == {"sft", "oes", "ppo", "grpo"}
+    assert agg["ppo"]["chunks_used"] == [20] and agg["grpo"]["chunks_used"][0] >= 20
+    assert "SFT-only" in result["table"] and Path(result["plot"]).is_file()
+    assert (tmp_path / "results.json").is_file() and (tmp_path / "table.txt").is_file()

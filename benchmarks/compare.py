@@ -1,0 +1,320 @@
+"""SFT-only vs Online-ES vs PPO vs GRPO on the same flow policy, in one run.
+
+Every method starts from the same SFT checkpoint (one ``sft`` config, so one cache entry of
+:func:`torchrl_oes.sft.load_or_train_sft`), trains on the same scenes (a fixed scene and the
+50-scene pool) with the same env-step budget (chunk steps; one chunk = ``H`` env steps) for each
+seed, and is evaluated the same way: the deterministic flow policy with the fine-tuned weights,
+with :func:`~torchrl_oes.evaluation.evaluate_policy` at eval seed ``eval_seed + seed``, which
+the SFT baseline ("SFT-only") gets too.
+
+Outputs, under ``--out``: ``results.json`` (every run's summary and the aggregates), a printed
+table (``table.txt``): final ``success_once`` pooled over seeds with its 95% Wilson interval and
+the per-seed values, and the env steps / training wall time to ``--target`` success (the first
+evaluation point at or above it; median over the seeds that reached it, "not reached" otherwise);
+``compare.png``: success vs env steps and vs training wall clock, one row per scene setting.
+
+    python benchmarks/compare.py                       # small default (see below)
+    python benchmarks/compare.py --seeds 0 1 2 --scenes fixed pool --budget-chunks 6000 \\
+        --eval-episodes 50 --final-episodes 200         # bigger: the recipes' default budget
+    python benchmarks/compare.py --methods ppo grpo --scenes fixed --seeds 0   # a subset
+    python benchmarks/compare.py --sft train.steps=4000 demos.num_demos=40     # another SFT start
+
+Budget: PPO gets ``ceil(budget / chunks_per_iteration)`` iterations; GRPO stops once it has
+collected ``budget`` chunks (``grpo.max_chunks``); Online-ES has no chunk budget in its loop, so it
+gets ``oes.num_updates = max(1, budget // (omega_size * chunks_per_episode))`` updates and its
+actual chunk count is reported next to the others'. Online-ES's curve points carry the update
+index only: their env steps and wall time are estimated from its per-update episode counts and
+its total chunk count / training time (marked ``≈`` in the table). Sizes of the default:
+3 seeds x 2 scene settings x 3 methods, ``--budget-chunks 600``, 2 evaluation points of 20 episodes
+plus a final 50 — sized for 2 CPU cores; scale ``--budget-chunks`` and the episode counts up for
+conclusive numbers (the default's intervals are wide).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = ROOT / "recipes" / "config"
+METHODS = {"oes": "Online-ES", "ppo": "PPO", "grpo": "GRPO"}
+
+
+def _recipe(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _compose(config_name: str, overrides: list[str]):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name=config_name, overrides=overrides)
+
+
+def run_config(method: str, args, *, seed: int, scenes: str, run_dir: Path):
+    """The Hydra config of one run: the recipe's defaults + the comparison's shared settings."""
+    budget, evals = int(args.budget_chunks), max(1, int(args.evals))
+    common = [
+        f"env.num_envs={args.num_envs}", f"env.parallel={str(args.parallel).lower()}",
+        f"env.scenes.mode={scenes}", f"eval.episodes={args.eval_episodes}",
+        f"eval.final_episodes={args.final_episodes}", f"eval.num_envs={args.eval_num_envs}",
+        f"eval.seed={args.eval_seed + seed}", "logger.backend=csv",
+        f"logger.progress={str(args.progress).lower()}", f"run_dir={run_dir}",
+        *[f"sft.{o}" for o in args.sft],
+    ]
+    if method == "oes":
+        cfg = _compose("oes_maniskill", common + list(args.oes))  # read what the budget needs
+        cpe = -(-int(cfg.env.max_episode_steps) // int(cfg.sft.policy.chunk_size))
+        updates = max(1, budget // (int(cfg.oes.omega_size) * cpe))
+        extra = [f"oes.seed={seed}", f"oes.num_updates={updates}",
+                 f"eval.every={max(1, updates // evals)}"]
+        return _compose("oes_maniskill", common + extra + list(args.oes))
+    if method == "ppo":
+        cfg = _compose("ppo_maniskill", common + list(args.ppo))
+        per_iter = int(cfg.ppo.chunks_per_iteration)
+        extra = [f"ppo.seed={seed}", f"ppo.iterations={-(-budget // per_iter)}",
+                 f"ppo.max_chunks={budget}", f"eval.every_chunks={max(1, budget // evals)}"]
+        return _compose("ppo_maniskill", common + extra + list(args.ppo))
+    if method == "grpo":
+        extra = [f"grpo.seed={seed}", f"grpo.iterations={budget}", f"grpo.max_chunks={budget}",
+                 f"eval.every_chunks={max(1, budget // evals)}"]
+        return _compose("grpo_maniskill", common + extra + list(args.grpo))
+    raise ValueError(f"unknown method {method!r}; choose from {sorted(METHODS)}.")
+
+
+def run_one(method: str, cfg, run_dir: Path) -> dict:
+    if method == "oes":
+        from torchrl_oes.online_es import run_online_es
+
+        return run_online_es(cfg, run_dir=run_dir)
+    if method == "ppo":
+        return _recipe("ppo_maniskill").run_ppo(cfg, run_dir=run_dir)
+    return _recipe("grpo_maniskill").run_grpo(cfg, run_dir=run_dir)
+
+
+def curve_xy(summary: dict) -> tuple[list[dict], bool]:
+    """Curve points with ``chunks`` and ``train_s``; estimated (second value True) when absent.
+
+    The Online-ES loop records the update index only: chunks at update ``u`` are estimated as
+    ``total_chunks * episodes(u) / total_episodes`` and the wall time as ``train_s * u / updates``.
+    """
+    curve = summary.get("curve", [])
+    if all("chunks" in p and "train_s" in p for p in curve):
+        return curve, False
+    episodes_at = {0: 0}
+    for row in summary.get("train_stats", []):
+        episodes_at[int(row["update"])] = int(row.get("episodes", 0))
+    total_eps = max(1, int(summary.get("episodes", 0)))
+    updates = max(1, int(summary.get("updates", 0)))
+    train_s = float(summary.get("time", {}).get("train_s", 0.0))
+    out = []
+    for p in curve:
+        u = int(p["update"])
+        eps = episodes_at.get(u, summary.get("episodes", 0) if u >= updates else 0)
+        out.append({**p, "chunks": round(summary.get("chunks", 0) * eps / total_eps),
+                    "train_s": train_s * min(u, updates) / updates})
+    return out, True
+
+
+def sft_fingerprint(path: str | Path) -> str:
+    """A hash of a checkpoint's weights and normalization (same start = same fingerprint)."""
+    import hashlib
+
+    state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+    digest = hashlib.sha256()
+    for key in sorted(state):
+        digest.update(key.encode())
+        digest.update(state[key].contiguous().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+def _wilson(k: int, n: int) -> tuple[float, float]:
+    from torchrl_oes.evaluation import wilson_interval
+
+    return wilson_interval(k, n)
+
+
+def aggregate(runs: dict, target: float, chunk_size: int) -> dict:
+    """Per (scenes, method): pooled final success + CI, per-seed values, time to ``target``."""
+    out: dict = {}
+    for scenes, by_method in runs.items():
+        for method, by_seed in by_method.items():
+            finals, reach_chunks, reach_s, chunks_used, estimated = [], [], [], [], False
+            for summary in by_seed.values():
+                res = summary["final"]["baseline" if method == "sft" else "adapted"]
+                finals.append((res["num_success_once"], res["num_episodes"]))
+                if method == "sft":
+                    continue
+                chunks_used.append(int(summary.get("chunks", 0)))
+                curve, est = curve_xy(summary)
+                estimated |= est
+                hit = next((p for p in curve if p["adapted"]["success_once"] >= target), None)
+                if hit is not None:
+                    reach_chunks.append(hit["chunks"])
+                    reach_s.append(hit["train_s"])
+            k, n = sum(f[0] for f in finals), sum(f[1] for f in finals)
+            out.setdefault(scenes, {})[method] = {
+                "success_once": k / n if n else float("nan"), "ci": _wilson(k, n) if n else None,
+                "per_seed": [f[0] / f[1] for f in finals if f[1]], "episodes": n,
+                "reached": len(reach_chunks), "seeds": len(finals),
+                "env_steps_to_target": statistics.median(reach_chunks) * chunk_size if reach_chunks else None,
+                "train_s_to_target": statistics.median(reach_s) if reach_s else None,
+                "chunks_used": chunks_used, "x_estimated": estimated,
+            }
+    return out
+
+
+def format_table(agg: dict, target: float, budget: int, chunk_size: int) -> str:
+    lines = [f"budget: {budget} chunk steps (<= {budget * chunk_size} env steps) per run; "
+             f"success_once pooled over seeds (95% Wilson CI); time to {target:.0%} = first "
+             "evaluation point at or above it (median over the seeds that reached it)"]
+    head = (f"{'scenes':8s}{'method':11s}{'success':>9s}{'95% CI':>17s}  {'per seed':22s}"
+            f"{'env steps to target':>21s}{'train s to target':>19s}{'chunks used':>16s}")
+    lines.append(head)
+    names = {"sft": "SFT-only", **METHODS}
+    for scenes, by_method in agg.items():
+        for method, a in by_method.items():
+            ci = f"[{a['ci'][0]:.3f}, {a['ci'][1]:.3f}]" if a["ci"] else "-"
+            seeds = " ".join(f"{v:.2f}" for v in a["per_seed"])
+            if method == "sft":
+                steps = secs = "(no training)"
+                used = "-"
+            elif a["reached"]:
+                mark = "≈" if a["x_estimated"] else ""
+                tag = f" ({a['reached']}/{a['seeds']})" if a["reached"] < a["seeds"] else ""
+                steps = f"{mark}{a['env_steps_to_target']:.0f}{tag}"
+                secs = f"{mark}{a['train_s_to_target']:.0f}{tag}"
+                used = ",".join(str(c) for c in a["chunks_used"])
+            else:
+                steps = secs = "not reached"
+                used = ",".join(str(c) for c in a["chunks_used"])
+            lines.append(f"{scenes:8s}{names[method]:11s}{a['success_once']:9.3f}{ci:>17s}  "
+                         f"{seeds:22s}{steps:>21s}{secs:>19s}{used:>16s}")
+    if any(a["x_estimated"] for m in agg.values() for a in m.values()):
+        lines.append("≈: Online-ES curve points carry the update index only; env steps / wall "
+                     "time estimated from its per-update episode counts (see the module docstring).")
+    return "\n".join(lines)
+
+
+def plot(runs: dict, path: Path, chunk_size: int) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colors = {"oes": "tab:blue", "ppo": "tab:orange", "grpo": "tab:green"}
+    rows = list(runs)
+    fig, axes = plt.subplots(len(rows), 2, figsize=(11, 3.8 * len(rows)), squeeze=False)
+    for r, scenes in enumerate(rows):
+        sft_rates = [s["final"]["baseline"]["success_once"]
+                     for m, by_seed in runs[scenes].items() if m == "sft" for s in by_seed.values()]
+        for c, (x_key, label) in enumerate((("chunks", "env steps"), ("train_s", "training wall clock (s)"))):
+            ax = axes[r][c]
+            for method, by_seed in runs[scenes].items():
+                if method == "sft":
+                    continue
+                for i, summary in enumerate(by_seed.values()):
+                    curve, _ = curve_xy(summary)
+                    xs = [p[x_key] * (chunk_size if x_key == "chunks" else 1) for p in curve]
+                    ys = [p["adapted"]["success_once"] for p in curve]
+                    ax.plot(xs, ys, marker="o", ms=3, color=colors[method], alpha=0.8,
+                            label=METHODS[method] if i == 0 else None)
+            if sft_rates:
+                ax.axhline(statistics.mean(sft_rates), color="tab:gray", ls="--", label="SFT-only")
+            ax.set_xlabel(label)
+            ax.set_ylabel("success_once")
+            ax.set_ylim(-0.02, 1.02)
+            ax.set_title(f"{scenes} scene(s)")
+            ax.grid(alpha=0.3)
+            ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--scenes", nargs="+", default=["fixed", "pool"], choices=["fixed", "pool", "random"])
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--budget-chunks", type=int, default=600, help="chunk steps per run (all methods)")
+    p.add_argument("--evals", type=int, default=2, help="evaluation points along the budget (besides 0)")
+    p.add_argument("--eval-episodes", type=int, default=20, help="episodes per curve point (per policy)")
+    p.add_argument("--final-episodes", type=int, default=50, help="final episodes (per policy)")
+    p.add_argument("--eval-seed", type=int, default=123, help="evaluation seed is this + the run seed")
+    p.add_argument("--num-envs", type=int, default=2, help="training envs")
+    p.add_argument("--eval-num-envs", type=int, default=1, help="evaluation envs")
+    p.add_argument("--parallel", action="store_true", help="ParallelEnv workers (default SerialEnv)")
+    p.add_argument("--target", type=float, default=0.9, help="success level for the time-to-target columns")
+    p.add_argument("--sft", nargs="*", default=[], help="overrides of the shared sft section (KEY=VALUE)")
+    p.add_argument("--oes", nargs="*", default=[], help="extra Hydra overrides for Online-ES")
+    p.add_argument("--ppo", nargs="*", default=[], help="extra Hydra overrides for PPO")
+    p.add_argument("--grpo", nargs="*", default=[], help="extra Hydra overrides for GRPO")
+    p.add_argument("--progress", action="store_true", help="tqdm bars")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/compare/<time>)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parser().parse_args(argv)
+    torch.set_num_threads(1)
+    out = args.out or ROOT / "outputs" / "compare" / time.strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    # the shared start: train (or find in the cache) the SFT checkpoint once, before any run
+    from torchrl_oes.sft import load_or_train_sft
+
+    first = run_config(args.methods[0], args, seed=args.seeds[0], scenes=args.scenes[0],
+                       run_dir=out / "sft")
+    _, sft_path, _ = load_or_train_sft(first.sft, run_dir=out / "sft")
+    start = sft_fingerprint(sft_path)
+    print(f"SFT checkpoint: {sft_path} (weights {start})", flush=True)
+    runs: dict = {}
+    chunk_size = None
+    for scenes in args.scenes:
+        for seed in args.seeds:
+            for method in args.methods:
+                run_dir = out / scenes / f"seed{seed}" / method
+                cfg = run_config(method, args, seed=seed, scenes=scenes, run_dir=run_dir)
+                chunk_size = int(cfg.sft.policy.chunk_size)
+                t = time.perf_counter()
+                summary = run_one(method, cfg, run_dir)
+                print(f"[{time.perf_counter() - t0:7.0f}s] {scenes} seed {seed} {METHODS[method]}: "
+                      f"{summary['final'].get('adapted', {}).get('success_once', float('nan')):.3f} "
+                      f"(SFT {summary['final'].get('baseline', {}).get('success_once', float('nan')):.3f}), "
+                      f"{summary['chunks']} chunks, {time.perf_counter() - t:.0f}s", flush=True)
+                if sft_fingerprint(summary["sft_checkpoint"]) != start:
+                    raise RuntimeError(f"{method} started from another SFT checkpoint: "
+                                       f"{summary['sft_checkpoint']} (expected {sft_path}).")
+                runs.setdefault(scenes, {}).setdefault(method, {})[seed] = summary
+                # SFT-only: the baseline of the first method at this seed (same eval seed for all)
+                runs[scenes].setdefault("sft", {}).setdefault(seed, summary)
+    runs = {s: {"sft": m.pop("sft"), **m} for s, m in runs.items()}
+    agg = aggregate(runs, float(args.target), chunk_size)
+    table = format_table(agg, float(args.target), int(args.budget_chunks), chunk_size)
+    fig = plot(runs, out / "compare.png", chunk_size)
+    (out / "table.txt").write_text(table + "\n")
+    result = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+              "aggregate": agg, "table": table, "plot": str(fig), "sft_checkpoint": str(sft_path),
+              "sft_fingerprint": start,
+              "wall_s": time.perf_counter() - t0,
+              "runs": {s: {m: {str(k): v for k, v in by.items()} for m, by in ms.items()}
+                       for s, ms in runs.items()}}
+    (out / "results.json").write_text(json.dumps(result, indent=1, default=str))
+    print(table)
+    print(f"plot: {fig}\nresults: {out / 'results.json'}\ntotal {result['wall_s']:.0f}s")
+    return result
+
+
+if __name__ == "__main__":
+    main()
