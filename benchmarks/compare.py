@@ -19,15 +19,20 @@ evaluation point at or above it; median over the seeds that reached it, "not rea
     python benchmarks/compare.py --methods ppo grpo --scenes fixed --seeds 0   # a subset
     python benchmarks/compare.py --sft train.steps=4000 demos.num_demos=40     # another SFT start
 
-Budget: PPO gets ``ceil(budget / chunks_per_iteration)`` iterations; GRPO stops once it has
-collected ``budget`` chunks (``grpo.max_chunks``); Online-ES has no chunk budget in its loop, so it
-gets ``oes.num_updates = max(1, budget // (omega_size * chunks_per_episode))`` updates and its
-actual chunk count is reported next to the others'. Online-ES's curve points carry the update
-index only: their env steps and wall time are estimated from its per-update episode counts and
-its total chunk count / training time (marked ``≈`` in the table). Sizes of the default:
-3 seeds x 2 scene settings x 3 methods, ``--budget-chunks 600``, 2 evaluation points of 20 episodes
-plus a final 50 — sized for 2 CPU cores; scale ``--budget-chunks`` and the episode counts up for
-conclusive numbers (the default's intervals are wide).
+Budget: PPO gets whole iterations of about ``ppo.chunks_per_iteration`` chunks that fit the budget;
+GRPO stops after the iteration that reaches it (``grpo.max_chunks``: overshoot < one iteration of
+``G * groups_per_iteration`` episodes); Online-ES has no chunk budget in its loop, so it gets
+``oes.num_updates = max(1, budget // (omega_size * chunks_per_episode))`` updates. The chunks each
+run used are in the table. Online-ES's curve points carry the update index only: their env steps
+and wall time are estimated from its per-update episode counts and its total chunks / training
+time (marked ``≈``; its training time is corrected for the update-0 evaluation it subtracts).
+
+The default: 3 seeds x 2 scene settings x 3 methods, ``--budget-chunks 600`` (4800 env steps),
+curve points at 0, 300 and 600 chunks of 16 episodes per policy, a final 40 per policy. Sized for
+2 CPU cores from measured rates (~0.5 s per evaluation episode and ~0.05 s per training chunk on 2
+cores shared with other jobs: ~2 min per run, ~35 min in all); the default has not been run end
+to end. Its intervals are wide (40 episodes: +-0.1 around 0.8): scale ``--budget-chunks`` and the
+episode counts up for conclusive numbers.
 """
 from __future__ import annotations
 
@@ -80,9 +85,14 @@ def run_config(method: str, args, *, seed: int, scenes: str, run_dir: Path):
         return _compose("oes_maniskill", common + extra + list(args.oes))
     if method == "ppo":
         cfg = _compose("ppo_maniskill", common + list(args.ppo))
-        per_iter = int(cfg.ppo.chunks_per_iteration)
-        extra = [f"ppo.seed={seed}", f"ppo.iterations={-(-budget // per_iter)}",
-                 f"ppo.max_chunks={budget}", f"eval.every_chunks={max(1, budget // evals)}"]
+        # whole iterations that fit the budget: about chunks_per_iteration each, a multiple of
+        # num_envs, iterations * chunks_per_iteration <= budget
+        iterations = max(1, round(budget / int(cfg.ppo.chunks_per_iteration)))
+        n = int(args.num_envs)
+        per_iter = max(n, budget // iterations // n * n)
+        extra = [f"ppo.seed={seed}", f"ppo.iterations={iterations}",
+                 f"ppo.chunks_per_iteration={per_iter}", f"ppo.max_chunks={budget}",
+                 f"eval.every_chunks={max(1, budget // evals)}"]
         return _compose("ppo_maniskill", common + extra + list(args.ppo))
     if method == "grpo":
         extra = [f"grpo.seed={seed}", f"grpo.iterations={budget}", f"grpo.max_chunks={budget}",
@@ -116,6 +126,10 @@ def curve_xy(summary: dict) -> tuple[list[dict], bool]:
     total_eps = max(1, int(summary.get("episodes", 0)))
     updates = max(1, int(summary.get("updates", 0)))
     train_s = float(summary.get("time", {}).get("train_s", 0.0))
+    if curve and int(curve[0]["update"]) == 0:
+        # run_online_es subtracts its update-0 evaluation (which ran before its training clock
+        # started) from train_s; add it back (its two evaluations' wall times)
+        train_s += sum(float(curve[0][k].get("wall_time_s", 0.0)) for k in ("adapted", "baseline"))
     out = []
     for p in curve:
         u = int(p["update"])
@@ -249,8 +263,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     p.add_argument("--budget-chunks", type=int, default=600, help="chunk steps per run (all methods)")
     p.add_argument("--evals", type=int, default=2, help="evaluation points along the budget (besides 0)")
-    p.add_argument("--eval-episodes", type=int, default=20, help="episodes per curve point (per policy)")
-    p.add_argument("--final-episodes", type=int, default=50, help="final episodes (per policy)")
+    p.add_argument("--eval-episodes", type=int, default=16, help="episodes per curve point (per policy)")
+    p.add_argument("--final-episodes", type=int, default=40, help="final episodes (per policy)")
     p.add_argument("--eval-seed", type=int, default=123, help="evaluation seed is this + the run seed")
     p.add_argument("--num-envs", type=int, default=2, help="training envs")
     p.add_argument("--eval-num-envs", type=int, default=1, help="evaluation envs")

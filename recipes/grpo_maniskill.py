@@ -167,7 +167,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             rb.extend(batch)
             minibatches = -(-batch.numel() // int(grpo.minibatch_size))
             metrics: dict[str, list[float]] = {}
-            first_ratio = None
+            first_ratio, stopped_early = None, False
             for _ in range(int(grpo.epochs)):
                 for _ in range(minibatches):
                     out = loss_fn(rb.sample())
@@ -182,9 +182,14 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                         first_ratio = float(out["mean_ratio"])
                     for k, v in out.items():
                         metrics.setdefault(k, []).append(float(v.detach().float().mean()))
+                    if grpo.target_kl is not None and float(out["kl_approx"]) > float(grpo.target_kl):
+                        stopped_early = True
+                        break
+                if stopped_early:
+                    break
             row = {k: sum(v) / len(v) for k, v in metrics.items()}
             row.update(iteration=iteration, updates=updates, chunks=chunks_run,
-                       episodes=episodes_run, first_mean_ratio=first_ratio,
+                       episodes=episodes_run, first_mean_ratio=first_ratio, kl_stop=stopped_early,
                        batch_success_rate=info["successes"] / info["episodes"],
                        batch_return_mean=info["return_mean"], groups=info["groups"],
                        groups_without_signal=info["groups_without_signal"],

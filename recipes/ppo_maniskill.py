@@ -124,7 +124,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             rb.empty()
             rb.extend(data.reshape(-1))
             metrics: dict[str, list[float]] = {}
-            first_ratio = None
+            first_ratio, stopped_early = None, False
             for _ in range(int(ppo.epochs)):
                 for _ in range(minibatches):
                     out = loss_fn(rb.sample())
@@ -139,10 +139,15 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                         first_ratio = float(out["mean_ratio"])
                     for k, v in out.items():
                         metrics.setdefault(k, []).append(float(v.detach().float().mean()))
+                    if ppo.target_kl is not None and float(out["kl_approx"]) > float(ppo.target_kl):
+                        stopped_early = True
+                        break
+                if stopped_early:
+                    break
             collector.update_policy_weights_()
             row = {k: sum(v) / len(v) for k, v in metrics.items()}
             row.update(iteration=iteration, updates=updates, chunks=chunks, episodes=episodes_run,
-                       first_mean_ratio=first_ratio, batch_episodes=episodes,
+                       first_mean_ratio=first_ratio, kl_stop=stopped_early, batch_episodes=episodes,
                        batch_success_rate=successes / episodes if episodes else float("nan"),
                        reward_per_chunk=float(data["next", "reward"].mean()),
                        sigma_mean=float(policy.sigma.detach().mean()),

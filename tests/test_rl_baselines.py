@@ -326,7 +326,7 @@ def _check_summary(summary, run, method):
 def test_ppo_recipe_runs(caches, tmp_path):
     cfg = _cfg("ppo_maniskill", caches, "env.num_envs=2", "env.reward_mode=normalized_dense",
                "ppo.iterations=2", "ppo.chunks_per_iteration=10", "ppo.epochs=2",
-               "ppo.minibatch_size=5", "ppo.actor_lr=1e-4")
+               "ppo.minibatch_size=5", "ppo.actor_lr=1e-4", "ppo.target_kl=null")
     summary = _recipe("ppo_maniskill").run_ppo(cfg, run_dir=tmp_path / "run")
     _check_summary(summary, tmp_path / "run", "PPO")
     first = summary["train_stats"][0]

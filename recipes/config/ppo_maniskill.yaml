@@ -28,9 +28,11 @@ env:
     order: random              # pool order: random or cycle
 
 sde:                           # the stochastic denoising chain (torchrl_oes.modules.FlowSDEActor)
-  sigma: 0.05                  # per-step noise std sigma_k (normalized action units); one value or K values.
-                               # 0.05 moves the executed chunk by ~0.06 rms from the ODE chunk of the same z
-                               # (measured on the SFT policy), the scale of Online-ES's sigma=0.05
+  sigma: 0.1                   # per-step noise std sigma_k (normalized action units); one value or K values.
+                               # Measured on the SFT policy: the executed chunk moves ~1.2 sigma rms from the ODE
+                               # chunk of the same z (0.05 -> 0.06, the scale of Online-ES's sigma=0.05); but at
+                               # 0.05 the chain log-prob (K*H*A = 320 dims) is so sharp that one Adam step at
+                               # lr 1e-5 gives KL 0.5 / 67% clipped; KL scales ~ 1/sigma^2, hence 0.1
   learn_sigma: false           # Flow-Noise: learn log sigma_k (a [K] parameter) instead of fixing it
   sigma_min: 1.0e-3            # clamp of a learned sigma
   sigma_max: 0.5
@@ -50,7 +52,9 @@ ppo:
   loss_critic_type: l2         # l2, l1 or smooth_l1
   critic_hidden: 256           # critic MLP width
   critic_depth: 2              # critic MLP hidden layers
-  actor_lr: 1.0e-5             # Adam lr of the velocity net (and of log sigma); same as Online-ES's lr
+  actor_lr: 1.0e-6             # Adam lr of the velocity net (and log sigma). Measured at sigma=0.1, 8 steps:
+                               # 1e-6 -> KL 0.02 (19% clipped), 3e-6 -> 0.08 (66%), 1e-5 -> 0.37 (92%)
+  target_kl: 0.05              # stop the iteration's epochs once a minibatch's kl_approx exceeds this; null: never
   critic_lr: 1.0e-3            # Adam lr of the critic
   grad_clip: 1.0               # max gradient norm (policy and critic together); null disables
   max_chunks: null             # stop once this many chunk steps were collected (an env-step budget); null: iterations only
