@@ -6,11 +6,21 @@
 #   python recipes/sft_maniskill.py train.steps=200 eval.final_episodes=20   # a quick run
 #
 # The default is a deliberately IMPERFECT baseline (the starting point Online-ES should improve):
-# few demos and few SFT steps. For a strong policy, give it more data and more steps, e.g.
-#   python recipes/sft_maniskill.py demos.num_demos=100 train.steps=10000 policy.mlp.hidden=512
-# (measured before this recipe existed: 40 demos + 3k steps already gave ~0.8 on a fixed scene;
-# see /work/shared/docs/measurements.md).
-#
+# 20 demos, 2000 SFT steps, ~3 min on 2 shared CPU cores (of which ~2.5 min is the final
+# evaluation). More data and more steps make it stronger, e.g.
+#   python recipes/sft_maniskill.py demos.num_demos=40 train.steps=6000
+#   python recipes/sft_maniskill.py demos.num_demos=100 train.steps=10000
+# Measured (PushCube-v1, pd_ee_delta_pos, H=8, K=10, MLP 256x3, horizon 100, eval seed 0,
+# success_once [95% Wilson]; fixed = scene seed 1000, random = fresh scenes):
+#   demos  steps  lr      fixed                      random                     n/setting
+#   20     1000   cosine  0.50 [0.40, 0.60]          0.49 [0.39, 0.59]          100
+#   20     2000   cosine  0.730 [0.665, 0.787]       0.605 [0.536, 0.670]       200  <- default
+#   20     2000   cosine  0.71 [0.62, 0.79]          0.61 [0.51, 0.70]          100  (train.seed=1)
+#   20     3000   cosine  0.89 [0.81, 0.94]          0.67 [0.57, 0.75]          100
+#   40     6000   cosine  0.89 [0.81, 0.94]          0.69 [0.59, 0.77]          100
+#   100    10000  cosine  0.85 [0.77, 0.91]          0.69 [0.59, 0.77]          100
+# On random scenes this setup plateaus near 0.7 with more demos/steps; the fixed scene gets to ~0.9.
+
 # The trained checkpoint is also stored at a cache path keyed by the env/demos/policy/train
 # sections (not eval/logger/cache): torchrl_oes.sft.load_or_train_sft(cfg) returns it without
 # training when it exists (the Online-ES recipe uses this).
