@@ -311,8 +311,10 @@ def main(argv: list[str] | None = None) -> dict:
                     raise RuntimeError(f"{method} started from another SFT checkpoint: "
                                        f"{summary['sft_checkpoint']} (expected {sft_path}).")
                 runs.setdefault(scenes, {}).setdefault(method, {})[seed] = summary
-                # SFT-only: the baseline of the first method at this seed (same eval seed for all)
-                runs[scenes].setdefault("sft", {}).setdefault(seed, summary)
+            # SFT-only: the baseline as PPO / GRPO evaluated it at this seed (fresh evaluation
+            # envs, reproducible); Online-ES's if it ran alone (it reuses one evaluation env)
+            source = next(m for m in ("ppo", "grpo", "oes") if m in args.methods)
+            runs[scenes].setdefault("sft", {})[seed] = runs[scenes][source][seed]
     runs = {s: {"sft": m.pop("sft"), **m} for s, m in runs.items()}
     agg = aggregate(runs, float(args.target), chunk_size)
     table = format_table(agg, float(args.target), int(args.budget_chunks), chunk_size)

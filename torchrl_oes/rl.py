@@ -262,8 +262,12 @@ class RunRecorder:
     """Logger, evaluation schedule, final table, curve and summary of one fine-tuning run.
 
     Evaluates the fine-tuned policy ``policy`` and a frozen copy of it taken at construction
-    (the SFT baseline, the no-update control) on the same evaluation env and seed, as
-    ``torchrl_oes.online_es`` does, and times training separately from evaluation.
+    (the SFT baseline, the no-update control) at the same seed, as ``torchrl_oes.online_es`` does,
+    and times training separately from evaluation. Each evaluation gets a **fresh** evaluation
+    env: on a reused ManiSkill CPU env the first episode after ``set_seed`` depends on what ran
+    before (measured: the same policy and seed gave episode returns 47.36 then 53.50 in two
+    consecutive calls on one env; a fresh env reproduces the first), so reusing one env would
+    make the baseline's numbers depend on the adapted policy's evaluations.
 
     Args:
         cfg: the recipe config (reads ``logger``, ``eval``, ``env``, ``sft``).
@@ -289,11 +293,15 @@ class RunRecorder:
                                      experiment_name=cfg.logger.exp_name)
         ev, env_cfg, sft_env = cfg.eval, cfg.env, cfg.sft.env
         self.scenes = scenes_from_cfg(env_cfg)
-        self.eval_env = make_policy_env(
-            policy, sft_env.env_id, num_envs=int(ev.num_envs), scenes=self.scenes,
-            control_mode=sft_env.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
-            sim_backend=env_cfg.sim_backend, parallel=bool(env_cfg.parallel),
-        )
+
+        def make_eval_env():
+            return make_policy_env(
+                policy, sft_env.env_id, num_envs=int(ev.num_envs), scenes=self.scenes,
+                control_mode=sft_env.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
+                sim_backend=env_cfg.sim_backend, parallel=bool(env_cfg.parallel),
+            )
+
+        self.make_eval_env = make_eval_env
         self.curve: list[dict] = []
         self.stats: list[dict] = []
         self.final: dict = {}
@@ -318,7 +326,8 @@ class RunRecorder:
         from torchrl_oes.evaluation import evaluate_policy
 
         ev = self.cfg.eval
-        return evaluate_policy(policy, self.eval_env, num_episodes=episodes, seed=int(ev.seed),
+        # a factory: evaluate_policy builds the env, runs, and closes it
+        return evaluate_policy(policy, self.make_eval_env, num_episodes=episodes, seed=int(ev.seed),
                                progress=bool(self.cfg.logger.progress), label=label)
 
     def start_training(self) -> None:
@@ -370,7 +379,6 @@ class RunRecorder:
         if n:
             self.final["baseline"] = self._evaluate(self.baseline, n, "baseline (SFT, no updates)")
             self.final["adapted"] = self._evaluate(self.eval_policy, n, f"{self.method} ({updates} updates)")
-        self.eval_env.close()
         self.eval_time += time.perf_counter() - t0
         scheduled = ev.every or ev.get("every_chunks", None)
         if scheduled and (not self.curve or self.curve[-1]["update"] != updates) and self.final:
