@@ -171,7 +171,9 @@ def aggregate(runs: dict, target: float, chunk_size: int) -> dict:
                 chunks_used.append(int(summary.get("chunks", 0)))
                 curve, est = curve_xy(summary)
                 estimated |= est
-                hit = next((p for p in curve if p["adapted"]["success_once"] >= target), None)
+                # the first point after training started (update 0 is the SFT policy itself)
+                hit = next((p for p in curve
+                            if p["update"] > 0 and p["adapted"]["success_once"] >= target), None)
                 if hit is not None:
                     reach_chunks.append(hit["chunks"])
                     reach_s.append(hit["train_s"])
@@ -190,7 +192,7 @@ def aggregate(runs: dict, target: float, chunk_size: int) -> dict:
 def format_table(agg: dict, target: float, budget: int, chunk_size: int) -> str:
     lines = [f"budget: {budget} chunk steps (<= {budget * chunk_size} env steps) per run; "
              f"success_once pooled over seeds (95% Wilson CI); time to {target:.0%} = first "
-             "evaluation point at or above it (median over the seeds that reached it)"]
+             "evaluation point after update 0 at or above it (median over the seeds that reached it)"]
     head = (f"{'scenes':8s}{'method':11s}{'success':>9s}{'95% CI':>17s}  {'per seed':22s}"
             f"{'env steps to target':>21s}{'train s to target':>19s}{'chunks used':>16s}")
     lines.append(head)
