@@ -165,15 +165,19 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     perturbation = _make_perturbation(cfg)
     env.append_transform(perturbation)
     env.set_seed(int(oes.seed))
-    eval_env = make_policy_env(
-        actor, env_id, num_envs=int(ev.num_envs), scenes=scenes, control_mode=control_mode,
-        max_episode_steps=int(env_cfg.max_episode_steps), sim_backend=env_cfg.sim_backend,
-        parallel=bool(env_cfg.parallel),
-    )
+    def make_eval_env():
+        return make_policy_env(
+            actor, env_id, num_envs=int(ev.num_envs), scenes=scenes, control_mode=control_mode,
+            max_episode_steps=int(env_cfg.max_episode_steps), sim_backend=env_cfg.sim_backend,
+            parallel=bool(env_cfg.parallel),
+        )
 
     def evaluate(policy, episodes: int, label: str):
-        # evaluation episodes are independent: no latent shared between rows
+        # A fresh eval env each time: ManiSkill's CPU sim carries state across episodes of a
+        # reused env, so the same seed would not give the same episodes. Evaluation episodes are
+        # independent: no latent shared between rows.
         mirror, policy.mirror_noise = policy.mirror_noise, False
+        eval_env = make_eval_env()
         try:
             return evaluate_policy(
                 policy, eval_env, num_episodes=episodes, seed=int(ev.seed),
@@ -181,6 +185,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             )
         finally:
             policy.mirror_noise = mirror
+            eval_env.close()
 
     # ---- 3-4. collector, replay buffer with the ratio-aware sampler, loss, optimizer
     chunks_per_episode = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
@@ -209,21 +214,25 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     def eval_point(update: int, episodes: int) -> dict:
         adapted = evaluate(actor, episodes, f"adapted@{update}")
         base = evaluate(baseline, episodes, f"baseline@{update}")
-        point = {"update": update, "adapted": adapted.to_dict(episodes=False),
+        point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
+                 "train_s": train_clock(), "adapted": adapted.to_dict(episodes=False),
                  "baseline": base.to_dict(episodes=False)}
         log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/")}, update)
         curve.append(point)
         return point
 
-    t_eval = time.perf_counter()
-    eval_time = 0.0
+    updates, episodes_run, env_chunks = 0, 0, 0
+    eval_time, t_train = 0.0, None
+
+    def train_clock() -> float:
+        """Seconds spent collecting and updating so far (evaluations excluded)."""
+        return 0.0 if t_train is None else time.perf_counter() - t_train - eval_time
+
     if ev.every:
         eval_point(0, int(ev.episodes))
-    eval_time += time.perf_counter() - t_eval
-
-    updates, episodes_run, env_chunks = 0, 0, 0
     stats: list[dict] = []
     bar = tqdm(total=int(oes.num_updates), desc="Online-ES updates", disable=not cfg.logger.progress)
+    max_chunks = oes.get("max_chunks", None)
     t_train = time.perf_counter()
     try:
         for batch in collector:
@@ -258,21 +267,24 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     eval_time += time.perf_counter() - t_eval
             if updates >= int(oes.num_updates):
                 break
+            if max_chunks is not None and env_chunks >= int(max_chunks):
+                print(f"Online-ES: chunk budget oes.max_chunks={max_chunks} reached after {updates} updates.")
+                break
     except OmegaFillTimeout as err:
         print(f"Online-ES stopped after {updates} updates: {err}")
     finally:
         bar.close()
         collector.shutdown()
-    train_time = time.perf_counter() - t_train - eval_time
+    train_time = train_clock()
 
     # ---- final before/after evaluation (same seed, same scenes) and outputs
     final = {}
     if int(ev.final_episodes):
         final["baseline"] = evaluate(baseline, int(ev.final_episodes), "baseline (SFT, no updates)")
         final["adapted"] = evaluate(actor, int(ev.final_episodes), f"Online-ES ({updates} updates)")
-    eval_env.close()
-    if ev.every and (not curve or curve[-1]["update"] != updates):
-        curve.append({"update": updates, **{k: v.to_dict(episodes=False) for k, v in final.items()}})
+    if ev.every and final and (not curve or curve[-1]["update"] != updates):
+        curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
+                      "train_s": train_time, **{k: v.to_dict(episodes=False) for k, v in final.items()}})
 
     ckpt = run_dir / "oes_actor.pt"
     actor.save_checkpoint(ckpt, extra={

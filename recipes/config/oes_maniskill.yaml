@@ -26,6 +26,7 @@ env:
 
 oes:
   num_updates: 60              # optimizer updates (one per Omega)
+  max_chunks: null             # optional budget of collected chunks (env steps of the chunked env); null = none
   omega_size: 10               # |Omega|, trajectories per update
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
   feedback: failure_aware      # failure_aware (J = +1/-1) or success_only (J = 1/0)
