@@ -725,5 +725,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def plot_success_curve(curve: list[dict], path, title: str, label: str, x: str = "update"):
+    """Success (95% Wilson band) of the adapted policy and the SFT baseline against ``x``, as a PNG.
+
+    ``curve`` holds points ``{x: ..., "adapted": EvalResult.to_dict(), "baseline": ...}``.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for name, color, lab in (("adapted", "tab:blue", label),
+                             ("baseline", "tab:gray", "SFT baseline (no updates)")):
+        pts = [p for p in curve if name in p]
+        xs = [p[x] for p in pts]
+        ax.plot(xs, [p[name]["success_once"] for p in pts], marker="o", color=color, label=lab)
+        ax.fill_between(xs, [p[name]["success_once_ci"][0] for p in pts],
+                        [p[name]["success_once_ci"][1] for p in pts], color=color, alpha=0.2)
+    ax.set_xlabel({"chunks": "env chunk steps", "update": "updates"}.get(x, x))
+    ax.set_ylabel("success rate (95% Wilson CI)")
+    ax.set_ylim(0, 1)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 if __name__ == "__main__":
     sys.exit(main())

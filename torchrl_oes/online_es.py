@@ -80,33 +80,6 @@ def _make_perturbation(cfg: DictConfig):
     return TrajectoryPerturbation(sigma_schedule=schedule, **kwargs)
 
 
-def _plot(curve: list[dict], path: Path, title: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, color in (("adapted", "tab:blue"), ("baseline", "tab:gray")):
-        xs = [p["update"] for p in curve]
-        ys = [p[name]["success_once"] for p in curve]
-        lo = [p[name]["success_once_ci"][0] for p in curve]
-        hi = [p[name]["success_once_ci"][1] for p in curve]
-        label = "Online-ES" if name == "adapted" else "SFT baseline (no updates)"
-        ax.plot(xs, ys, marker="o", color=color, label=label)
-        ax.fill_between(xs, lo, hi, color=color, alpha=0.2)
-    ax.set_xlabel("Online-ES updates")
-    ax.set_ylabel("success rate (95% Wilson CI)")
-    ax.set_ylim(0, 1)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     """Runs the whole Online-ES job described by ``cfg`` (see ``recipes/config/oes_maniskill.yaml``).
 
@@ -120,7 +93,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     from torchrl_oes.data import OmegaFillTimeout, SuccessRatioSampler
     from torchrl_oes.envs import make_maniskill_env
-    from torchrl_oes.evaluation import add_action_scaling, evaluate_policy, make_policy_env
+    from torchrl_oes.evaluation import (
+        add_action_scaling, evaluate_policy, make_policy_env, plot_success_curve,
+    )
     from torchrl_oes.objectives import OnlineESLoss
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
@@ -302,8 +277,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     table = "\n".join(lines)
     plot = None
     if curve:
-        plot = str(_plot(curve, run_dir / "success_curve.png",
-                         f"Online-ES, {env_id}, {scenes['mode']} scene"))
+        plot = str(plot_success_curve(curve, run_dir / "success_curve.png",
+                                      f"Online-ES, {env_id}, {scenes['mode']} scene", "Online-ES"))
     summary = {
         "env_id": env_id, "control_mode": control_mode, "scenes": scenes,
         "updates": updates, "episodes": episodes_run, "chunks": env_chunks,

@@ -33,6 +33,8 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_oes.evaluation import plot_success_curve
+
 __all__ = [
     "RunRecorder",
     "episode_returns",
@@ -232,32 +234,6 @@ def group_normalized_advantages(
 # --------------------------------------------------------------------------------------------- #
 # bookkeeping shared by the recipes
 # --------------------------------------------------------------------------------------------- #
-def _plot(curve: list[dict], path: Path, title: str, label: str, x: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, color, lab in (("adapted", "tab:blue", label),
-                             ("baseline", "tab:gray", "SFT baseline (no updates)")):
-        pts = [p for p in curve if name in p]
-        xs = [p[x] for p in pts]
-        ax.plot(xs, [p[name]["success_once"] for p in pts], marker="o", color=color, label=lab)
-        ax.fill_between(xs, [p[name]["success_once_ci"][0] for p in pts],
-                        [p[name]["success_once_ci"][1] for p in pts], color=color, alpha=0.2)
-    ax.set_xlabel({"chunks": "env chunk steps", "update": "updates"}.get(x, x))
-    ax.set_ylabel("success rate (95% Wilson CI)")
-    ax.set_ylim(0, 1)
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 class RunRecorder:
     """Logger, evaluation schedule, final table, curve and summary of one fine-tuning run.
 
@@ -396,7 +372,7 @@ class RunRecorder:
         table = "\n".join(lines)
         plot = None
         if self.curve:
-            plot = str(_plot(self.curve, self.run_dir / "success_curve.png",
+            plot = str(plot_success_curve(self.curve, self.run_dir / "success_curve.png",
                              f"{self.method}, {sft_env.env_id}, {self.scenes['mode']} scene",
                              self.method, x="chunks"))
         summary = {
