@@ -1,8 +1,9 @@
 """Env steps/s: (a) raw ManiSkill gym loop, (b) the TorchRL env, (c) env + TorchRL Collector.
 
-Same task, same random policy (uniform actions drawn with torch each step), same process; the
-three are interleaved over ``--repeats`` rounds and the median of each is reported, with
-ratios to (a). Targets (issue 2): (c) within 1.10x of (a)'s time on the CPU sim; on a GPU with
+Same task, same process, and the same physics: every run starts from the same scene and replays
+the same pre-drawn uniform random action sequence (a policy that indexes a table), so the three
+differ only in the stepping machinery. They are interleaved over ``--repeats`` rounds and the
+median of each is reported, with ratios to (a). Targets (issue 2): (c) within 1.10x of (a)'s time on the CPU sim; on a GPU with
 1,024 envs, (c) at >= 90% of (a)'s throughput.
 
     python benchmarks/env_throughput.py                      # CPU sim, 1 env
@@ -18,9 +19,11 @@ import gymnasium as gym
 import mani_skill.envs  # noqa: F401
 import torch
 from torchrl.collectors import Collector
-from torchrl.envs.utils import RandomPolicy
+from tensordict.nn import TensorDictModuleBase
 
-from torchrl_oes.envs import ManiSkillEnv
+from torchrl.envs import TransformedEnv
+
+from torchrl_oes.envs import ChunkedAction, ManiSkillEnv
 
 
 def sync(device):
@@ -28,41 +31,72 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def raw_loop(env, steps: int, num_envs: int, action_dim: int, device) -> float:
+class TablePolicy(TensorDictModuleBase):
+    """Replays ``actions[t]`` (uniform random, pre-drawn) whatever the observation."""
+
+    def __init__(self, actions: torch.Tensor, chunk_size: int | None = None):
+        super().__init__()
+        self.in_keys, self.out_keys = [], ["action"]
+        self.actions = actions  # [T, num_envs, action_dim]
+        self.chunk_size = chunk_size
+        self.t = 0
+
+    def forward(self, tensordict):
+        if self.chunk_size is None:
+            action = self.actions[self.t % len(self.actions)]
+            self.t += 1
+        else:  # the next H actions of the same table, as a chunk [num_envs, H, action_dim]
+            idx = torch.arange(self.t, self.t + self.chunk_size) % len(self.actions)
+            action = self.actions[idx].transpose(0, 1)
+            self.t += self.chunk_size
+        tensordict.set("action", action)
+        return tensordict
+
+
+def raw_loop(env, actions: torch.Tensor, steps: int, num_envs: int, device) -> float:
     env.reset(seed=0)
     sync(device)
     start = time.perf_counter()
-    for _ in range(steps):
-        action = torch.rand(num_envs, action_dim, device=device) * 2 - 1
-        _, _, terminated, truncated, _ = env.step(action)
+    for t in range(steps):
+        _, _, terminated, truncated, _ = env.step(actions[t % len(actions)])
         done = terminated | truncated
         if done.any():
-            env.reset(options={"env_idx": done.nonzero().view(-1)} if num_envs > 1 else None)
+            if num_envs > 1:
+                env.reset(options={"env_idx": done.nonzero().view(-1)})
+            else:
+                env.reset(seed=0)
     sync(device)
     return steps * num_envs / (time.perf_counter() - start)
 
 
 def torchrl_rollout(env, policy, steps: int) -> float:
+    policy.t = 0
     env.reset()
     sync(env.device)
     start = time.perf_counter()
-    env.rollout(steps, policy, break_when_any_done=False)
+    env.rollout(steps // (policy.chunk_size or 1), policy, break_when_any_done=False)
     sync(env.device)
     return steps * env.batch_size.numel() / (time.perf_counter() - start)
 
 
 def collector_run(make_env, policy, steps: int) -> float:
+    policy.t = 0
     env = make_env()
     frames = steps * env.batch_size.numel()
     batches = 4
-    collector = Collector(env, policy, frames_per_batch=frames // batches, total_frames=-1)
-    start = time.perf_counter()
-    for i, _ in enumerate(collector):
-        if i + 1 == batches:
-            break
+    chunk = policy.chunk_size or 1
+    # frames count collector steps (chunks); the rate below is in env steps
+    collector = Collector(env, policy, frames_per_batch=frames // (batches * chunk), total_frames=-1,
+                          auto_register_policy_transforms=False)
+    iterator = iter(collector)
+    next(iterator)  # start-up (first reset, buffer allocation) is not throughput: not timed
     sync(env.device)
-    rate = frames / (time.perf_counter() - start)
-    collector.shutdown()  # teardown (closes the env, ~0.2 s) is not throughput: not timed
+    start = time.perf_counter()
+    for _ in range(batches):
+        next(iterator)
+    sync(env.device)
+    rate = (frames // (batches * chunk)) * batches * chunk / (time.perf_counter() - start)
+    collector.shutdown()  # teardown (closes the env, ~0.2 s) is not timed either
     return rate
 
 
@@ -75,6 +109,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=400, help="steps per measurement (per env)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--max-episode-steps", type=int, default=100)
+    parser.add_argument("--chunk-size", type=int, default=None,
+                        help="(b) and (c) execute H-action chunks through ChunkedAction (TorchRL MultiAction)")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -88,21 +124,27 @@ def main() -> None:
     device = raw.unwrapped.device
     action_dim = raw.unwrapped.single_action_space.shape[-1]
     def make_env():
-        return ManiSkillEnv(args.env_id, scenes="random", **common)
+        env = ManiSkillEnv(args.env_id, scenes=0, **common)  # the scene of reset(seed=0)
+        if args.chunk_size:
+            env = TransformedEnv(env, ChunkedAction(args.chunk_size))
+        return env
 
     env = make_env()
-    policy = RandomPolicy(env.action_spec)
+    generator = torch.Generator(device="cpu").manual_seed(0)
+    actions = (torch.rand(args.steps, args.num_envs, action_dim, generator=generator) * 2 - 1).to(device)
+    policy = TablePolicy(actions, args.chunk_size)
     # warm-up
-    raw_loop(raw, 20, args.num_envs, action_dim, device)
+    raw_loop(raw, actions, 20, args.num_envs, device)
     torchrl_rollout(env, policy, 20)
 
     rates = {"a": [], "b": [], "c": []}
     for _ in range(args.repeats):
-        rates["a"].append(raw_loop(raw, args.steps, args.num_envs, action_dim, device))
+        rates["a"].append(raw_loop(raw, actions, args.steps, args.num_envs, device))
         rates["b"].append(torchrl_rollout(env, policy, args.steps))
         rates["c"].append(collector_run(make_env, policy, args.steps))
     med = {k: statistics.median(v) for k, v in rates.items()}
     print(f"{args.env_id} {args.control_mode} num_envs={args.num_envs} backend={args.sim_backend} "
+          f"chunk_size={args.chunk_size} "
           f"device={device} steps={args.steps} repeats={args.repeats}")
     print(f"{'':28s}{'env steps/s':>12s}{'time ratio to (a)':>20s}{'throughput vs (a)':>20s}")
     names = {"a": "(a) raw ManiSkill loop", "b": "(b) TorchRL ManiSkillEnv", "c": "(c) env + Collector"}
