@@ -187,11 +187,11 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     curve: list[dict] = []
 
     def eval_point(update: int, episodes: int) -> dict:
+        point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
+                 "train_s": train_clock()}  # read before this point's evaluations run
         adapted = evaluate(actor, episodes, f"adapted@{update}")
         base = evaluate(baseline, episodes, f"baseline@{update}")
-        point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
-                 "train_s": train_clock(), "adapted": adapted.to_dict(episodes=False),
-                 "baseline": base.to_dict(episodes=False)}
+        point.update(adapted=adapted.to_dict(episodes=False), baseline=base.to_dict(episodes=False))
         log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/")}, update)
         curve.append(point)
         return point

@@ -39,13 +39,14 @@ oes:
   smoothing: null              # null, poly or spline: refit the perturbed chunk (real robots)
   mirrored: false              # antithetic pairs (+eps / -eps on env pairs sharing scene and z)
   optimizer: adam              # adam or sgd
-  lr: 1.0e-5                   # learning rate (Adam steps are sign-like: keep it small)
+  lr: 1.0e-6                   # learning rate. Adam's steps are sign-like: 1e-5 lost 0.66 -> 0.42 in 60
+                               # updates here, 1e-6 gained 0.645 -> 0.740 (README); SGD 3e-4 collapsed
   grad_clip: null              # max gradient norm; null disables
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
 
 eval:
   every: 20                    # evaluate adapted + baseline every this many updates (0: only before/after)
-  episodes: 40                 # episodes per point of the curve
+  episodes: 50                 # episodes per point of the curve
   final_episodes: 200          # episodes of the final before/after evaluation (per policy)
   num_envs: 2                  # evaluation envs
   seed: 123                    # evaluation seed (same for adapted and baseline at each point)
