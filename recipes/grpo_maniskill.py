@@ -70,7 +70,8 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from tqdm.auto import tqdm
 
     from torchrl_oes.rl import (
-        RunRecorder, episode_returns, group_ids_for_rollout, group_normalized_advantages,
+        RunRecorder, clipped_policy_epochs, episode_returns, group_ids_for_rollout,
+        group_normalized_advantages,
         group_scene_config, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
         valid_steps,
     )
@@ -166,28 +167,11 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                               batch_size=min(int(grpo.minibatch_size), batch.numel()))
             rb.extend(batch)
             minibatches = -(-batch.numel() // int(grpo.minibatch_size))
-            metrics: dict[str, list[float]] = {}
-            first_ratio, stopped_early = None, False
-            for _ in range(int(grpo.epochs)):
-                for _ in range(minibatches):
-                    out = loss_fn(rb.sample())
-                    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-                    optim.zero_grad()
-                    loss.backward()
-                    if grpo.grad_clip is not None:
-                        torch.nn.utils.clip_grad_norm_(params, float(grpo.grad_clip))
-                    optim.step()
-                    updates += 1
-                    if first_ratio is None:
-                        first_ratio = float(out["mean_ratio"])
-                    for k, v in out.items():
-                        metrics.setdefault(k, []).append(float(v.detach().float().mean()))
-                    if grpo.target_kl is not None and float(out["kl_approx"]) > float(grpo.target_kl):
-                        stopped_early = True
-                        break
-                if stopped_early:
-                    break
-            row = {k: sum(v) / len(v) for k, v in metrics.items()}
+            row, steps, first_ratio, stopped_early = clipped_policy_epochs(
+                loss_fn, rb, optim, params, epochs=grpo.epochs, minibatches=minibatches,
+                grad_clip=grpo.grad_clip, target_kl=grpo.target_kl,
+            )
+            updates += steps
             row.update(iteration=iteration, updates=updates, chunks=chunks_run,
                        episodes=episodes_run, first_mean_ratio=first_ratio, kl_stop=stopped_early,
                        batch_success_rate=info["successes"] / info["episodes"],

@@ -65,7 +65,8 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from tqdm.auto import tqdm
 
     from torchrl_oes.rl import (
-        RunRecorder, make_critic, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
+        RunRecorder, clipped_policy_epochs, make_critic, make_optimizer, make_sde_actor,
+        make_train_env, scenes_from_cfg,
     )
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
@@ -123,29 +124,12 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 advantage(data)  # [num_envs, T]: time is the last batch dim
             rb.empty()
             rb.extend(data.reshape(-1))
-            metrics: dict[str, list[float]] = {}
-            first_ratio, stopped_early = None, False
-            for _ in range(int(ppo.epochs)):
-                for _ in range(minibatches):
-                    out = loss_fn(rb.sample())
-                    loss = sum(v for k, v in out.items() if k.startswith("loss_"))
-                    optim.zero_grad()
-                    loss.backward()
-                    if ppo.grad_clip is not None:
-                        torch.nn.utils.clip_grad_norm_(params, float(ppo.grad_clip))
-                    optim.step()
-                    updates += 1
-                    if first_ratio is None:
-                        first_ratio = float(out["mean_ratio"])
-                    for k, v in out.items():
-                        metrics.setdefault(k, []).append(float(v.detach().float().mean()))
-                    if ppo.target_kl is not None and float(out["kl_approx"]) > float(ppo.target_kl):
-                        stopped_early = True
-                        break
-                if stopped_early:
-                    break
+            row, steps, first_ratio, stopped_early = clipped_policy_epochs(
+                loss_fn, rb, optim, params, epochs=ppo.epochs, minibatches=minibatches,
+                grad_clip=ppo.grad_clip, target_kl=ppo.target_kl,
+            )
+            updates += steps
             collector.update_policy_weights_()
-            row = {k: sum(v) / len(v) for k, v in metrics.items()}
             row.update(iteration=iteration, updates=updates, chunks=chunks, episodes=episodes_run,
                        first_mean_ratio=first_ratio, kl_stop=stopped_early, batch_episodes=episodes,
                        batch_success_rate=successes / episodes if episodes else float("nan"),

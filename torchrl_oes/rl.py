@@ -234,6 +234,39 @@ def group_normalized_advantages(
 # --------------------------------------------------------------------------------------------- #
 # bookkeeping shared by the recipes
 # --------------------------------------------------------------------------------------------- #
+def clipped_policy_epochs(
+    loss_fn, rb, optim, params, *, epochs: int, minibatches: int,
+    grad_clip: float | None, target_kl: float | None,
+) -> tuple[dict[str, float], int, float | None, bool]:
+    """PPO-style epochs of ``ClipPPOLoss`` minibatch steps over a filled replay buffer.
+
+    Each step sums the ``loss_*`` entries, clips the gradient norm (when ``grad_clip``) and steps
+    ``optim``; the epochs stop early once the approximate KL passes ``target_kl``.
+
+    Returns:
+        ``(mean metrics, optimizer steps, mean ratio of the first step, stopped early)``.
+    """
+    metrics: dict[str, list[float]] = {}
+    first_ratio, steps = None, 0
+    for _ in range(int(epochs)):
+        for _ in range(int(minibatches)):
+            out = loss_fn(rb.sample())
+            loss = sum(v for k, v in out.items() if k.startswith("loss_"))
+            optim.zero_grad()
+            loss.backward()
+            if grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(params, float(grad_clip))
+            optim.step()
+            steps += 1
+            if first_ratio is None:
+                first_ratio = float(out["mean_ratio"])
+            for k, v in out.items():
+                metrics.setdefault(k, []).append(float(v.detach().float().mean()))
+            if target_kl is not None and float(out["kl_approx"]) > float(target_kl):
+                return {k: sum(v) / len(v) for k, v in metrics.items()}, steps, first_ratio, True
+    return {k: sum(v) / len(v) for k, v in metrics.items()}, steps, first_ratio, False
+
+
 class RunRecorder:
     """Logger, evaluation schedule, final table, curve and summary of one fine-tuning run.
 
