@@ -118,6 +118,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     # ---- 1. the SFT baseline (cached) and the frozen no-update control
     actor, sft_path, _ = load_or_train_sft(cfg.sft, run_dir=run_dir / "sft")
+    # seed again after the SFT step, which consumes the global RNG only when it trains: the
+    # adaptation then draws the same latents whether the SFT checkpoint came from the cache or not
+    torch.manual_seed(int(oes.seed))
     baseline = copy.deepcopy(actor).eval()
     for p in baseline.parameters():
         p.requires_grad_(False)
