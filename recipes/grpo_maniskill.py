@@ -25,7 +25,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-_REWARD_MODES = ("sparse", "dense", "normalized_dense")
+from torchrl_oes.rl import validate_rl_common
 
 
 def validate_grpo_config(cfg: DictConfig) -> None:
@@ -47,18 +47,7 @@ def validate_grpo_config(cfg: DictConfig) -> None:
         )
     if not float(grpo.clip_epsilon) > 0 or not float(grpo.actor_lr) > 0:
         raise ValueError("grpo.clip_epsilon and grpo.actor_lr must be > 0.")
-    if env.reward_mode not in _REWARD_MODES:
-        raise ValueError(f"env.reward_mode must be one of {_REWARD_MODES}, got {env.reward_mode!r}.")
-    if env.scenes.mode not in ("fixed", "pool", "random"):
-        raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {env.scenes.mode!r}.")
-    sigma = cfg.sde.sigma
-    values = list(sigma) if OmegaConf.is_list(sigma) else [sigma]
-    if not all(float(s) > 0 for s in values):
-        raise ValueError(f"sde.sigma must be > 0, got {sigma!r}.")
-    if cfg.eval.policy not in ("ode", "sde"):
-        raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
-    if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
-        raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+    validate_rl_common(cfg)
 
 
 def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:

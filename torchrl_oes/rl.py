@@ -234,6 +234,26 @@ def group_normalized_advantages(
 # --------------------------------------------------------------------------------------------- #
 # bookkeeping shared by the recipes
 # --------------------------------------------------------------------------------------------- #
+REWARD_MODES = ("sparse", "dense", "normalized_dense")
+
+
+def validate_rl_common(cfg: DictConfig) -> None:
+    """The checks the PPO and GRPO configs share: env reward / scenes, SDE noise, evaluation."""
+    env = cfg.env
+    if env.reward_mode not in REWARD_MODES:
+        raise ValueError(f"env.reward_mode must be one of {REWARD_MODES}, got {env.reward_mode!r}.")
+    if env.scenes.mode not in ("fixed", "pool", "random"):
+        raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {env.scenes.mode!r}.")
+    sigma = cfg.sde.sigma
+    values = list(sigma) if OmegaConf.is_list(sigma) else [sigma]
+    if not all(float(s) > 0 for s in values):
+        raise ValueError(f"sde.sigma must be > 0, got {sigma!r}.")
+    if cfg.eval.policy not in ("ode", "sde"):
+        raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
+    if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
+        raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+
+
 def clipped_policy_epochs(
     loss_fn, rb, optim, params, *, epochs: int, minibatches: int,
     grad_clip: float | None, target_kl: float | None,
