@@ -21,11 +21,11 @@ evaluation point at or above it; median over the seeds that reached it, "not rea
 
 Budget: PPO gets whole iterations of about ``ppo.chunks_per_iteration`` chunks that fit the budget;
 GRPO stops after the iteration that reaches it (``grpo.max_chunks``: overshoot < one iteration of
-``G * groups_per_iteration`` episodes); Online-ES has no chunk budget in its loop, so it gets
-``oes.num_updates = max(1, budget // (omega_size * chunks_per_episode))`` updates. The chunks each
-run used are in the table. Online-ES's curve points carry the update index only: their env steps
-and wall time are estimated from its per-update episode counts and its total chunks / training
-time (marked ``≈``; its training time is corrected for the update-0 evaluation it subtracts).
+``G * groups_per_iteration`` episodes); Online-ES stops at the first collector batch that reaches
+it (``oes.max_chunks``: overshoot < one batch), its evaluation points are spaced for
+``budget // (omega_size * chunks_per_episode)`` updates. The chunks each run used are in the
+table. Curve points carry the chunks and training wall time at which they were taken (older
+Online-ES summaries without them get estimates, marked ``≈``).
 
 The default: 3 seeds x 2 scene settings x 3 methods, ``--budget-chunks 600`` (4800 env steps),
 curve points at 0, 300 and 600 chunks of 16 episodes per policy, a final 40 per policy. Sized for
@@ -80,8 +80,10 @@ def run_config(method: str, args, *, seed: int, scenes: str, run_dir: Path):
         cfg = _compose("oes_maniskill", common + list(args.oes))  # read what the budget needs
         cpe = -(-int(cfg.env.max_episode_steps) // int(cfg.sft.policy.chunk_size))
         updates = max(1, budget // (int(cfg.oes.omega_size) * cpe))
-        extra = [f"oes.seed={seed}", f"oes.num_updates={updates}",
-                 f"eval.every={max(1, updates // evals)}"]
+        # the chunk budget ends the loop (oes.max_chunks); num_updates is only an upper bound
+        # (every update needs >= omega_size episodes), `updates` sizes the evaluation schedule
+        extra = [f"oes.seed={seed}", f"oes.num_updates={max(1, budget // int(cfg.oes.omega_size))}",
+                 f"oes.max_chunks={budget}", f"eval.every={max(1, updates // evals)}"]
         return _compose("oes_maniskill", common + extra + list(args.oes))
     if method == "ppo":
         cfg = _compose("ppo_maniskill", common + list(args.ppo))
