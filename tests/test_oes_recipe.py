@@ -74,3 +74,51 @@ def test_recipe_runs_end_to_end(tmp_path):
     csv_logs = list(run.rglob("*.csv"))
     assert csv_logs, "the TorchRL CSV logger wrote nothing"
     assert OmegaConf.select(cfg, "oes.sigma") == 0.05
+
+
+def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path):
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("oes_ablations", root / "benchmarks" / "oes_ablations.py")
+    ablations = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ablations)
+    result = ablations.main([
+        "--variants", "omega1", "success_only", "sigma_anneal", "--updates", "2",
+        "--final-episodes", "2", "--num-envs", "1", "--eval-num-envs", "1", "--window", "2",
+        "--out", str(tmp_path / "out"),
+        "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}",
+        "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
+        "logger.backend=none", "logger.progress=false", "env.max_episode_steps=90",
+        "--oes", "env.parallel=false", "oes.omega_size=1", "oes.success_fraction=1.0",
+        "oes.max_episodes_without_fill=40",
+    ])
+    runs = result["runs"]
+    assert list(runs) == ["omega1", "success_only", "sigma_anneal"]
+    # the no-update control is evaluated once (first variant), the adapted policy every time
+    assert set(runs["omega1"]["final"]) == {"baseline", "adapted"}
+    assert set(runs["success_only"]["final"]) == {"adapted"}
+    assert result["baseline"] == runs["omega1"]["final"]["baseline"]
+    # each variant ran with its own change on top of the shared overrides
+    assert runs["success_only"]["oes_config"]["feedback"] == "success_only"
+    assert runs["omega1"]["oes_config"]["feedback"] == "failure_aware"
+    anneal = runs["sigma_anneal"]
+    assert anneal["oes_config"]["sigma_end"] == 0.005 and anneal["oes_config"]["anneal_updates"] == 2
+    if anneal["updates"] == 2:
+        sig = [row["sigma"] for row in anneal["train_stats"]]
+        assert sig[0] > sig[1] == pytest.approx(0.005)
+    for summary in runs.values():
+        assert 0 <= summary["online_successes"] <= summary["episodes"]
+    assert "SFT baseline" in result["table"] and Path(result["plot"]).is_file()
+    assert (tmp_path / "out" / "results.json").is_file()
+
+
+def test_baseline_evaluation_can_be_skipped(tmp_path):
+    cfg = _cfg(
+        tmp_path, "oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",
+        "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=1", "eval.episodes=1",
+        "eval.final_episodes=1", "eval.baseline=false", "logger.backend=none",
+    )
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert set(summary["final"]) == {"adapted"}
+    assert all("baseline" not in p and "adapted" in p for p in summary["curve"])

@@ -188,18 +188,25 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     # ---- 5. loop: collect until Omega fills, one update per Omega, evaluate on a schedule
     curve: list[dict] = []
+    # eval.baseline=false skips the no-update control's evaluations (a caller that runs several
+    # configs at one eval seed evaluates it once; see benchmarks/oes_ablations.py)
+    with_baseline = bool(ev.get("baseline", True))
 
     def eval_point(update: int, episodes: int) -> dict:
         point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
                  "train_s": train_clock()}  # read before this point's evaluations run
         adapted = evaluate(actor, episodes, f"adapted@{update}")
-        base = evaluate(baseline, episodes, f"baseline@{update}")
-        point.update(adapted=adapted.to_dict(episodes=False), baseline=base.to_dict(episodes=False))
-        log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/")}, update)
+        point["adapted"] = adapted.to_dict(episodes=False)
+        metrics = adapted.metrics("eval/")
+        if with_baseline:
+            base = evaluate(baseline, episodes, f"baseline@{update}")
+            point["baseline"] = base.to_dict(episodes=False)
+            metrics.update(base.metrics("eval_baseline/"))
+        log(metrics, update)
         curve.append(point)
         return point
 
-    updates, episodes_run, env_chunks = 0, 0, 0
+    updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
     eval_time, t_train = 0.0, None
 
     def train_clock() -> float:
@@ -216,7 +223,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         for batch in collector:
             flat = batch.reshape(-1)
             env_chunks += flat.numel()
-            episodes_run += int(flat["next", "done"].sum())
+            done = flat["next", "done"].reshape(-1)
+            episodes_run += int(done.sum())
+            # online (perturbed) outcomes of the finished episodes, the quantity ES climbs
+            successes_run += int(flat[sampler.success_key].reshape(-1)[done].sum())
             rb.extend(flat)
             while updates < int(oes.num_updates) and rb.can_sample():
                 omega = rb.sample()
@@ -231,12 +241,13 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 collector.update_policy_weights_()
                 updates += 1
                 row = {k: float(v.detach()) for k, v in out.items()}
-                row.update(update=updates, sigma=float(sigma), episodes=episodes_run)
+                row.update(update=updates, sigma=float(sigma), episodes=episodes_run,
+                           online_successes=successes_run)
                 stats.append(row)
                 log({"loss/oes": row["loss_oes"], "train/num_success": row["num_success"],
                      "train/num_failure": row["num_failure"], "train/drift": row.get("drift", 0.0),
                      "train/noise_norm": row.get("noise_norm", 0.0), "train/sigma": sigma,
-                     "train/episodes": episodes_run}, updates)
+                     "train/episodes": episodes_run, "train/online_successes": successes_run}, updates)
                 bar.update(1)
                 bar.set_postfix(S=int(row["num_success"]), F=int(row["num_failure"]), eps=episodes_run)
                 if ev.every and updates % int(ev.every) == 0:
@@ -258,7 +269,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     # ---- final before/after evaluation (same seed, same scenes) and outputs
     final = {}
     if int(ev.final_episodes):
-        final["baseline"] = evaluate(baseline, int(ev.final_episodes), "baseline (SFT, no updates)")
+        if with_baseline:
+            final["baseline"] = evaluate(baseline, int(ev.final_episodes), "baseline (SFT, no updates)")
         final["adapted"] = evaluate(actor, int(ev.final_episodes), f"Online-ES ({updates} updates)")
     if ev.every and final and (not curve or curve[-1]["update"] != updates):
         curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
@@ -284,7 +296,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                                       f"Online-ES, {env_id}, {scenes['mode']} scene", "Online-ES"))
     summary = {
         "env_id": env_id, "control_mode": control_mode, "scenes": scenes,
-        "updates": updates, "episodes": episodes_run, "chunks": env_chunks,
+        "updates": updates, "episodes": episodes_run, "online_successes": successes_run,
+        "chunks": env_chunks,
         "final": {k: v.to_dict(episodes=False) for k, v in final.items()},
         "curve": curve, "train_stats": stats, "table": table, "plot": plot,
         "time": {"train_s": train_time, "eval_s": eval_time, "total_s": time.perf_counter() - t_start},

@@ -50,6 +50,7 @@ eval:
   final_episodes: 200          # episodes of the final before/after evaluation (per policy)
   num_envs: 2                  # evaluation envs
   seed: 123                    # evaluation seed (same for adapted and baseline at each point)
+  baseline: true               # also evaluate the SFT baseline (no-update control) at each point
 
 logger:
   backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow or none

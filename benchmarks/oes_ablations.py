@@ -1,0 +1,210 @@
+"""The paper's Online-ES ablations at small scale, in one run, as a table and plots.
+
+Every variant is the main recipe (``recipes/config/oes_maniskill.yaml``) with one change, run
+from the same SFT checkpoint (one ``sft`` config, one cache entry), on the same scene(s), with
+the same training seed and the same number of updates, and evaluated on the same episodes (one
+evaluation seed, fresh evaluation envs). The SFT baseline (the no-update control) is evaluated
+once, in the first variant's run, since its episodes are the same for every variant.
+
+Variants (``--variants`` picks a subset; ``default`` is the reference of every group):
+
+- ``default``: failure-aware J = +1/-1, |Omega| = 10 (8:2), constant sigma (every group)
+- ``success_only``: ``oes.feedback=success_only`` (J = 1/0)  [feedback]
+- ``omega5``: ``oes.omega_size=5`` (4:1)  [|Omega|]
+- ``omega1``: ``oes.omega_size=1``, one success per update  [|Omega|]
+- ``sigma_anneal``: sigma annealed linearly to ``--sigma-end`` over the run  [sigma]
+
+Same number of updates for every variant, so |Omega| = 1 and 5 see fewer training episodes;
+the table lists each run's episodes.
+
+Outputs, under ``--out``: ``table.txt`` (final ``success_once`` with 95% Wilson intervals,
+training episodes, online (perturbed) success), ``ablations.png`` (top: final success per group
+against the baseline's band; bottom: online success of the perturbed rollouts against training
+episodes, over a sliding window) and ``results.json`` (every run's summary).
+
+    python benchmarks/oes_ablations.py                                   # 5 variants x 60 updates
+    python benchmarks/oes_ablations.py --updates 300 --final-episodes 400  # bigger
+    python benchmarks/oes_ablations.py --variants default omega1 --oes env.scenes.mode=pool
+
+About 6-7 min per variant on 2 CPU cores at the default (60 updates, 200 final episodes).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG_DIR = ROOT / "recipes" / "config"
+
+GROUPS = {"feedback": ["default", "success_only"], "|Omega|": ["omega1", "omega5", "default"],
+          "sigma": ["default", "sigma_anneal"]}
+LABELS = {"default": "failure-aware, |Ω|=10, fixed σ", "success_only": "success-only (J=1/0)",
+          "omega5": "|Ω|=5", "omega1": "|Ω|=1", "sigma_anneal": "annealed σ"}
+
+
+def variant_overrides(name: str, args) -> list[str]:
+    """The Hydra overrides that make variant ``name`` out of the recipe's default."""
+    table = {
+        "default": [],
+        "success_only": ["oes.feedback=success_only"],
+        "omega5": ["oes.omega_size=5"],
+        # |S| > 2|F| with one trajectory: Omega is one success
+        "omega1": ["oes.omega_size=1", "oes.success_fraction=1.0"],
+        "sigma_anneal": [f"oes.sigma_end={args.sigma_end}", f"oes.anneal_updates={args.updates}"],
+    }
+    if name not in table:
+        raise ValueError(f"unknown variant {name!r}; choose from {sorted(table)}.")
+    return table[name]
+
+
+def compose_variant(name: str, args, *, run_dir: Path, with_baseline: bool):
+    from hydra import compose, initialize_config_dir
+
+    overrides = [
+        f"oes.num_updates={args.updates}", f"oes.seed={args.seed}", "eval.every=0",
+        f"eval.final_episodes={args.final_episodes}", f"eval.baseline={str(with_baseline).lower()}",
+        f"env.num_envs={args.num_envs}", f"eval.num_envs={args.eval_num_envs}",
+        f"logger.progress={str(args.progress).lower()}", "logger.backend=csv", f"run_dir={run_dir}",
+        *[f"sft.{o}" for o in args.sft], *args.oes, *variant_overrides(name, args),
+    ]
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name="oes_maniskill", overrides=overrides)
+
+
+def online_rate(summary: dict, window: int) -> tuple[list[int], list[float]]:
+    """Success of the perturbed training episodes over the last >= ``window`` episodes."""
+    rows = [{"episodes": 0, "online_successes": 0}] + summary.get("train_stats", [])
+    xs, ys = [], []
+    for i, row in enumerate(rows[1:], start=1):
+        j = i - 1
+        while j > 0 and row["episodes"] - rows[j]["episodes"] < window:
+            j -= 1
+        eps = row["episodes"] - rows[j]["episodes"]
+        if eps >= min(window, row["episodes"]) and eps > 0:
+            xs.append(row["episodes"])
+            ys.append((row["online_successes"] - rows[j]["online_successes"]) / eps)
+    return xs, ys
+
+
+def format_table(results: dict, baseline: dict | None) -> str:
+    lines = [f"{'variant':34s}{'updates':>8s}{'train eps':>10s}{'online succ':>12s}"
+             f"{'n':>6s}{'success_once':>13s}{'95% CI':>18s}"]
+    rows = ([("SFT baseline (no updates)", None, baseline)] if baseline else []) + [
+        (LABELS.get(k, k), s, s["final"]["adapted"]) for k, s in results.items()]
+    for label, s, res in rows:
+        lo, hi = res["success_once_ci"]
+        if s is None:
+            upd = eps = online = "-"
+        else:
+            upd, eps = str(s["updates"]), str(s["episodes"])
+            online = f"{s['online_successes'] / max(1, s['episodes']):.3f}"
+        lines.append(f"{label:34s}{upd:>8s}{eps:>10s}{online:>12s}{res['num_episodes']:6d}"
+                     f"{res['success_once']:13.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")
+    return "\n".join(lines)
+
+
+def plot(results: dict, baseline: dict | None, path: Path, window: int) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = {g: [v for v in vs if v in results] for g, vs in GROUPS.items()}
+    groups = {g: vs for g, vs in groups.items() if len(vs) > 1 or (vs and len(results) == 1)}
+    fig, axes = plt.subplots(2, max(1, len(groups)), figsize=(4.6 * max(1, len(groups)), 7.5),
+                             squeeze=False)
+    colors = dict(zip(LABELS, ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange")))
+    for c, (group, names) in enumerate(groups.items()):
+        ax = axes[0][c]
+        if baseline:
+            lo, hi = baseline["success_once_ci"]
+            ax.axhspan(lo, hi, color="tab:gray", alpha=0.2)
+            ax.axhline(baseline["success_once"], color="tab:gray", ls="--", label="SFT baseline")
+        for i, name in enumerate(names):
+            res = results[name]["final"]["adapted"]
+            lo, hi = res["success_once_ci"]
+            ax.errorbar([i], [res["success_once"]], yerr=[[res["success_once"] - lo], [hi - res["success_once"]]],
+                        fmt="o", capsize=5, color=colors.get(name, "k"))
+        ax.set_xticks(range(len(names)), [LABELS.get(n, n) for n in names], rotation=15, fontsize=8)
+        ax.set_xlim(-0.6, len(names) - 0.4)
+        ax.set_ylim(0, 1)
+        ax.set_ylabel("final success_once (95% Wilson CI)")
+        ax.set_title(f"ablation: {group}")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+        ax = axes[1][c]
+        for name in names:
+            xs, ys = online_rate(results[name], window)
+            ax.plot(xs, ys, color=colors.get(name, "k"), label=LABELS.get(name, name))
+        ax.set_xlabel("training episodes")
+        ax.set_ylabel(f"online (perturbed) success, last {window} eps")
+        ax.set_ylim(0, 1)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--variants", nargs="+", default=list(LABELS), choices=list(LABELS))
+    p.add_argument("--updates", type=int, default=60, help="optimizer updates per variant")
+    p.add_argument("--final-episodes", type=int, default=200, help="final evaluation episodes per policy")
+    p.add_argument("--seed", type=int, default=0, help="training seed (oes.seed), the same for every variant")
+    p.add_argument("--sigma-end", type=float, default=0.005, help="sigma_anneal's final sigma")
+    p.add_argument("--num-envs", type=int, default=2, help="rollout envs")
+    p.add_argument("--eval-num-envs", type=int, default=2, help="evaluation envs")
+    p.add_argument("--window", type=int, default=100, help="episodes of the online-success window")
+    p.add_argument("--sft", nargs="*", default=[], help="overrides of the shared sft section (KEY=VALUE)")
+    p.add_argument("--oes", nargs="*", default=[], help="Hydra overrides applied to every variant")
+    p.add_argument("--progress", action="store_true", help="tqdm bars")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/oes_ablations/<time>)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from omegaconf import OmegaConf
+
+    from torchrl_oes.online_es import run_online_es, validate_oes_config
+    from torchrl_oes.sft import validate_config
+
+    args = parser().parse_args(argv)
+    torch.set_num_threads(1)
+    out = args.out or ROOT / "outputs" / "oes_ablations" / time.strftime("%Y%m%d-%H%M%S")
+    out.mkdir(parents=True, exist_ok=True)
+    # every config is checked before the first run starts
+    cfgs = {name: compose_variant(name, args, run_dir=out / name, with_baseline=(i == 0))
+            for i, name in enumerate(args.variants)}
+    for cfg in cfgs.values():
+        validate_oes_config(cfg)
+        validate_config(cfg.sft)
+    t0 = time.perf_counter()
+    results, baseline = {}, None
+    for name, cfg in cfgs.items():
+        summary = run_online_es(cfg, run_dir=out / name)
+        summary["oes_config"] = OmegaConf.to_container(cfg.oes, resolve=True)
+        baseline = baseline or summary["final"].get("baseline")
+        results[name] = summary
+        res = summary["final"].get("adapted", {})
+        print(f"[{time.perf_counter() - t0:6.0f}s] {name}: {res.get('success_once', float('nan')):.3f} "
+              f"after {summary['updates']} updates, {summary['episodes']} training episodes", flush=True)
+    table = format_table(results, baseline)
+    fig = plot(results, baseline, out / "ablations.png", int(args.window))
+    (out / "table.txt").write_text(table + "\n")
+    result = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+              "baseline": baseline, "table": table, "plot": str(fig), "wall_s": time.perf_counter() - t0,
+              "runs": results}
+    (out / "results.json").write_text(json.dumps(result, indent=1, default=str))
+    print(table)
+    print(f"plot: {fig}\nresults: {out / 'results.json'}\ntotal {result['wall_s']:.0f}s")
+    return result
+
+
+if __name__ == "__main__":
+    main()
