@@ -3,6 +3,7 @@ the env-side ActionScaling (both directions), and the CLI's argument errors."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import pytest
 import torch
@@ -257,3 +258,23 @@ def test_cli_runs_on_checkpoint(tmp_path, capsys):
     data = json.loads(out.read_text())
     assert data["num_episodes"] == 2 and not math.isnan(data["success_once"])
     assert "success_at_end" in capsys.readouterr().out
+
+
+def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path):
+    from torchrl_oes.evaluation import per_scene_comparison, plot_per_scene
+
+    def res(scenes):
+        per = [{"scene_id": i, "scene_seed": 100 + i, "n": n, "success_once": k, "success_at_end": k}
+               for i, (n, k) in scenes.items()]
+        total_n = sum(n for n, _ in scenes.values())
+        return {"per_scene": per, "success_once": sum(k for _, k in scenes.values()) / total_n}
+
+    rows = per_scene_comparison({"baseline": res({0: (4, 1), 2: (2, 2)}),
+                                 "adapted": res({0: (4, 3), 1: (1, 0)})})
+    assert [(r["scene_id"], r["scene_seed"]) for r in rows] == [(0, 100), (1, 101), (2, 102)]
+    assert rows[0]["baseline_rate"] == 0.25 and rows[0]["adapted_rate"] == 0.75
+    assert rows[1]["baseline_n"] == 0 and math.isnan(rows[1]["baseline_rate"])
+    assert rows[2]["adapted_n"] == 0 and rows[2]["baseline_rate"] == 1.0
+    path = plot_per_scene({"baseline": res({0: (4, 1)}), "adapted": res({0: (4, 3)})},
+                          tmp_path / "s.png", "t")
+    assert Path(path).stat().st_size > 0

@@ -122,3 +122,17 @@ def test_baseline_evaluation_can_be_skipped(tmp_path):
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
     assert set(summary["final"]) == {"adapted"}
     assert all("baseline" not in p and "adapted" in p for p in summary["curve"])
+
+
+def test_pool_run_reports_a_per_scene_breakdown(tmp_path):
+    cfg = _cfg(
+        tmp_path, "oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",
+        "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=0",
+        "eval.final_episodes=4", "env.scenes.mode=pool", "env.scenes.num_scenes=2",
+        "env.scenes.order=cycle", "logger.backend=none",
+    )
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    rows = summary["per_scene"]
+    assert len(rows) == 2 and {r["baseline_n"] for r in rows} == {2}
+    assert sum(r["adapted_n"] for r in rows) == 4
+    assert Path(summary["per_scene_plot"]).is_file() and "per scene (2 scenes" in summary["table"]

@@ -755,5 +755,53 @@ def plot_success_curve(curve: list[dict], path, title: str, label: str, x: str =
     return path
 
 
+def per_scene_comparison(results: dict[str, dict]) -> list[dict]:
+    """Rows ``{scene_id, scene_seed, <name>_n, <name>_rate, ...}`` joining several evaluations.
+
+    ``results`` maps a name (e.g. ``"baseline"``, ``"adapted"``) to an ``EvalResult.to_dict()``;
+    scenes absent from one evaluation get ``n = 0`` and ``rate = nan`` there.
+    """
+    rows: dict[tuple[int, int], dict] = {}
+    for name, res in results.items():
+        for s in res.get("per_scene", []):
+            row = rows.setdefault((int(s["scene_id"]), int(s["scene_seed"])),
+                                  {"scene_id": int(s["scene_id"]), "scene_seed": int(s["scene_seed"])})
+            row[f"{name}_n"] = int(s["n"])
+            row[f"{name}_rate"] = s["success_once"] / s["n"] if s["n"] else float("nan")
+    for row in rows.values():
+        for name in results:
+            row.setdefault(f"{name}_n", 0)
+            row.setdefault(f"{name}_rate", float("nan"))
+    return [rows[k] for k in sorted(rows)]
+
+
+def plot_per_scene(results: dict[str, dict], path, title: str):
+    """Per-scene ``success_once`` of several evaluations side by side (bars), as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = per_scene_comparison(results)
+    names = list(results)
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.22 * len(rows) * len(names)), 3.8))
+    width = 0.8 / max(1, len(names))
+    colors = {"baseline": "tab:gray", "adapted": "tab:blue"}
+    for i, name in enumerate(names):
+        xs = [j + (i - (len(names) - 1) / 2) * width for j in range(len(rows))]
+        ax.bar(xs, [r[f"{name}_rate"] for r in rows], width=width, color=colors.get(name),
+               label=f"{name} ({results[name]['success_once']:.3f} overall)")
+    ax.set_xticks(range(len(rows)), [str(r["scene_id"]) for r in rows], fontsize=6)
+    ax.set_xlabel("scene_id")
+    ax.set_ylabel("success_once per scene")
+    ax.set_ylim(0, 1.05)
+    ax.set_title(title)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 if __name__ == "__main__":
     sys.exit(main())

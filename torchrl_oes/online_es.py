@@ -94,7 +94,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl_oes.data import OmegaFillTimeout, SuccessRatioSampler
     from torchrl_oes.envs import make_maniskill_env
     from torchrl_oes.evaluation import (
-        add_action_scaling, evaluate_policy, make_policy_env, plot_success_curve,
+        add_action_scaling, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
+        plot_success_curve,
     )
     from torchrl_oes.objectives import OnlineESLoss
     from torchrl_oes.sft import load_or_train_sft, validate_config
@@ -289,6 +290,19 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         lo, hi = res.success_once_ci
         lines.append(f"{res.label:34s}{res.num_episodes:6d}{res.success_once:14.3f}"
                      f"{f'[{lo:.3f}, {hi:.3f}]':>18s}{res.success_at_end:16.3f}")
+    per_scene, per_scene_plot = [], None
+    if scenes["mode"] != "fixed" and final:
+        # scenes vary: the per-scene breakdown of the final evaluations, as rows and bars
+        finals = {k: v.to_dict(episodes=False) for k, v in final.items()}
+        per_scene = per_scene_comparison(finals)
+        per_scene_plot = str(plot_per_scene(
+            finals, run_dir / "per_scene.png",
+            f"Online-ES, {env_id}, {scenes['mode']} scenes: final success per scene"))
+        if len(finals) == 2:
+            up = sum(r["adapted_rate"] > r["baseline_rate"] for r in per_scene)
+            down = sum(r["adapted_rate"] < r["baseline_rate"] for r in per_scene)
+            lines.append(f"per scene ({len(per_scene)} scenes, see per_scene.png): adapted above "
+                         f"the baseline on {up}, below on {down}, equal on {len(per_scene) - up - down}")
     table = "\n".join(lines)
     plot = None
     if curve:
@@ -300,6 +314,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "chunks": env_chunks,
         "final": {k: v.to_dict(episodes=False) for k, v in final.items()},
         "curve": curve, "train_stats": stats, "table": table, "plot": plot,
+        "per_scene": per_scene, "per_scene_plot": per_scene_plot,
         "time": {"train_s": train_time, "eval_s": eval_time, "total_s": time.perf_counter() - t_start},
         "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
     }
