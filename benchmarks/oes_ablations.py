@@ -12,7 +12,8 @@ Variants (``--variants`` picks a subset; ``default`` is the reference of every g
 - ``success_only``: ``oes.feedback=success_only`` (J = 1/0)  [feedback]
 - ``omega5``: ``oes.omega_size=5`` (4:1)  [|Omega|]
 - ``omega1``: ``oes.omega_size=1``, one success per update  [|Omega|]
-- ``sigma_anneal``: sigma annealed linearly to ``--sigma-end`` over the run  [sigma]
+- ``sigma_anneal``: sigma annealed linearly from ``--sigma-start`` (0.15) to ``--sigma-end``
+  (0.05, the default's constant) over the run, the shape of the paper's 0.3 -> 0.03  [sigma]
 
 Same number of updates for every variant, so |Omega| = 1 and 5 see fewer training episodes;
 the table lists each run's episodes.
@@ -54,7 +55,10 @@ def variant_overrides(name: str, args) -> list[str]:
         "omega5": ["oes.omega_size=5"],
         # |S| > 2|F| with one trajectory: Omega is one success
         "omega1": ["oes.omega_size=1", "oes.success_fraction=1.0"],
-        "sigma_anneal": [f"oes.sigma_end={args.sigma_end}", f"oes.anneal_updates={args.updates}"],
+        # the paper's schedule shape (0.3 -> 0.03: broad early, ending at the fixed sigma), scaled
+        # to this control mode: success barely moves up to sigma = 0.1 but halves at 0.3
+        "sigma_anneal": [f"oes.sigma={args.sigma_start}", f"oes.sigma_end={args.sigma_end}",
+                         f"oes.anneal_updates={args.updates}"],
     }
     if name not in table:
         raise ValueError(f"unknown variant {name!r}; choose from {sorted(table)}.")
@@ -157,7 +161,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--updates", type=int, default=60, help="optimizer updates per variant")
     p.add_argument("--final-episodes", type=int, default=200, help="final evaluation episodes per policy")
     p.add_argument("--seed", type=int, default=0, help="training seed (oes.seed), the same for every variant")
-    p.add_argument("--sigma-end", type=float, default=0.005, help="sigma_anneal's final sigma")
+    p.add_argument("--sigma-start", type=float, default=0.15, help="sigma_anneal's first sigma")
+    p.add_argument("--sigma-end", type=float, default=0.05,
+                   help="sigma_anneal's last sigma (the default's constant sigma)")
     p.add_argument("--num-envs", type=int, default=2, help="rollout envs")
     p.add_argument("--eval-num-envs", type=int, default=2, help="evaluation envs")
     p.add_argument("--window", type=int, default=100, help="episodes of the online-success window")

@@ -103,10 +103,11 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path):
     assert runs["success_only"]["oes_config"]["feedback"] == "success_only"
     assert runs["omega1"]["oes_config"]["feedback"] == "failure_aware"
     anneal = runs["sigma_anneal"]
-    assert anneal["oes_config"]["sigma_end"] == 0.005 and anneal["oes_config"]["anneal_updates"] == 2
+    assert anneal["oes_config"]["sigma"] == 0.15 and anneal["oes_config"]["sigma_end"] == 0.05
+    assert anneal["oes_config"]["anneal_updates"] == 2
     if anneal["updates"] == 2:
         sig = [row["sigma"] for row in anneal["train_stats"]]
-        assert sig[0] > sig[1] == pytest.approx(0.005)
+        assert sig[0] > sig[1] == pytest.approx(0.05)
     for summary in runs.values():
         assert 0 <= summary["online_successes"] <= summary["episodes"]
     assert "SFT baseline" in result["table"] and Path(result["plot"]).is_file()
