@@ -137,3 +137,27 @@ def test_pool_run_reports_a_per_scene_breakdown(tmp_path):
     assert len(rows) == 2 and {r["baseline_n"] for r in rows} == {2}
     assert sum(r["adapted_n"] for r in rows) == 4
     assert Path(summary["per_scene_plot"]).is_file() and "per scene (2 scenes" in summary["table"]
+
+
+def test_several_tasks_run_one_after_another_with_one_table(tmp_path):
+    from torchrl_oes.online_es import run_online_es_tasks
+
+    common = ("oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",
+              "oes.max_episodes_without_fill=30", "env.num_envs=1", "eval.every=0",
+              "eval.final_episodes=2", "logger.backend=none")
+    bad = _cfg(tmp_path, *common, "tasks=[PushCube-v1,NoSuchTask-v1]")
+    with pytest.raises(ValueError, match="NoSuchTask-v1"):
+        run_online_es_tasks(bad, run_dir=tmp_path / "bad")
+    assert not (tmp_path / "demos").exists()  # checked before the first task started
+    with pytest.raises(ValueError, match="run_online_es_tasks"):
+        run_online_es(bad, run_dir=tmp_path / "bad")
+
+    cfg = _cfg(tmp_path, *common, "tasks=[PushCube-v1,PullCube-v1]")
+    result = run_online_es_tasks(cfg, run_dir=tmp_path / "run")
+    assert list(result["tasks"]) == ["PushCube-v1", "PullCube-v1"]
+    for task, summary in result["tasks"].items():
+        assert summary["env_id"] == task and (tmp_path / "run" / task / "summary.json").is_file()
+        assert summary["final"]["adapted"]["num_episodes"] == 2
+    assert result["pooled"]["adapted"]["num_episodes"] == 4
+    assert "PullCube-v1" in result["table"] and Path(result["plot"]).is_file()
+    assert cfg.tasks is not None and cfg.sft.env.env_id == "PushCube-v1"  # the input is untouched

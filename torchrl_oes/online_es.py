@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 __all__ = ["run_online_es", "validate_oes_config"]
 
@@ -29,6 +29,9 @@ __all__ = ["run_online_es", "validate_oes_config"]
 def validate_oes_config(cfg: DictConfig) -> None:
     """Checks the `oes` / `env` / `eval` sections; one clear error before any work starts."""
     oes = cfg.oes
+    if cfg.get("tasks"):
+        raise ValueError(f"tasks={list(cfg.tasks)} is a multi-task config: run it with "
+                         "run_online_es_tasks (the recipe does), not run_online_es.")
     if not (isinstance(oes.num_updates, int) and oes.num_updates >= 1):
         raise ValueError(f"oes.num_updates must be an int >= 1, got {oes.num_updates!r}.")
     if not (isinstance(oes.omega_size, int) and oes.omega_size >= 1):
@@ -320,3 +323,92 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary
+
+
+def _task_config(cfg: DictConfig, task: str) -> DictConfig:
+    """``cfg`` for one task of a multi-task run: ``sft.env.env_id = task``, ``tasks = null``."""
+    task_cfg = copy.deepcopy(cfg)
+    with open_dict(task_cfg):
+        task_cfg.sft.env.env_id = str(task)
+        task_cfg.tasks = None
+    return task_cfg
+
+
+def run_online_es_tasks(cfg: DictConfig, *, run_dir: str | Path) -> dict:
+    """Online-ES on each task of ``cfg.tasks`` in turn, with one summary table and bar plot.
+
+    Every task gets the whole single-task job of :func:`run_online_es` (its own demos and SFT
+    baseline, cached per task; the same ``oes`` / ``env`` / ``eval`` settings) under
+    ``run_dir/<task>``. Each task adapts its own policy: the state observations of ManiSkill tasks
+    differ in size, so one shared policy over tasks (the paper's multi-GPU, one-task-per-GPU
+    setting) would need a shared observation encoder, which the state-based policies here lack.
+    Every task's config is checked before the first task starts. Returns ``{"tasks": {task:
+    summary}, "pooled": ..., "table": str, "plot": path}``, also in ``run_dir/tasks_summary.json``.
+    """
+    from torchrl_oes.evaluation import wilson_interval
+    from torchrl_oes.sft import validate_config
+
+    tasks = list(cfg.tasks or [])
+    if not tasks or len(set(tasks)) != len(tasks):
+        raise ValueError(f"tasks must be a non-empty list of distinct ManiSkill env ids, got {tasks!r}.")
+    cfgs = {task: _task_config(cfg, task) for task in tasks}
+    for task_cfg in cfgs.values():
+        validate_oes_config(task_cfg)
+        validate_config(task_cfg.sft)
+    run_dir = Path(run_dir)
+    summaries = {task: run_online_es(task_cfg, run_dir=run_dir / task) for task, task_cfg in cfgs.items()}
+
+    lines = [f"Online-ES on {len(tasks)} tasks (one adapted policy per task), final success_once",
+             f"{'task':22s}{'updates':>8s}{'baseline':>10s}{'95% CI':>18s}{'Online-ES':>11s}{'95% CI':>18s}"]
+    pooled = {}
+    for name in ("baseline", "adapted"):
+        k = sum(s["final"][name]["num_success_once"] for s in summaries.values() if name in s["final"])
+        n = sum(s["final"][name]["num_episodes"] for s in summaries.values() if name in s["final"])
+        if n:
+            pooled[name] = {"num_success_once": k, "num_episodes": n, "success_once": k / n,
+                            "success_once_ci": list(wilson_interval(k, n))}
+
+    def cells(res):
+        if not res:
+            return f"{'-':>10s}{'-':>18s}"
+        lo, hi = res["success_once_ci"]
+        return f"{res['success_once']:10.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}"
+
+    for task, s in summaries.items():
+        lines.append(f"{task:22s}{s['updates']:8d}{cells(s['final'].get('baseline'))}"
+                     f"{cells(s['final'].get('adapted'))}")
+    lines.append(f"{'pooled':22s}{'':8s}{cells(pooled.get('baseline'))}{cells(pooled.get('adapted'))}")
+    table = "\n".join(lines)
+    plot = _plot_tasks(summaries, run_dir / "tasks.png") if any(s["final"] for s in summaries.values()) else None
+    result = {"tasks": summaries, "pooled": pooled, "table": table, "plot": plot}
+    (run_dir / "tasks_summary.json").write_text(json.dumps(result, indent=1, default=str))
+    return result
+
+
+def _plot_tasks(summaries: dict, path: Path) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(summaries)), 3.8))
+    for i, (name, color, label) in enumerate((("baseline", "tab:gray", "SFT baseline (no updates)"),
+                                              ("adapted", "tab:blue", "Online-ES"))):
+        xs, ys, errs = [], [], [[], []]
+        for j, s in enumerate(summaries.values()):
+            res = s["final"].get(name)
+            if res:
+                xs.append(j + (i - 0.5) * 0.38)
+                ys.append(res["success_once"])
+                errs[0].append(res["success_once"] - res["success_once_ci"][0])
+                errs[1].append(res["success_once_ci"][1] - res["success_once"])
+        ax.bar(xs, ys, width=0.38, color=color, yerr=errs, capsize=4, label=label)
+    ax.set_xticks(range(len(summaries)), list(summaries), fontsize=8)
+    ax.set_ylabel("final success_once (95% Wilson CI)")
+    ax.set_ylim(0, 1.05)
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("Online-ES per task")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)

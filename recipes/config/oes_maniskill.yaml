@@ -57,4 +57,6 @@ logger:
   exp_name: oes_maniskill      # experiment name
   progress: true               # tqdm bars
 
+tasks: null                    # a list of env ids (e.g. [PushCube-v1,PullCube-v1]): the whole job per task
+                               # (own demos + SFT baseline each, same settings), one table + tasks.png
 run_dir: null                  # null = Hydra's run dir
