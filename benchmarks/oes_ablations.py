@@ -14,6 +14,9 @@ Variants (``--variants`` picks a subset; ``default`` is the reference of every g
 - ``omega1``: ``oes.omega_size=1``, one success per update  [|Omega|]
 - ``sigma_anneal``: sigma annealed linearly from ``--sigma-start`` (0.15) to ``--sigma-end``
   (0.05, the default's constant) over the run, the shape of the paper's 0.3 -> 0.03  [sigma]
+- ``random_outcome``: a control, not in the paper: ``oes.control=random_outcome`` replaces each
+  episode's outcome by a coin flip at the running success rate, so the updates are the same
+  size and Omega the same S:F make-up, but J carries no signal  [control]
 
 Same number of updates for every variant, so |Omega| = 1 and 5 see fewer training episodes;
 the table lists each run's episodes.
@@ -42,9 +45,10 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = ROOT / "recipes" / "config"
 
 GROUPS = {"feedback": ["default", "success_only"], "|Omega|": ["omega1", "omega5", "default"],
-          "sigma": ["default", "sigma_anneal"]}
+          "sigma": ["default", "sigma_anneal"], "control": ["default", "random_outcome"]}
 LABELS = {"default": "failure-aware, |Ω|=10, fixed σ", "success_only": "success-only (J=1/0)",
-          "omega5": "|Ω|=5", "omega1": "|Ω|=1", "sigma_anneal": "annealed σ"}
+          "omega5": "|Ω|=5", "omega1": "|Ω|=1", "sigma_anneal": "annealed σ",
+          "random_outcome": "outcome-blind J (control)"}
 
 
 def variant_overrides(name: str, args) -> list[str]:
@@ -59,6 +63,8 @@ def variant_overrides(name: str, args) -> list[str]:
         # to this control mode: success barely moves up to sigma = 0.1 but halves at 0.3
         "sigma_anneal": [f"oes.sigma={args.sigma_start}", f"oes.sigma_end={args.sigma_end}",
                          f"oes.anneal_updates={args.updates}"],
+        # not an ablation of the paper's: J from coin flips at the running success rate
+        "random_outcome": ["oes.control=random_outcome"],
     }
     if name not in table:
         raise ValueError(f"unknown variant {name!r}; choose from {sorted(table)}.")
@@ -121,7 +127,7 @@ def plot(results: dict, baseline: dict | None, path: Path, window: int) -> Path:
     groups = {g: vs for g, vs in groups.items() if len(vs) > 1 or (vs and len(results) == 1)}
     fig, axes = plt.subplots(2, max(1, len(groups)), figsize=(4.6 * max(1, len(groups)), 7.5),
                              squeeze=False)
-    colors = dict(zip(LABELS, ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange")))
+    colors = dict(zip(LABELS, ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown")))
     for c, (group, names) in enumerate(groups.items()):
         ax = axes[0][c]
         if baseline:

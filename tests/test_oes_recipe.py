@@ -84,7 +84,7 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path):
     ablations = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ablations)
     result = ablations.main([
-        "--variants", "omega1", "success_only", "sigma_anneal", "--updates", "2",
+        "--variants", "omega1", "success_only", "sigma_anneal", "random_outcome", "--updates", "2",
         "--final-episodes", "2", "--num-envs", "1", "--eval-num-envs", "1", "--window", "2",
         "--out", str(tmp_path / "out"),
         "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}",
@@ -94,7 +94,9 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path):
         "oes.max_episodes_without_fill=40",
     ])
     runs = result["runs"]
-    assert list(runs) == ["omega1", "success_only", "sigma_anneal"]
+    assert list(runs) == ["omega1", "success_only", "sigma_anneal", "random_outcome"]
+    assert runs["random_outcome"]["oes_config"]["control"] == "random_outcome"
+    assert runs["omega1"]["oes_config"]["control"] is None
     # the no-update control is evaluated once (first variant), the adapted policy every time
     assert set(runs["omega1"]["final"]) == {"baseline", "adapted"}
     assert set(runs["success_only"]["final"]) == {"adapted"}
@@ -161,3 +163,32 @@ def test_several_tasks_run_one_after_another_with_one_table(tmp_path):
     assert result["pooled"]["adapted"]["num_episodes"] == 4
     assert "PullCube-v1" in result["table"] and Path(result["plot"]).is_file()
     assert cfg.tasks is not None and cfg.sft.env.env_id == "PushCube-v1"  # the input is untouched
+
+
+def test_random_outcome_control_relabels_finished_episodes_only():
+    from tensordict import TensorDict
+
+    from torchrl_oes.online_es import randomize_outcomes
+
+    key = ("next", "success")
+    done = torch.tensor([True, False, True, False, True])
+
+    def data(value):
+        return TensorDict({"next": {"success": torch.full((5, 1), value)}}, batch_size=[5])
+
+    td = data(True)
+    randomize_outcomes(td, key, done, 0.0)
+    assert td[key].squeeze(-1).tolist() == [False, True, False, True, False]
+    td = data(False)
+    randomize_outcomes(td, key, done, 1.0)
+    assert td[key].squeeze(-1).tolist() == [True, False, True, False, True]
+    # at rate 0.5 the finished episodes' labels are coin flips: independent of the true outcome
+    big_done = torch.ones(4000, dtype=torch.bool)
+    td = TensorDict({"next": {"success": torch.ones(4000, 1, dtype=torch.bool)}}, batch_size=[4000])
+    randomize_outcomes(td, key, big_done, 0.5, generator=torch.Generator().manual_seed(0))
+    assert 0.45 < td[key].float().mean().item() < 0.55
+
+
+def test_unknown_control_is_rejected(tmp_path):
+    with pytest.raises(ValueError, match="oes.control must be"):
+        validate_oes_config(_cfg(tmp_path, "oes.control=shuffle"))

@@ -42,6 +42,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.sigma_end must be > 0 or null, got {oes.sigma_end!r}.")
     if oes.feedback not in ("failure_aware", "success_only"):
         raise ValueError(f"oes.feedback must be failure_aware or success_only, got {oes.feedback!r}.")
+    if oes.get("control", None) not in (None, "random_outcome"):
+        raise ValueError(f"oes.control must be null or random_outcome, got {oes.control!r}.")
     if oes.optimizer not in ("adam", "sgd"):
         raise ValueError(f"oes.optimizer must be adam or sgd, got {oes.optimizer!r}.")
     if not float(oes.lr) > 0:
@@ -59,6 +61,19 @@ def validate_oes_config(cfg: DictConfig) -> None:
         )
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+
+
+def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, generator=None) -> None:
+    """The ``oes.control=random_outcome`` relabeling, in place: outcome-blind feedback.
+
+    Every finished episode's outcome (``success_key`` where ``done``) becomes a coin flip with
+    probability ``rate`` (the running success rate), so the sampler still fills Omega with the same
+    S:F make-up but J carries no information about the chunk that was executed: a run with it
+    measures what the update does without the ES signal. Unfinished steps are left as they are.
+    """
+    success = data[success_key]
+    coin = torch.rand(success.shape, generator=generator) < float(rate)
+    data.set(success_key, torch.where(done.reshape(success.shape), coin, success))
 
 
 def _scenes(cfg: DictConfig) -> dict:
@@ -222,6 +237,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     stats: list[dict] = []
     bar = tqdm(total=int(oes.num_updates), desc="Online-ES updates", disable=not cfg.logger.progress)
     max_chunks = oes.get("max_chunks", None)
+    control = oes.get("control", None)
+    control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
     t_train = time.perf_counter()
     try:
         for batch in collector:
@@ -231,6 +248,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             episodes_run += int(done.sum())
             # online (perturbed) outcomes of the finished episodes, the quantity ES climbs
             successes_run += int(flat[sampler.success_key].reshape(-1)[done].sum())
+            if control == "random_outcome":
+                randomize_outcomes(flat, sampler.success_key, done, successes_run / max(1, episodes_run),
+                                   generator=control_rng)
             rb.extend(flat)
             while updates < int(oes.num_updates) and rb.can_sample():
                 omega = rb.sample()

@@ -43,6 +43,8 @@ oes:
                                # updates here, 1e-6 gained 0.645 -> 0.740 (README); SGD 3e-4 collapsed
   grad_clip: null              # max gradient norm; null disables
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
+  control: null                # random_outcome: a control run, not a method: outcomes replaced by
+                               # coin flips at the running success rate (same S:F mix, no signal)
 
 eval:
   every: 20                    # evaluate adapted + baseline every this many updates (0: only before/after)
