@@ -29,6 +29,7 @@ episodes, over a sliding window) and ``results.json`` (every run's summary).
     python benchmarks/oes_ablations.py                                   # 5 variants x 60 updates
     python benchmarks/oes_ablations.py --updates 300 --final-episodes 400  # bigger
     python benchmarks/oes_ablations.py --variants default omega1 --oes env.scenes.mode=pool
+    python benchmarks/oes_ablations.py --out DIR --resume     # reuse DIR's finished variants
 
 About 6-7 min per variant on 2 CPU cores at the default (60 updates, 200 final episodes).
 """
@@ -83,6 +84,16 @@ def compose_variant(name: str, args, *, run_dir: Path, with_baseline: bool):
     ]
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         return compose(config_name="oes_maniskill", overrides=overrides)
+
+
+def _comparable(cfg) -> dict:
+    """The parts of a variant's config that decide its result (logging settings left out)."""
+    from omegaconf import OmegaConf
+
+    config = OmegaConf.to_container(cfg, resolve=True)
+    config.pop("logger", None)
+    config.get("sft", {}).pop("logger", None)
+    return json.loads(json.dumps(config, default=str))
 
 
 def online_rate(summary: dict, window: int) -> tuple[list[int], list[float]]:
@@ -176,6 +187,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sft", nargs="*", default=[], help="overrides of the shared sft section (KEY=VALUE)")
     p.add_argument("--oes", nargs="*", default=[], help="Hydra overrides applied to every variant")
     p.add_argument("--progress", action="store_true", help="tqdm bars")
+    p.add_argument("--resume", action="store_true",
+                   help="reuse a variant's finished run in --out when its config is the same")
     p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/oes_ablations/<time>)")
     return p
 
@@ -199,8 +212,17 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     results, baseline = {}, None
     for name, cfg in cfgs.items():
-        summary = run_online_es(cfg, run_dir=out / name)
-        summary["oes_config"] = OmegaConf.to_container(cfg.oes, resolve=True)
+        record, config = out / name / "variant.json", _comparable(cfg)
+        saved = json.loads(record.read_text()) if args.resume and record.is_file() else None
+        if saved is not None and saved["config"] == config:
+            summary = saved["summary"]
+            print(f"{name}: reusing the finished run in {record.parent}", flush=True)
+        else:
+            if saved is not None:
+                print(f"{name}: the run in {record.parent} used another config; running it again", flush=True)
+            summary = run_online_es(cfg, run_dir=out / name)
+            summary["oes_config"] = OmegaConf.to_container(cfg.oes, resolve=True)
+            record.write_text(json.dumps({"config": config, "summary": summary}, indent=1, default=str))
         baseline = baseline or summary["final"].get("baseline")
         results[name] = summary
         res = summary["final"].get("adapted", {})

@@ -76,14 +76,14 @@ def test_recipe_runs_end_to_end(tmp_path):
     assert OmegaConf.select(cfg, "oes.sigma") == 0.05
 
 
-def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path):
+def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, monkeypatch):
     import importlib.util
 
     root = Path(__file__).resolve().parents[1]
     spec = importlib.util.spec_from_file_location("oes_ablations", root / "benchmarks" / "oes_ablations.py")
     ablations = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(ablations)
-    result = ablations.main([
+    argv = [
         "--variants", "omega1", "success_only", "sigma_anneal", "random_outcome", "--updates", "2",
         "--final-episodes", "2", "--num-envs", "1", "--eval-num-envs", "1", "--window", "2",
         "--out", str(tmp_path / "out"),
@@ -92,7 +92,8 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path):
         "logger.backend=none", "logger.progress=false", "env.max_episode_steps=90",
         "--oes", "env.parallel=false", "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=40",
-    ])
+    ]
+    result = ablations.main(argv)
     runs = result["runs"]
     assert list(runs) == ["omega1", "success_only", "sigma_anneal", "random_outcome"]
     assert runs["random_outcome"]["oes_config"]["control"] == "random_outcome"
@@ -114,6 +115,20 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path):
         assert 0 <= summary["online_successes"] <= summary["episodes"]
     assert "SFT baseline" in result["table"] and Path(result["plot"]).is_file()
     assert (tmp_path / "out" / "results.json").is_file()
+
+    # --resume reuses finished variants whose config is the same and reruns the one that changed
+    import torchrl_oes.online_es as online_es
+
+    reran = []
+
+    def fake_run(cfg, *, run_dir):
+        reran.append(Path(run_dir).name)
+        return runs[Path(run_dir).name]
+
+    monkeypatch.setattr(online_es, "run_online_es", fake_run)
+    again = ablations.main(argv + ["--resume", "--sigma-start", "0.2"])
+    assert reran == ["sigma_anneal"]
+    assert again["runs"]["omega1"]["final"] == runs["omega1"]["final"]
 
 
 def test_baseline_evaluation_can_be_skipped(tmp_path):
