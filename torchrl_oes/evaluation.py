@@ -784,7 +784,7 @@ def plot_per_scene(results: dict[str, dict], path, title: str):
 
     rows = per_scene_comparison(results)
     names = list(results)
-    fig, ax = plt.subplots(figsize=(max(6.0, 0.22 * len(rows) * len(names)), 3.8))
+    fig, ax = plt.subplots(figsize=(min(14.0, max(6.0, 0.14 * len(rows) * len(names))), 3.8))
     width = 0.8 / max(1, len(names))
     colors = {"baseline": "tab:gray", "adapted": "tab:blue"}
     for i, name in enumerate(names):
