@@ -42,6 +42,7 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.optimizer=lbfgs", "oes.optimizer must be"),
         ("oes.num_updates=0", "oes.num_updates must be"),
         ("env.scenes.mode=sometimes", "env.scenes.mode must be"),
+        ("oes.lr_schedule=step", "oes.lr_schedule must be"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, override, match):
@@ -55,7 +56,7 @@ def test_recipe_runs_end_to_end(tmp_path):
     cfg = _cfg(
         tmp_path, "oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=1", "eval.episodes=2",
-        "eval.final_episodes=2", "logger.backend=csv",
+        "eval.final_episodes=2", "logger.backend=csv", "oes.lr_schedule=cosine",
     )
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
     run = tmp_path / "run"
@@ -71,6 +72,10 @@ def test_recipe_runs_end_to_end(tmp_path):
         assert first["num_success"] == 1 and first["num_failure"] == 0
         assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's
         assert first["noise_norm"] > 0
+        # cosine schedule: the first update uses oes.lr, the second half of it (T_max = 2)
+        assert first["lr"] == pytest.approx(1e-6)
+        if summary["updates"] == 2:
+            assert summary["train_stats"][1]["lr"] == pytest.approx(0.5e-6)
     csv_logs = list(run.rglob("*.csv"))
     assert csv_logs, "the TorchRL CSV logger wrote nothing"
     assert OmegaConf.select(cfg, "oes.sigma") == 0.05

@@ -46,6 +46,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.control must be null or random_outcome, got {oes.control!r}.")
     if oes.optimizer not in ("adam", "sgd"):
         raise ValueError(f"oes.optimizer must be adam or sgd, got {oes.optimizer!r}.")
+    if oes.get("lr_schedule", "constant") not in ("constant", "cosine"):
+        raise ValueError(f"oes.lr_schedule must be constant or cosine, got {oes.lr_schedule!r}.")
     if not float(oes.lr) > 0:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
     if cfg.env.scenes.mode not in ("fixed", "pool", "random"):
@@ -204,6 +206,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         optim = torch.optim.Adam(params, lr=float(oes.lr))
     else:
         optim = torch.optim.SGD(params, lr=float(oes.lr))
+    # cosine: lr decays from oes.lr to 0 over oes.num_updates (stepped once per update)
+    scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
+                 if oes.get("lr_schedule", "constant") == "cosine" else None)
 
     # ---- 5. loop: collect until Omega fills, one update per Omega, evaluate on a schedule
     curve: list[dict] = []
@@ -259,13 +264,16 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 out["loss_oes"].backward()
                 if oes.grad_clip is not None:
                     torch.nn.utils.clip_grad_norm_(params, float(oes.grad_clip))
+                lr_used = optim.param_groups[0]["lr"]
                 optim.step()
+                if scheduler is not None:
+                    scheduler.step()
                 sampler.update_policy_version()
                 sigma = perturbation.step_schedule()
                 collector.update_policy_weights_()
                 updates += 1
                 row = {k: float(v.detach()) for k, v in out.items()}
-                row.update(update=updates, sigma=float(sigma), episodes=episodes_run,
+                row.update(update=updates, sigma=float(sigma), episodes=episodes_run, lr=lr_used,
                            online_successes=successes_run)
                 stats.append(row)
                 log({"loss/oes": row["loss_oes"], "train/num_success": row["num_success"],
