@@ -212,3 +212,17 @@ def test_random_outcome_control_relabels_finished_episodes_only():
 def test_unknown_control_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="oes.control must be"):
         validate_oes_config(_cfg(tmp_path, "oes.control=shuffle"))
+
+
+def test_loss_target_follows_oes_target(tmp_path):
+    from torchrl_oes.modules import make_flow_actor
+    from torchrl_oes.online_es import make_oes_loss
+    from torchrl_oes.transforms import TrajectoryPerturbation
+
+    actor = make_flow_actor(obs_dim=3, action_dim=2, chunk_size=4)
+    pert = TrajectoryPerturbation(0.1, perturbed_key="tau_plus_eps", executed_key="ran")
+    keys = {t: make_oes_loss(_cfg(tmp_path, f"oes.target={t}"), actor, pert).tensor_keys.executed_action
+            for t in ("executed", "perturbed")}
+    assert keys == {"executed": ("next", "ran"), "perturbed": ("next", "tau_plus_eps")}
+    with pytest.raises(ValueError, match="oes.target must be"):
+        validate_oes_config(_cfg(tmp_path, "oes.target=clipped"))

@@ -46,6 +46,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.control must be null or random_outcome, got {oes.control!r}.")
     if oes.optimizer not in ("adam", "sgd"):
         raise ValueError(f"oes.optimizer must be adam or sgd, got {oes.optimizer!r}.")
+    if oes.get("target", "executed") not in ("executed", "perturbed"):
+        raise ValueError(f"oes.target must be executed or perturbed, got {oes.target!r}.")
     if oes.get("lr_schedule", "constant") not in ("constant", "cosine"):
         raise ValueError(f"oes.lr_schedule must be constant or cosine, got {oes.lr_schedule!r}.")
     if not float(oes.lr) > 0:
@@ -76,6 +78,23 @@ def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, ge
     success = data[success_key]
     coin = torch.rand(success.shape, generator=generator) < float(rate)
     data.set(success_key, torch.where(done.reshape(success.shape), coin, success))
+
+
+def make_oes_loss(cfg: DictConfig, actor, perturbation):
+    """The recipe's :class:`~torchrl_oes.objectives.OnlineESLoss`, reading the chunk ``oes.target`` names.
+
+    ``executed`` (default): ``("next", perturbation.executed_key)``, ``clip(refit(τ + ε))``.
+    ``perturbed``: ``("next", perturbation.perturbed_key)``, ``τ + ε``: ``τ̂ - τ`` is then exactly
+    the drawn ``ε``, the clip being part of the black box ``J(clip(τ + ε))``; with ``executed``,
+    a policy output outside the bounds turns ``τ̂ - τ`` into a clipping correction that does not
+    average to zero and, weighted by ``Σ J > 0``, pulls the policy whatever the outcomes were.
+    """
+    from torchrl_oes.objectives import OnlineESLoss
+
+    loss_fn = OnlineESLoss(actor, feedback=cfg.oes.feedback)
+    key = perturbation.perturbed_key if cfg.oes.get("target", "executed") == "perturbed" else perturbation.executed_key
+    loss_fn.set_keys(executed_action=("next", key))
+    return loss_fn
 
 
 def _scenes(cfg: DictConfig) -> dict:
@@ -200,7 +219,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     )
     storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
     rb = ReplayBuffer(storage=LazyTensorStorage(storage_size), sampler=sampler, batch_size=int(oes.omega_size))
-    loss_fn = OnlineESLoss(actor, feedback=oes.feedback)
+    loss_fn = make_oes_loss(cfg, actor, perturbation)
     params = [p for p in loss_fn.parameters() if p.requires_grad]
     if oes.optimizer == "adam":
         optim = torch.optim.Adam(params, lr=float(oes.lr))

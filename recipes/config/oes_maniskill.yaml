@@ -38,6 +38,8 @@ oes:
   noise: iid                   # iid or smooth (temporally correlated along the chunk)
   smoothing: null              # null, poly or spline: refit the perturbed chunk (real robots)
   mirrored: false              # antithetic pairs (+eps / -eps on env pairs sharing scene and z)
+  target: executed             # the chunk the loss regresses onto: executed (clip(refit(tau + eps)))
+                               # or perturbed (tau + eps: tau_hat - tau = eps exactly)
   optimizer: adam              # adam or sgd
   lr: 1.0e-6                   # learning rate. Adam's steps are sign-like: 1e-5 lost 0.66 -> 0.42 in 60
                                # updates here, 1e-6 gained 0.645 -> 0.740 (README); SGD 3e-4 collapsed
