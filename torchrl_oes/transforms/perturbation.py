@@ -459,6 +459,11 @@ class TrajectoryPerturbation(Transform):
         tensordict.set(self.action_key, executed)
         for key, value in records.items():
             tensordict.set(_next(key), value)
+            # also at the root of the step's input: when an episode ends inside the chunk,
+            # MultiAction / ChunkedAction skips the outer step (``_step`` below is not called)
+            # and the step's output is filled from this root; without this, the last chunk of
+            # every episode would carry the previous chunk's records
+            tensordict.set(key, value)
         self._records = (tensordict.batch_size, records)
         return tensordict
 
