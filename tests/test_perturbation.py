@@ -338,3 +338,24 @@ def test_with_chunked_action_in_the_stack():
     torch.testing.assert_close(executed, (data["action"] + data["next", "action_noise"]).clamp(-1, 1))
     torch.testing.assert_close(torch.stack(ran, 1).view(3, 2, H, A), 0.5 * executed)
     assert not executed.requires_grad
+
+
+@pytest.mark.parametrize("batch_size", [(), (1,), (2,)])
+def test_episode_ending_inside_a_chunk_keeps_its_own_records(batch_size):
+    """ChunkedAction skips the outer step when every env is done inside the chunk: the last
+    chunk's records must still be its own (not the previous chunk's)."""
+    envs = pytest.importorskip("torchrl_oes.envs")
+    # per-step env truncated after H + 2 actions: the second chunk ends after 2 of its H actions
+    base = ToyChunkEnv(batch_size=batch_size, chunk_size=None, action_dim=A, radius=1e-6, max_chunks=H + 2)
+    t = TrajectoryPerturbation(sigma=0.2, seed=0)
+    env = TransformedEnv(TransformedEnv(base, envs.ChunkedAction(H)), Compose(ActionScaling(loc=0.0, scale=0.5), t))
+    policy = ToyChunkPolicy(A, H, A, generator=torch.Generator().manual_seed(0))
+    data = env.rollout(5, policy, break_when_any_done=True)
+    assert data.shape[-1] == 2 and data["next", "done"][..., -1, :].all()
+    noise = data["next", "action_noise"]
+    torch.testing.assert_close(data["next", "action_perturbed"], data["action"] + noise)
+    torch.testing.assert_close(data["next", "action_executed"], (data["action"] + noise).clamp(-1, 1))
+    assert not torch.equal(noise[..., 1, :, :], noise[..., 0, :, :])
+    # the root copies stay the previous step's records (zeros right after the reset)
+    assert data["action_noise"][..., 0, :, :].abs().sum() == 0
+    torch.testing.assert_close(data["action_noise"][..., 1, :, :], noise[..., 0, :, :])
