@@ -2,7 +2,7 @@
 
 Rolls the recipe's SFT policy (cached; ``recipes/config/oes_maniskill.yaml``) out on the recipe's
 rollout env with ``TrajectoryPerturbation`` and prints, over all collected chunks: the range of the
-normalized chunk ``τ``, the share of entries outside ``[-1, 1]`` before and after the noise, and
+normalized chunk ``τ``, the share of entries outside the clip bounds before and after the noise, and
 for ``executed - τ`` (what ``oes.target=executed`` regresses onto) and ``perturbed - τ``
 (``oes.target=perturbed``): the per-dimension mean in units of σ and the overall std. With
 ``target=executed`` a policy output outside the bounds turns ``τ̂ - τ`` into a clipping
@@ -61,11 +61,15 @@ def main(argv: list[str] | None = None) -> dict:
     tau = data["action"]
     executed = data["next", perturbation.executed_key]
     perturbed = data["next", perturbation.perturbed_key]
+    low, high = perturbation.low.to(tau.dtype), perturbation.high.to(tau.dtype)  # the clip bounds
+
+    def outside(x):
+        return float(((x < low) | (x > high)).float().mean())
+
     out = {
         "chunks": int(tau.shape[0]), "sigma": sigma,
         "tau_min": float(tau.min()), "tau_max": float(tau.max()),
-        "frac_tau_out_of_bounds": float((tau.abs() > 1).float().mean()),
-        "frac_perturbed_out_of_bounds": float((perturbed.abs() > 1).float().mean()),
+        "frac_tau_out_of_bounds": outside(tau), "frac_perturbed_out_of_bounds": outside(perturbed),
         "frac_clipped_per_dim": ((perturbed - executed).abs() > 1e-6).float().mean(dim=(0, 1)).tolist(),
     }
     for name, chunk in (("executed", executed), ("perturbed", perturbed)):
@@ -73,7 +77,7 @@ def main(argv: list[str] | None = None) -> dict:
         out[f"{name}_mean_over_sigma_per_dim"] = (diff.mean(dim=(0, 1)) / sigma).tolist()
         out[f"{name}_std"] = float(diff.std())
     print(f"{out['chunks']} chunks of {args.episodes} episodes, sigma = {sigma}")
-    print(f"normalized chunk range [{out['tau_min']:.2f}, {out['tau_max']:.2f}]; entries outside [-1, 1]: "
+    print(f"normalized chunk range [{out['tau_min']:.2f}, {out['tau_max']:.2f}]; entries outside the clip bounds: "
           f"tau {out['frac_tau_out_of_bounds']:.4f}, tau + eps {out['frac_perturbed_out_of_bounds']:.4f}")
     print("clipped share per action dim: " + " ".join(f"{v:.4f}" for v in out["frac_clipped_per_dim"]))
     for name in ("executed", "perturbed"):
