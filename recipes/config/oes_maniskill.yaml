@@ -42,7 +42,8 @@ oes:
                                # or perturbed (tau + eps: tau_hat - tau = eps exactly)
   optimizer: adam              # adam or sgd
   lr: 1.0e-6                   # learning rate. Adam's steps are sign-like: 1e-5 lost 0.66 -> 0.42 in 60
-                               # updates here, 1e-6 gained 0.645 -> 0.740 (README); SGD 3e-4 collapsed
+                               # updates here, SGD 3e-4 collapsed; 1e-6 gains 0.645 -> 0.770, but an
+                               # outcome-blind control gains 0.730 (README: not the ES signal yet)
   lr_schedule: constant        # constant or cosine (decays oes.lr to 0 over oes.num_updates)
   grad_clip: null              # max gradient norm; null disables
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
