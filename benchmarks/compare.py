@@ -315,8 +315,8 @@ def main(argv: list[str] | None = None) -> dict:
                     raise RuntimeError(f"{method} started from another SFT checkpoint: "
                                        f"{summary['sft_checkpoint']} (expected {sft_path}).")
                 runs.setdefault(scenes, {}).setdefault(method, {})[seed] = summary
-            # SFT-only: the baseline as PPO / GRPO evaluated it at this seed (fresh evaluation
-            # envs, reproducible); Online-ES's if it ran alone (it reuses one evaluation env)
+            # SFT-only: the baseline as the first of PPO / GRPO / Online-ES that ran evaluated it
+            # at this seed (every recipe builds fresh evaluation envs, so all three give the same)
             source = next(m for m in ("ppo", "grpo", "oes") if m in args.methods)
             runs[scenes].setdefault("sft", {})[seed] = runs[scenes][source][seed]
     runs = {s: {"sft": m.pop("sft"), **m} for s, m in runs.items()}
