@@ -136,7 +136,6 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         add_action_scaling, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
         plot_success_curve,
     )
-    from torchrl_oes.objectives import OnlineESLoss
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
     validate_oes_config(cfg)
@@ -323,9 +322,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         if with_baseline:
             final["baseline"] = evaluate(baseline, int(ev.final_episodes), "baseline (SFT, no updates)")
         final["adapted"] = evaluate(actor, int(ev.final_episodes), f"Online-ES ({updates} updates)")
+    finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
     if ev.every and final and (not curve or curve[-1]["update"] != updates):
         curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
-                      "train_s": train_time, **{k: v.to_dict(episodes=False) for k, v in final.items()}})
+                      "train_s": train_time, **finals})
 
     ckpt = run_dir / "oes_actor.pt"
     actor.save_checkpoint(ckpt, extra={
@@ -343,7 +343,6 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     per_scene, per_scene_plot = [], None
     if scenes["mode"] != "fixed" and final:
         # scenes vary: the per-scene breakdown of the final evaluations, as rows and bars
-        finals = {k: v.to_dict(episodes=False) for k, v in final.items()}
         per_scene = per_scene_comparison(finals)
         per_scene_plot = str(plot_per_scene(
             finals, run_dir / "per_scene.png",
@@ -362,7 +361,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "env_id": env_id, "control_mode": control_mode, "scenes": scenes,
         "updates": updates, "episodes": episodes_run, "online_successes": successes_run,
         "chunks": env_chunks,
-        "final": {k: v.to_dict(episodes=False) for k, v in final.items()},
+        "final": finals,
         "curve": curve, "train_stats": stats, "table": table, "plot": plot,
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
         "time": {"train_s": train_time, "eval_s": eval_time, "total_s": time.perf_counter() - t_start},
