@@ -87,12 +87,14 @@ def compose_variant(name: str, args, *, run_dir: Path, with_baseline: bool):
 
 
 def _comparable(cfg) -> dict:
-    """The parts of a variant's config that decide its result (logging settings left out)."""
+    """The parts of a variant's config that decide its result (logging and run dir left out)."""
     from omegaconf import OmegaConf
 
     config = OmegaConf.to_container(cfg, resolve=True)
-    config.pop("logger", None)
-    config.get("sft", {}).pop("logger", None)
+    # where a run writes and how it logs do not change what it measures
+    for section in (config, config.get("sft", {})):
+        section.pop("logger", None)
+        section.pop("run_dir", None)
     return json.loads(json.dumps(config, default=str))
 
 

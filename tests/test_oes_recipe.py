@@ -226,3 +226,34 @@ def test_loss_target_follows_oes_target(tmp_path):
     assert keys == {"executed": ("next", "ran"), "perturbed": ("next", "tau_plus_eps")}
     with pytest.raises(ValueError, match="oes.target must be"):
         validate_oes_config(_cfg(tmp_path, "oes.target=clipped"))
+
+
+def test_mirrored_pairs_are_counted_with_their_discordance():
+    from tensordict import TensorDict
+
+    from torchrl_oes.online_es import _count_pairs
+
+    # 4 env rows = 2 pairs, 3 time steps: pair 0 ends at t=1 (S, F: discordant) and t=2 (S, S);
+    # pair 1 ends at t=2 (F, F)
+    done = torch.tensor([[0, 1, 1], [0, 1, 1], [0, 0, 1], [0, 0, 1]], dtype=torch.bool)
+    success = torch.tensor([[0, 1, 1], [0, 0, 1], [0, 0, 0], [0, 0, 0]], dtype=torch.bool)
+    batch = TensorDict({"next": {"done": done[..., None], "success": success[..., None]}}, batch_size=[4, 3])
+    assert _count_pairs(batch, ("next", "success"), 0, 0) == (3, 1)
+    assert _count_pairs(batch, ("next", "success"), 10, 2) == (13, 3)  # accumulates
+    batch["next", "done"][1, 1] = False  # a pair out of lock step is an error, not a count
+    with pytest.raises(RuntimeError, match="lock step"):
+        _count_pairs(batch, ("next", "success"), 0, 0)
+
+
+def test_mirrored_run_reports_pair_agreement(tmp_path):
+    cfg = _cfg(
+        tmp_path, "oes.mirrored=true", "env.num_envs=2", "oes.num_updates=1", "oes.omega_size=2",
+        "oes.success_fraction=1.0", "oes.max_episodes_without_fill=4", "eval.every=0",
+        "eval.final_episodes=0", "logger.backend=none",
+    )
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    # every finished episode belongs to a pair that finished with it
+    assert summary["pairs"] >= 1 and 2 * summary["pairs"] == summary["episodes"]
+    assert 0 <= summary["discordant_pairs"] <= summary["pairs"]
+    for row in summary["train_stats"]:
+        assert row["discordant_pairs"] <= row["pairs"] <= summary["pairs"]

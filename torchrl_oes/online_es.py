@@ -249,6 +249,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         return point
 
     updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
+    pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
     eval_time, t_train = 0.0, None
 
     def train_clock() -> float:
@@ -271,6 +272,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             episodes_run += int(done.sum())
             # online (perturbed) outcomes of the finished episodes, the quantity ES climbs
             successes_run += int(flat[sampler.success_key].reshape(-1)[done].sum())
+            if oes.mirrored:
+                # pairs (rows 2i, 2i+1) run in lock step: they finish at the same step, so a
+                # pair's two outcomes sit side by side; real outcomes, before any control
+                pairs_run, discordant_run = _count_pairs(batch, sampler.success_key, pairs_run, discordant_run)
             if control == "random_outcome":
                 randomize_outcomes(flat, sampler.success_key, done, successes_run / max(1, episodes_run),
                                    generator=control_rng)
@@ -293,6 +298,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 row = {k: float(v.detach()) for k, v in out.items()}
                 row.update(update=updates, sigma=float(sigma), episodes=episodes_run, lr=lr_used,
                            online_successes=successes_run)
+                if oes.mirrored:
+                    row.update(pairs=pairs_run, discordant_pairs=discordant_run)
+                    log({"train/pairs": pairs_run, "train/discordant_pairs": discordant_run}, updates)
                 stats.append(row)
                 log({"loss/oes": row["loss_oes"], "train/num_success": row["num_success"],
                      "train/num_failure": row["num_failure"], "train/drift": row.get("drift", 0.0),
@@ -361,6 +369,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "env_id": env_id, "control_mode": control_mode, "scenes": scenes,
         "updates": updates, "episodes": episodes_run, "online_successes": successes_run,
         "chunks": env_chunks,
+        **({"pairs": pairs_run, "discordant_pairs": discordant_run} if oes.mirrored else {}),
         "final": finals,
         "curve": curve, "train_stats": stats, "table": table, "plot": plot,
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
@@ -369,6 +378,24 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary
+
+
+def _count_pairs(batch, success_key, pairs: int, discordant: int) -> tuple[int, int]:
+    """Adds the mirrored pairs that finish in ``batch`` (``[envs, time]``, rows ``2i`` / ``2i + 1``)
+    to ``pairs`` and those whose two outcomes differ to ``discordant``.
+
+    A discordant share near ``2p(1 - p)`` (independent episodes at success rate ``p``) means the
+    outcome is set by ε rather than by the policy; near 0, the outcome varies smoothly with ε.
+    """
+    done = batch["next", "done"].reshape(batch.shape[0], -1)
+    success = batch[success_key].reshape(batch.shape[0], -1).bool()
+    if done.shape[0] % 2:
+        raise ValueError(f"mirrored pairs need an even number of env rows, got {done.shape[0]}.")
+    if not torch.equal(done[0::2], done[1::2]):
+        raise RuntimeError("mirrored pairs finished at different steps: they are not in lock step.")
+    ended = done[0::2]
+    return (pairs + int(ended.sum()),
+            discordant + int((success[0::2] != success[1::2])[ended].sum()))
 
 
 def _task_config(cfg: DictConfig, task: str) -> DictConfig:
