@@ -119,6 +119,33 @@ def _make_perturbation(cfg: DictConfig):
     return TrajectoryPerturbation(sigma_schedule=schedule, **kwargs)
 
 
+def make_oes_env(cfg: DictConfig, actor):
+    """The recipe's rollout env for ``actor``: chunked ManiSkill env, action scaling, perturbation.
+
+    Returns ``(env, perturbation)``: the env (batch ``[cfg.env.num_envs]``, seeded with
+    ``oes.seed``) with the :class:`~torchrl_oes.transforms.TrajectoryPerturbation` that
+    ``cfg.oes`` describes as its last transform. Episodes end at first success, or run to the
+    horizon with ``oes.mirrored`` (pairs stay in lock step; J then comes from ``success_once``),
+    in which case ``actor.mirror_noise`` is switched on: rows ``2i`` / ``2i + 1`` share ``z``.
+    """
+    from torchrl_oes.envs import make_maniskill_env
+    from torchrl_oes.evaluation import add_action_scaling
+
+    oes, env_cfg, sft_env = cfg.oes, cfg.env, cfg.sft.env
+    env = make_maniskill_env(
+        sft_env.env_id, num_envs=int(env_cfg.num_envs), sim_backend=env_cfg.sim_backend,
+        chunk_size=actor.chunk_size, parallel=bool(env_cfg.parallel), scenes=_scenes(cfg),
+        control_mode=sft_env.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
+        ignore_terminations=bool(oes.mirrored),
+    )
+    env = add_action_scaling(env, actor)
+    actor.mirror_noise = bool(oes.mirrored)
+    perturbation = _make_perturbation(cfg)
+    env.append_transform(perturbation)
+    env.set_seed(int(oes.seed))
+    return env, perturbation
+
+
 def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     """Runs the whole Online-ES job described by ``cfg`` (see ``recipes/config/oes_maniskill.yaml``).
 
@@ -131,10 +158,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from tqdm.auto import tqdm
 
     from torchrl_oes.data import OmegaFillTimeout, SuccessRatioSampler
-    from torchrl_oes.envs import make_maniskill_env
     from torchrl_oes.evaluation import (
-        add_action_scaling, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
-        plot_success_curve,
+        evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene, plot_success_curve,
     )
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
@@ -168,20 +193,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     scenes = _scenes(cfg)
 
     # ---- 2. envs: rollout env (perturbed, episodes end at first success) and evaluation env
-    env = make_maniskill_env(
-        env_id, num_envs=int(env_cfg.num_envs), sim_backend=env_cfg.sim_backend,
-        chunk_size=actor.chunk_size, parallel=bool(env_cfg.parallel), scenes=scenes,
-        control_mode=control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
-        # mirrored pairs must stay in lock step (reset together, same length): episodes then run
-        # to the horizon and J comes from success_once
-        ignore_terminations=bool(oes.mirrored),
-    )
-    env = add_action_scaling(env, actor)
-    # mirrored pairs (rows 2i, 2i+1) share the latent z and get +eps / -eps
-    actor.mirror_noise = bool(oes.mirrored)
-    perturbation = _make_perturbation(cfg)
-    env.append_transform(perturbation)
-    env.set_seed(int(oes.seed))
+    env, perturbation = make_oes_env(cfg, actor)
+
     def make_eval_env():
         return make_policy_env(
             actor, env_id, num_envs=int(ev.num_envs), scenes=scenes, control_mode=control_mode,

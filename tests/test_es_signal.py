@@ -1,0 +1,103 @@
+"""benchmarks/es_signal.py: its statistics on gradients with a known signal, and a tiny real run."""
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def es_signal():
+    spec = importlib.util.spec_from_file_location("es_signal", ROOT / "benchmarks" / "es_signal.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _outcomes(n, rate, gen):
+    return torch.rand(n, generator=gen) < rate
+
+
+def test_signal_share_recovers_a_known_es_direction(es_signal):
+    gen = torch.Generator().manual_seed(0)
+    n, dim = 400, 50
+    success = _outcomes(n, 0.5, gen)
+    J = success.double() * 2 - 1
+    v = torch.zeros(dim, dtype=torch.float64)
+    v[0] = 1.0
+    # h_i = J_i v + noise: E[J h] = v, E[|J h|^2] = |v|^2 + dim * 0.5^2 -> rho = 1 / 13.5
+    grads = J[:, None] * v + 0.5 * torch.randn(n, dim, generator=gen, dtype=torch.float64)
+    rows = es_signal.analyse(grads, success, None, omega=10, reps=200, seed=0)
+    real = rows["real J"]
+    assert real["rho"] == pytest.approx(1 / 13.5, rel=0.25)
+    assert real["rho_ci"][0] < 1 / 13.5 < real["rho_ci"][1]
+    assert real["p_value"] < 0.01 and real["rho"] > real["rho_null_95"]
+    # two independent updates each make cos_pred with E[J h]: with each other about cos_pred^2
+    assert real["cos10"] == pytest.approx(real["cos_pred"] ** 2, abs=0.1)
+    assert real["cos10"] > 0.3 and abs(real["cos10_blind"]) < 0.1
+
+
+def test_outcome_blind_mean_is_told_apart_from_es_signal(es_signal):
+    gen = torch.Generator().manual_seed(1)
+    n, dim = 400, 50
+    success = _outcomes(n, 0.8, gen)
+    u = torch.zeros(dim, dtype=torch.float64)
+    u[3] = 1.0
+    # h_i = u + noise, whatever the outcome (the clipping pull): real J "sees" mean(J) * u, but so
+    # does any shuffle of the same J, and centering J removes it
+    grads = u + 0.5 * torch.randn(n, dim, generator=gen, dtype=torch.float64)
+    rows = es_signal.analyse(grads, success, None, omega=10, reps=200, seed=1)
+    # E[J h] = mean(J) u = 0.6 u, E[|J h|^2] = 1 + 50 * 0.25: rho = 0.36 / 13.5
+    assert rows["real J"]["rho"] == pytest.approx(0.36 / 13.5, rel=0.3)
+    assert rows["real J"]["p_value"] > 0.05  # no more than the shuffled J's
+    assert abs(rows["centered J"]["rho"]) < 0.01
+    # outcome-blind updates agree with each other as much as the real ones
+    assert rows["real J"]["cos10_blind"] == pytest.approx(rows["real J"]["cos_pred"] ** 2, abs=0.1)
+    assert rows["real J"]["cos10_blind"] > 0.1
+
+
+def test_predicted_cosine_and_the_omega_it_needs_agree(es_signal):
+    for rho in (1e-4, 0.01, 0.2):
+        omega = es_signal.omega_for_cosine(rho, 0.5)
+        assert es_signal.predicted_cosine(rho, omega) == pytest.approx(0.5)
+        assert es_signal.predicted_cosine(rho, 10 * omega) > 0.5
+    assert math.isinf(es_signal.omega_for_cosine(0.0)) and es_signal.predicted_cosine(-0.1, 10) == 0.0
+
+
+def test_mirrored_subsets_take_whole_pairs(es_signal):
+    gen = torch.Generator().manual_seed(2)
+    n, dim = 200, 20
+    groups = torch.arange(n) // 2
+    # a pair's two gradients cancel exactly: whole-pair subsets then sum to 0 for equal J
+    half = torch.randn(n // 2, dim, generator=gen, dtype=torch.float64)
+    grads = torch.stack([half, -half], 1).reshape(n, dim)
+    J = torch.ones(n, dtype=torch.float64)
+    gram = grads @ grads.T
+    cos = es_signal.subset_cosine(gram, J, 10, 20, gen, groups)
+    assert math.isnan(cos) or abs(cos) < 1e-6  # zero vectors: no direction at all
+    assert math.isnan(es_signal.subset_cosine(gram, J, 400, 5, gen, groups))  # too few pairs
+
+
+def test_tiny_run_measures_both_targets_and_mirrored_pairs(tmp_path, es_signal):
+    result = es_signal.main([
+        "--trajectories", "8", "--omega", "2", "--reps", "20", "--out", str(tmp_path / "out"),
+        "--setting", "iid", "--setting", "mirrored", "oes.mirrored=true",
+        "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}",
+        "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
+        "logger.backend=none", "logger.progress=false", "env.max_episode_steps=40",
+    ])
+    assert set(result["results"]) == {"iid", "mirrored"}
+    for res in result["results"].values():
+        assert res["n"] == 8 and set(res["targets"]) == {"executed", "perturbed"}
+        for target in ("executed", "perturbed"):
+            assert res["drift_max"][target] < 1e-4  # frozen policy: regenerated chunk == executed
+            assert set(res["targets"][target]) == {"real J", "centered J"}
+    mirrored = result["results"]["mirrored"]
+    assert mirrored["pairs"] == 4 and 0 <= mirrored["discordant_pairs"] <= 4
+    assert len(result["table"].splitlines()) == 1 + 2 * 2 * 2
+    assert Path(result["plot"]).is_file() and (tmp_path / "out" / "results.json").is_file()
