@@ -7,7 +7,8 @@ perturbed trajectories as the recipe does (same env, perturbation, SFT checkpoin
 
 - ``rho``: the signal share of one trajectory, ``‖E[J h]‖² / E[‖J h‖²]``, with ``‖E[J h]‖²``
   estimated without bias (the U-statistic ``Σ_{i≠j} J_i J_j h_i·h_j / (n(n−1))``) and a 95%
-  bootstrap interval. An update over ``|Ω|`` trajectories then points along ``E[J h]`` with
+  bootstrap interval. With ``oes.mirrored=true`` the unit is the pair (``J_a h_a + J_b h_b``:
+  its two episodes share ``z`` and are not independent), and ``|Ω| = 10`` is 5 pairs. An update over ``|Ω|`` trajectories then points along ``E[J h]`` with
   ``cos² ≈ |Ω|ρ / (|Ω|ρ + 1 − ρ)``: the table gives that cosine at ``|Ω| = 10`` and the ``|Ω|``
   that a cosine of 0.5 would need.
 - ``cos10``: the mean cosine between the update directions of two disjoint random Ω's of 10
@@ -30,7 +31,8 @@ per-trajectory quantity).
     python benchmarks/es_signal.py --trajectories 600 --setting default --setting s002 oes.sigma=0.02
 
 Outputs under ``--out``: ``table.txt``, ``es_signal.png`` (predicted cosine against ``|Ω|`` per
-setting and target, real vs outcome-blind ``J``) and ``results.json``.
+setting and target, real vs outcome-blind ``J``), ``results.json`` and ``grams.pt`` (per setting
+and target the ``h_i·h_j`` Gram matrix, with the outcomes and pair ids).
 """
 from __future__ import annotations
 
@@ -110,30 +112,43 @@ def trajectory_gradients(loss_fn, trajs: list[dict]) -> tuple[torch.Tensor, list
     return torch.stack(grads), drifts
 
 
-def signal_share(gram: torch.Tensor, J: torch.Tensor) -> tuple[float, float]:
-    """``(‖E[J h]‖², E[‖J h‖²])`` from the Gram matrix of the ``h_i`` (U-statistic for the first)."""
-    n = J.numel()
+def unit_gram(gram: torch.Tensor, J: torch.Tensor, groups: torch.Tensor | None) -> torch.Tensor:
+    """Gram matrix of the independent units' update vectors ``Σ_{i ∈ unit} J_i h_i``.
+
+    Units are trajectories, or whole mirrored pairs when ``groups`` gives each trajectory's pair:
+    the two episodes of a pair share ``z`` and get ``±ε``, so they are not independent samples.
+    """
     weighted = gram * J[:, None] * J[None, :]
-    diag = weighted.diagonal()
-    return float((weighted.sum() - diag.sum()) / (n * (n - 1))), float(diag.mean())
+    if groups is None:
+        return weighted
+    ids, unit = torch.unique(groups, return_inverse=True)
+    onehot = torch.zeros(ids.numel(), J.numel(), dtype=gram.dtype)
+    onehot[unit, torch.arange(J.numel())] = 1.0
+    return onehot @ weighted @ onehot.T
 
 
-def rho_of(gram: torch.Tensor, J: torch.Tensor) -> float:
-    signal, second = signal_share(gram, J)
+def signal_share(ug: torch.Tensor) -> tuple[float, float]:
+    """``(‖E[u]‖², E[‖u‖²])`` over the units ``u`` of a unit Gram matrix (U-statistic for the first)."""
+    m = ug.shape[0]
+    diag = ug.diagonal()
+    return float((ug.sum() - diag.sum()) / (m * (m - 1))), float(diag.mean())
+
+
+def rho_of(ug: torch.Tensor) -> float:
+    signal, second = signal_share(ug)
     return signal / second if second > 0 else 0.0
 
 
-def bootstrap_rho(gram: torch.Tensor, J: torch.Tensor, reps: int, gen: torch.Generator) -> list[float]:
-    """95% bootstrap interval of ``rho``; pairs of copies of one trajectory are left out of the
-    U-statistic (they would count ``‖h_i‖²`` as signal)."""
-    n, vals = J.numel(), []
+def bootstrap_rho(ug: torch.Tensor, reps: int, gen: torch.Generator) -> list[float]:
+    """95% bootstrap interval of ``rho`` over the units; pairs of copies of one unit are left out
+    of the U-statistic (they would count ``‖u‖²`` as signal)."""
+    m, vals = ug.shape[0], []
     for _ in range(reps):
-        idx = torch.randint(n, (n,), generator=gen)
-        sub, Jb = gram[idx][:, idx], J[idx]
-        w = sub * Jb[:, None] * Jb[None, :]
+        idx = torch.randint(m, (m,), generator=gen)
+        sub = ug[idx][:, idx]
         distinct = idx[:, None] != idx[None, :]
-        signal = float(w[distinct].sum() / distinct.sum())
-        second = float(w.diagonal().mean())
+        signal = float(sub[distinct].sum() / distinct.sum())
+        second = float(sub.diagonal().mean())
         vals.append(signal / second if second > 0 else 0.0)
     vals.sort()
     return [vals[int(0.025 * reps)], vals[int(0.975 * reps) - 1]]
@@ -160,14 +175,15 @@ def subset_cosine(gram: torch.Tensor, J: torch.Tensor, size: int, reps: int, gen
     return sum(cos) / len(cos)
 
 
-def predicted_cosine(rho: float, omega: float) -> float:
+def predicted_cosine(rho: float, units: float) -> float:
+    """Expected cosine between the mean of ``units`` independent update vectors and their mean."""
     if rho <= 0:
         return 0.0
-    return math.sqrt(omega * rho / (omega * rho + 1 - rho))
+    return math.sqrt(units * rho / (units * rho + 1 - rho))
 
 
 def omega_for_cosine(rho: float, cos: float = 0.5) -> float:
-    """``|Ω|`` at which the predicted cosine reaches ``cos`` (``inf`` without measurable signal)."""
+    """Units at which the predicted cosine reaches ``cos`` (``inf`` without measurable signal)."""
     if rho <= 0:
         return float("inf")
     c2 = cos * cos
@@ -176,21 +192,29 @@ def omega_for_cosine(rho: float, cos: float = 0.5) -> float:
 
 def analyse(grads: torch.Tensor, success: torch.Tensor, groups: torch.Tensor | None, *,
             omega: int, reps: int, seed: int) -> dict:
-    """Every statistic of the module docstring for one set of ``h_i`` and outcomes."""
+    """Every statistic of the module docstring for one set of ``h_i`` and outcomes.
+
+    With ``groups`` (mirrored pairs) ``rho`` is per pair and ``|Ω|`` counts trajectories, so
+    ``|Ω| = 10`` is 5 pairs.
+    """
     gen = torch.Generator().manual_seed(seed)
     gram = grads @ grads.T
     J = success.double() * 2 - 1
+    size = 1 if groups is None else J.numel() / torch.unique(groups).numel()
     rows = {}
     for name, Jv in (("real J", J), ("centered J", J - J.mean())):
-        rho = rho_of(gram, Jv)
+        ug = unit_gram(gram, Jv, groups)
+        rho = rho_of(ug)
         # the outcome-blind null: the same J values, shuffled over trajectories
-        null = sorted(rho_of(gram, Jv[torch.randperm(Jv.numel(), generator=gen)]) for _ in range(reps))
+        null = sorted(rho_of(unit_gram(gram, Jv[torch.randperm(Jv.numel(), generator=gen)], groups))
+                      for _ in range(reps))
         shuffled = Jv[torch.randperm(Jv.numel(), generator=gen)]
         rows[name] = {
-            "rho": rho, "rho_ci": bootstrap_rho(gram, Jv, reps, gen),
+            "rho": rho, "rho_ci": bootstrap_rho(ug, reps, gen), "unit_size": size,
             "rho_null_mean": sum(null) / reps, "rho_null_95": null[int(0.95 * reps) - 1],
             "p_value": (1 + sum(v >= rho for v in null)) / (reps + 1),
-            "cos_pred": predicted_cosine(rho, omega), "omega_for_cos_0.5": omega_for_cosine(rho),
+            "cos_pred": predicted_cosine(rho, omega / size),
+            "omega_for_cos_0.5": size * omega_for_cosine(rho),
             f"cos{omega}": subset_cosine(gram, Jv, omega, reps, gen, groups),
             f"cos{omega}_blind": subset_cosine(gram, shuffled, omega, reps, gen, groups),
         }
@@ -227,9 +251,10 @@ def plot(results: dict, path: Path) -> Path:
         for setting, res in results.items():
             for target, rows in res["targets"].items():
                 r = rows[jname]
-                line, = ax.plot(omegas, [predicted_cosine(r["rho"], w) for w in omegas], marker="o",
-                                ms=3, label=f"{setting}, {target}")
-                ax.plot(omegas, [predicted_cosine(r["rho_null_95"], w) for w in omegas], ls=":",
+                size = r.get("unit_size", 1)
+                line, = ax.plot(omegas, [predicted_cosine(r["rho"], w / size) for w in omegas],
+                                marker="o", ms=3, label=f"{setting}, {target}")
+                ax.plot(omegas, [predicted_cosine(r["rho_null_95"], w / size) for w in omegas], ls=":",
                         color=line.get_color(), lw=1)
         ax.axvline(10, color="gray", lw=0.8, ls="--")
         ax.set_xscale("log")
@@ -276,7 +301,7 @@ def main(argv: list[str] | None = None) -> dict:
     for cfg in cfgs.values():  # every setting is checked before the first collects
         validate_oes_config(cfg)
         validate_config(cfg.sft)
-    t0, results = time.perf_counter(), {}
+    t0, results, saved = time.perf_counter(), {}, {}
     for name, cfg in cfgs.items():
         actor, _, _ = load_or_train_sft(cfg.sft, run_dir=out / "sft")
         torch.manual_seed(int(cfg.oes.seed))
@@ -300,6 +325,8 @@ def main(argv: list[str] | None = None) -> dict:
             cfg.oes.target = target
             loss_fn = make_oes_loss(cfg, actor, perturbation)
             grads, drifts = trajectory_gradients(loss_fn, trajs)
+            # the Gram matrices are all the analysis needs: kept to re-analyse without re-collecting
+            saved.setdefault(name, {"success": success, "groups": groups})[target] = grads @ grads.T
             rows = analyse(grads, success, groups, omega=args.omega, reps=args.reps, seed=args.seed)
             rows["drift_max"] = max(drifts)
             res["targets"][target] = {k: v for k, v in rows.items() if k != "drift_max"}
@@ -311,6 +338,7 @@ def main(argv: list[str] | None = None) -> dict:
     table = format_table(results, args.omega)
     fig = plot(results, out / "es_signal.png")
     (out / "table.txt").write_text(table + "\n")
+    torch.save(saved, out / "grams.pt")
     result = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
               "results": results, "table": table, "plot": str(fig), "wall_s": time.perf_counter() - t0}
     (out / "results.json").write_text(json.dumps(result, indent=1, default=str))

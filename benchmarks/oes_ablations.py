@@ -17,6 +17,7 @@ Variants (``--variants`` picks a subset; ``default`` is the reference of every g
 - ``random_outcome``: a control, not in the paper: ``oes.control=random_outcome`` replaces each
   episode's outcome by a coin flip at the running success rate, so the updates are the same
   size and Omega the same S:F make-up, but J carries no signal  [control]
+- ``success_only_control``: the same control for ``success_only`` (J = 1/0 from the coin flips)  [control]
 
 Same number of updates for every variant, so |Omega| = 1 and 5 see fewer training episodes;
 the table lists each run's episodes.
@@ -26,7 +27,7 @@ training episodes, online (perturbed) success), ``ablations.png`` (top: final su
 against the baseline's band; bottom: online success of the perturbed rollouts against training
 episodes, over a sliding window) and ``results.json`` (every run's summary).
 
-    python benchmarks/oes_ablations.py                                   # 5 variants x 60 updates
+    python benchmarks/oes_ablations.py                                   # 7 variants x 60 updates
     python benchmarks/oes_ablations.py --updates 300 --final-episodes 400  # bigger
     python benchmarks/oes_ablations.py --variants default omega1 --oes env.scenes.mode=pool
     python benchmarks/oes_ablations.py --out DIR --resume     # reuse DIR's finished variants
@@ -46,10 +47,12 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = ROOT / "recipes" / "config"
 
 GROUPS = {"feedback": ["default", "success_only"], "|Omega|": ["omega1", "omega5", "default"],
-          "sigma": ["default", "sigma_anneal"], "control": ["default", "random_outcome"]}
+          "sigma": ["default", "sigma_anneal"],
+          "control": ["default", "random_outcome", "success_only", "success_only_control"]}
 LABELS = {"default": "failure-aware, |Ω|=10, fixed σ", "success_only": "success-only (J=1/0)",
           "omega5": "|Ω|=5", "omega1": "|Ω|=1", "sigma_anneal": "annealed σ",
-          "random_outcome": "outcome-blind J (control)"}
+          "random_outcome": "outcome-blind J (control)",
+          "success_only_control": "success-only, outcome-blind (control)"}
 
 
 def variant_overrides(name: str, args) -> list[str]:
@@ -66,6 +69,8 @@ def variant_overrides(name: str, args) -> list[str]:
                          f"oes.anneal_updates={args.updates}"],
         # not an ablation of the paper's: J from coin flips at the running success rate
         "random_outcome": ["oes.control=random_outcome"],
+        # the control of success_only: J = 1/0 from the same coin flips (sum J = 8 per Omega)
+        "success_only_control": ["oes.feedback=success_only", "oes.control=random_outcome"],
     }
     if name not in table:
         raise ValueError(f"unknown variant {name!r}; choose from {sorted(table)}.")

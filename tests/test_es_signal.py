@@ -61,6 +61,28 @@ def test_outcome_blind_mean_is_told_apart_from_es_signal(es_signal):
     assert rows["real J"]["cos10_blind"] > 0.1
 
 
+def test_mirrored_pairs_are_the_units(es_signal):
+    gen = torch.Generator().manual_seed(3)
+    pairs, dim = 300, 40
+    d = torch.zeros(dim, dtype=torch.float64)
+    d[0] = 1.0
+    eps = torch.randn(pairs, dim, generator=gen, dtype=torch.float64)
+    # antithetic pairs: h = +eps / -eps, the outcome follows eps . d (with noise)
+    grads = torch.stack([eps, -eps], 1).reshape(2 * pairs, dim)
+    score = eps @ d
+    success = torch.stack([score + 0.5 * torch.randn(pairs, generator=gen) > 0,
+                           -score + 0.5 * torch.randn(pairs, generator=gen) > 0], 1).reshape(-1)
+    groups = torch.arange(2 * pairs) // 2
+    rows = es_signal.analyse(grads, success, groups, omega=10, reps=200, seed=3)
+    real = rows["real J"]
+    assert real["unit_size"] == 2 and real["p_value"] < 0.01 and real["rho"] > 0.005
+    # the pair's sum (J_a - J_b) eps is the antithetic estimate: its signal share counts per pair
+    assert real["cos_pred"] == pytest.approx(es_signal.predicted_cosine(real["rho"], 5))
+    blind = es_signal.analyse(grads, success[torch.randperm(2 * pairs, generator=gen)], groups,
+                              omega=10, reps=200, seed=3)["real J"]
+    assert blind["p_value"] > 0.01 and blind["rho"] < real["rho_ci"][0]
+
+
 def test_predicted_cosine_and_the_omega_it_needs_agree(es_signal):
     for rho in (1e-4, 0.01, 0.2):
         omega = es_signal.omega_for_cosine(rho, 0.5)
@@ -101,3 +123,5 @@ def test_tiny_run_measures_both_targets_and_mirrored_pairs(tmp_path, es_signal):
     assert mirrored["pairs"] == 4 and 0 <= mirrored["discordant_pairs"] <= 4
     assert len(result["table"].splitlines()) == 1 + 2 * 2 * 2
     assert Path(result["plot"]).is_file() and (tmp_path / "out" / "results.json").is_file()
+    grams = torch.load(tmp_path / "out" / "grams.pt", weights_only=False)
+    assert grams["iid"]["executed"].shape == (8, 8) and grams["mirrored"]["groups"].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
