@@ -77,6 +77,11 @@ def run_config(method: str, args, *, seed: int, scenes: str, run_dir: Path):
         *[f"sft.{o}" for o in args.sft],
     ]
     if method == "oes":
+        from torchrl_oes.online_es import SMALL_OMEGA_OVERRIDES
+
+        # the comparison's measured setting (|Omega| = 10): the recipe's large-Omega default
+        # would not fill one Omega within the default chunk budget
+        common = [*SMALL_OMEGA_OVERRIDES, *common]
         cfg = _compose("oes_maniskill", common + list(args.oes))  # read what the budget needs
         cpe = -(-int(cfg.env.max_episode_steps) // int(cfg.sft.policy.chunk_size))
         updates = max(1, budget // (int(cfg.oes.omega_size) * cpe))

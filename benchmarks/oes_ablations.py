@@ -80,7 +80,10 @@ def variant_overrides(name: str, args) -> list[str]:
 def compose_variant(name: str, args, *, run_dir: Path, with_baseline: bool):
     from hydra import compose, initialize_config_dir
 
+    from torchrl_oes.online_es import SMALL_OMEGA_OVERRIDES
+
     overrides = [
+        *SMALL_OMEGA_OVERRIDES,  # the ablations' reference setting (not the recipe's large-Omega default)
         f"oes.num_updates={args.updates}", f"oes.seed={args.seed}", "eval.every=0",
         f"eval.final_episodes={args.final_episodes}", f"eval.baseline={str(with_baseline).lower()}",
         f"env.num_envs={args.num_envs}", f"eval.num_envs={args.eval_num_envs}",

@@ -8,7 +8,7 @@ for ``executed - τ`` (what ``oes.target=executed`` regresses onto) and ``pertur
 ``target=executed`` a policy output outside the bounds turns ``τ̂ - τ`` into a clipping
 correction that does not average to zero.
 
-    python benchmarks/perturbation_stats.py                    # 8 episodes, the recipe's sigma
+    python benchmarks/perturbation_stats.py                    # 8 episodes, sigma = 0.05 (the small-Omega runs')
     python benchmarks/perturbation_stats.py --episodes 40 --sigma 0.1
 """
 from __future__ import annotations
@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--sigma", type=float, default=None, help="default: the recipe's oes.sigma")
+    p.add_argument("--sigma", type=float, default=None, help="default: 0.05, the small-Omega runs' sigma")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("overrides", nargs="*", help="Hydra overrides of oes_maniskill (e.g. sft.train.steps=500)")
     args = p.parse_args(argv)
@@ -36,7 +36,10 @@ def main(argv: list[str] | None = None) -> dict:
     from torchrl_oes.online_es import _make_perturbation, _scenes
     from torchrl_oes.sft import load_or_train_sft
 
-    overrides = ["logger.progress=false", *args.overrides]
+    from torchrl_oes.online_es import SMALL_OMEGA_OVERRIDES
+
+    # the measured setting (sigma = 0.05 of the small-Omega runs) unless --sigma / overrides say otherwise
+    overrides = ["logger.progress=false", *SMALL_OMEGA_OVERRIDES, *args.overrides]
     if args.sigma is not None:
         overrides.append(f"oes.sigma={args.sigma}")
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):

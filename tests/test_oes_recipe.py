@@ -29,9 +29,17 @@ def _cfg(tmp_path, *overrides):
 def test_default_config_composes_with_the_sft_section():
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose(config_name="oes_maniskill")
-    assert cfg.sft.env.env_id == "PushCube-v1" and cfg.oes.omega_size == 10
+    assert cfg.sft.env.env_id == "PushCube-v1" and cfg.oes.omega_size == 400
+    assert cfg.oes.target == "perturbed" and cfg.oes.feedback == "failure_aware"
     assert cfg.env.max_episode_steps == cfg.sft.env.max_episode_steps
     validate_oes_config(cfg)
+    # the benchmarks' small-Omega reference setting composes on top of it
+    from torchrl_oes.online_es import SMALL_OMEGA_OVERRIDES
+
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        small = compose(config_name="oes_maniskill", overrides=list(SMALL_OMEGA_OVERRIDES))
+    assert (small.oes.omega_size, small.oes.sigma, small.oes.lr, small.oes.target) == (10, 0.05, 1e-6, "executed")
+    validate_oes_config(small)
 
 
 @pytest.mark.parametrize(
@@ -109,6 +117,8 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, monkey
     assert result["baseline"] == runs["omega1"]["final"]["baseline"]
     # each variant ran with its own change on top of the shared overrides
     assert runs["success_only"]["oes_config"]["feedback"] == "success_only"
+    # the ablations run on the small-Omega reference setting, not the recipe's large-Omega default
+    assert runs["success_only"]["oes_config"]["lr"] == 1e-6 and runs["success_only"]["oes_config"]["target"] == "executed"
     assert runs["omega1"]["oes_config"]["feedback"] == "failure_aware"
     anneal = runs["sigma_anneal"]
     assert anneal["oes_config"]["sigma"] == 0.15 and anneal["oes_config"]["sigma_end"] == 0.05

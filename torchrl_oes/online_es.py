@@ -26,6 +26,16 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 __all__ = ["run_online_es", "validate_oes_config"]
 
 
+# The small-|Omega| setting of the ablations, the comparison and the first measurements (the
+# recipe's default before 2026-12-13): |Omega| = 10, sigma = 0.05, Adam 1e-6, 60 updates,
+# regression onto the executed chunk. Benchmarks that reproduce those tables pin it; the
+# recipe's default is now the large-|Omega| setting (see recipes/config/oes_maniskill.yaml).
+SMALL_OMEGA_OVERRIDES = (
+    "oes.omega_size=10", "oes.num_updates=60", "oes.sigma=0.05", "oes.lr=1e-6",
+    "oes.target=executed", "oes.max_episodes_without_fill=500", "eval.every=20",
+)
+
+
 def validate_oes_config(cfg: DictConfig) -> None:
     """Checks the `oes` / `env` / `eval` sections; one clear error before any work starts."""
     oes = cfg.oes

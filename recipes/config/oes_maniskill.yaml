@@ -1,7 +1,7 @@
 # Online-ES on ManiSkill: the project's main job.
 #
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~20 min)
-#   python recipes/oes_maniskill.py oes.num_updates=300 eval.final_episodes=400   # scale up
+#   python recipes/oes_maniskill.py oes.num_updates=16 eval.final_episodes=400    # scale up
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #
 # Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
@@ -25,25 +25,33 @@ env:
     order: random              # pool order: random or cycle
 
 oes:
-  num_updates: 60              # optimizer updates (one per Omega)
+  # The default is the large-|Omega| setting that measurably learns here (README, "Results on the
+  # fixed scene"): with |Omega| = 10 an update's ES direction is almost pure noise (cosine <= 0.07
+  # with the ES gradient, benchmarks/es_signal.py); 400 trajectories per update make it ~0.3-0.4.
+  # The paper's small-|Omega| setting: oes.omega_size=10 oes.num_updates=60 oes.sigma=0.05
+  # oes.lr=1e-6 oes.target=executed (torchrl_oes.online_es.SMALL_OMEGA_OVERRIDES, the ablations').
+  num_updates: 8               # optimizer updates (one per Omega)
   max_chunks: null             # optional budget of collected chunks (env steps of the chunked env); null = none
-  omega_size: 10               # |Omega|, trajectories per update
+  omega_size: 400              # |Omega|, trajectories per update (the paper: 10)
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
   feedback: failure_aware      # failure_aware (J = +1/-1) or success_only (J = 1/0)
   max_staleness: 1             # drop trajectories older than this many updates (0 = strictly on-policy)
-  max_episodes_without_fill: 500  # stop with an error if Omega cannot fill after this many episodes
-  sigma: 0.05                  # perturbation std in normalized action units (constant)
+  max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
+  sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
+                               # pairs disagree at 0.02: the outcome still varies smoothly with eps
   sigma_end: null              # set to anneal linearly from sigma to sigma_end over anneal_updates
   anneal_updates: 2500         # length of the linear anneal (paper: 0.3 -> 0.03 over 2,500 updates)
   noise: iid                   # iid or smooth (temporally correlated along the chunk)
   smoothing: null              # null, poly or spline: refit the perturbed chunk (real robots)
   mirrored: false              # antithetic pairs (+eps / -eps on env pairs sharing scene and z)
-  target: executed             # the chunk the loss regresses onto: executed (clip(refit(tau + eps)))
-                               # or perturbed (tau + eps: tau_hat - tau = eps exactly)
+  target: perturbed            # the chunk the loss regresses onto: perturbed (tau + eps: tau_hat - tau
+                               # = eps exactly, the ES estimator) or executed (clip(refit(tau + eps)):
+                               # adds a clipping pull that does not depend on the outcome)
   optimizer: adam              # adam or sgd
-  lr: 1.0e-6                   # learning rate. Adam's steps are sign-like: 1e-5 lost 0.66 -> 0.42 in 60
-                               # updates here, SGD 3e-4 collapsed; 1e-6 gains 0.645 -> 0.770, but an
-                               # outcome-blind control gains 0.730 (README: not the ES signal yet)
+  lr: 1.0e-5                   # learning rate. Adam's steps are sign-like (their size does not follow the
+                               # gradient's): 8 steps of 1e-5 over |Omega| = 400 gain 0.632 -> 0.828
+                               # where an outcome-blind control loses (0.615); at |Omega| = 10, 60
+                               # steps of 1e-5 lost 0.66 -> 0.42 and 1e-6 moved as far as its control
   lr_schedule: constant        # constant or cosine (decays oes.lr to 0 over oes.num_updates)
   grad_clip: null              # max gradient norm; null disables
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
@@ -51,7 +59,7 @@ oes:
                                # coin flips at the running success rate (same S:F mix, no signal)
 
 eval:
-  every: 20                    # evaluate adapted + baseline every this many updates (0: only before/after)
+  every: 4                     # evaluate adapted + baseline every this many updates (0: only before/after)
   episodes: 50                 # episodes per point of the curve
   final_episodes: 200          # episodes of the final before/after evaluation (per policy)
   num_envs: 2                  # evaluation envs
