@@ -26,9 +26,9 @@ them (several ``--setting NAME OVERRIDES...`` groups measure several settings in
 Episodes are taken as they come (the recipe's 8:2 selection of Ω is not applied: ``rho`` is a
 per-trajectory quantity).
 
-    python benchmarks/es_signal.py                                         # the default, 300 trajectories
-    python benchmarks/es_signal.py --setting sigma002_mirrored oes.sigma=0.02 oes.mirrored=true
-    python benchmarks/es_signal.py --trajectories 600 --setting default --setting s002 oes.sigma=0.02
+    python benchmarks/es_signal.py                          # the recipe's settings (sigma 0.02), 300 trajectories
+    python benchmarks/es_signal.py --setting sigma0.02_mirrored oes.sigma=0.02 oes.mirrored=true
+    python benchmarks/es_signal.py --trajectories 600 --setting sigma0.05 oes.sigma=0.05 --setting sigma0.02 oes.sigma=0.02
 
 Outputs under ``--out``: ``table.txt``, ``es_signal.png`` (predicted cosine against ``|Ω|`` per
 setting and target, real vs outcome-blind ``J``), ``results.json`` and ``grams.pt`` (per setting
