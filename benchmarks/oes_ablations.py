@@ -1,6 +1,8 @@
 """The paper's Online-ES ablations at small scale, in one run, as a table and plots.
 
-Every variant is the main recipe (``recipes/config/oes_maniskill.yaml``) with one change, run
+Every variant is the main recipe (``recipes/config/oes_maniskill.yaml``) in its small-|Omega|
+setting (``torchrl_oes.online_es.SMALL_OMEGA_OVERRIDES``: |Omega| = 10, sigma = 0.05, Adam 1e-6,
+``target=executed``; ``--oes`` overrides it) with one change, run
 from the same SFT checkpoint (one ``sft`` config, one cache entry), on the same scene(s), with
 the same training seed and the same number of updates, and evaluated on the same episodes (one
 evaluation seed, fresh evaluation envs). The SFT baseline (the no-update control) is evaluated
