@@ -66,6 +66,7 @@ def test_recipe_runs_end_to_end(tmp_path):
         "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=1", "eval.episodes=2",
         "eval.final_episodes=2", "logger.backend=csv", "oes.lr_schedule=cosine",
     )
+    sigma = cfg.oes.sigma
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
     run = tmp_path / "run"
     assert (run / "summary.json").is_file() and Path(summary["plot"]).is_file()
@@ -81,12 +82,12 @@ def test_recipe_runs_end_to_end(tmp_path):
         assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's
         assert first["noise_norm"] > 0
         # cosine schedule: the first update uses oes.lr, the second half of it (T_max = 2)
-        assert first["lr"] == pytest.approx(1e-6)
+        assert first["lr"] == pytest.approx(cfg.oes.lr)
         if summary["updates"] == 2:
-            assert summary["train_stats"][1]["lr"] == pytest.approx(0.5e-6)
+            assert summary["train_stats"][1]["lr"] == pytest.approx(0.5 * cfg.oes.lr)
     csv_logs = list(run.rglob("*.csv"))
     assert csv_logs, "the TorchRL CSV logger wrote nothing"
-    assert OmegaConf.select(cfg, "oes.sigma") == 0.05
+    assert OmegaConf.select(cfg, "oes.sigma") == sigma  # the run leaves its config as it was
 
 
 def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, monkeypatch):
