@@ -1,6 +1,6 @@
 # Online-ES on ManiSkill: the project's main job.
 #
-#   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~20 min)
+#   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~25 min on 2 cores)
 #   python recipes/oes_maniskill.py oes.num_updates=16 eval.final_episodes=400    # scale up
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #
