@@ -190,15 +190,14 @@ def omega_for_cosine(rho: float, cos: float = 0.5) -> float:
     return c2 * (1 - rho) / (rho * (1 - c2))
 
 
-def analyse(grads: torch.Tensor, success: torch.Tensor, groups: torch.Tensor | None, *,
+def analyse(gram: torch.Tensor, success: torch.Tensor, groups: torch.Tensor | None, *,
             omega: int, reps: int, seed: int) -> dict:
-    """Every statistic of the module docstring for one set of ``h_i`` and outcomes.
+    """Every statistic of the module docstring from the Gram matrix ``h_i·h_j`` and the outcomes.
 
     With ``groups`` (mirrored pairs) ``rho`` is per pair and ``|Ω|`` counts trajectories, so
     ``|Ω| = 10`` is 5 pairs.
     """
     gen = torch.Generator().manual_seed(seed)
-    gram = grads @ grads.T
     J = success.double() * 2 - 1
     size = 1 if groups is None else J.numel() / torch.unique(groups).numel()
     rows = {}
@@ -325,12 +324,12 @@ def main(argv: list[str] | None = None) -> dict:
             cfg.oes.target = target
             loss_fn = make_oes_loss(cfg, actor, perturbation)
             grads, drifts = trajectory_gradients(loss_fn, trajs)
-            # the Gram matrices are all the analysis needs: kept to re-analyse without re-collecting
-            saved.setdefault(name, {"success": success, "groups": groups})[target] = grads @ grads.T
-            rows = analyse(grads, success, groups, omega=args.omega, reps=args.reps, seed=args.seed)
-            rows["drift_max"] = max(drifts)
-            res["targets"][target] = {k: v for k, v in rows.items() if k != "drift_max"}
-            res.setdefault("drift_max", {})[target] = rows["drift_max"]
+            # the Gram matrix is all the analysis needs: kept to re-analyse without re-collecting
+            gram = grads @ grads.T
+            saved.setdefault(name, {"success": success, "groups": groups})[target] = gram
+            res["targets"][target] = analyse(gram, success, groups, omega=args.omega, reps=args.reps,
+                                             seed=args.seed)
+            res.setdefault("drift_max", {})[target] = max(drifts)
         results[name] = res
         print(f"[{time.perf_counter() - t0:5.0f}s] {name}: {len(trajs)} trajectories, success "
               f"{res['success_rate']:.3f}" + (f", {res['discordant_pairs']}/{res['pairs']} discordant pairs"

@@ -32,7 +32,7 @@ def test_signal_share_recovers_a_known_es_direction(es_signal):
     v[0] = 1.0
     # h_i = J_i v + noise: E[J h] = v, E[|J h|^2] = |v|^2 + dim * 0.5^2 -> rho = 1 / 13.5
     grads = J[:, None] * v + 0.5 * torch.randn(n, dim, generator=gen, dtype=torch.float64)
-    rows = es_signal.analyse(grads, success, None, omega=10, reps=200, seed=0)
+    rows = es_signal.analyse(grads @ grads.T, success, None, omega=10, reps=200, seed=0)
     real = rows["real J"]
     assert real["rho"] == pytest.approx(1 / 13.5, rel=0.25)
     assert real["rho_ci"][0] < 1 / 13.5 < real["rho_ci"][1]
@@ -51,7 +51,7 @@ def test_outcome_blind_mean_is_told_apart_from_es_signal(es_signal):
     # h_i = u + noise, whatever the outcome (the clipping pull): real J "sees" mean(J) * u, but so
     # does any shuffle of the same J, and centering J removes it
     grads = u + 0.5 * torch.randn(n, dim, generator=gen, dtype=torch.float64)
-    rows = es_signal.analyse(grads, success, None, omega=10, reps=200, seed=1)
+    rows = es_signal.analyse(grads @ grads.T, success, None, omega=10, reps=200, seed=1)
     # E[J h] = mean(J) u = 0.6 u, E[|J h|^2] = 1 + 50 * 0.25: rho = 0.36 / 13.5
     assert rows["real J"]["rho"] == pytest.approx(0.36 / 13.5, rel=0.3)
     assert rows["real J"]["p_value"] > 0.05  # no more than the shuffled J's
@@ -73,12 +73,12 @@ def test_mirrored_pairs_are_the_units(es_signal):
     success = torch.stack([score + 0.5 * torch.randn(pairs, generator=gen) > 0,
                            -score + 0.5 * torch.randn(pairs, generator=gen) > 0], 1).reshape(-1)
     groups = torch.arange(2 * pairs) // 2
-    rows = es_signal.analyse(grads, success, groups, omega=10, reps=200, seed=3)
+    rows = es_signal.analyse(grads @ grads.T, success, groups, omega=10, reps=200, seed=3)
     real = rows["real J"]
     assert real["unit_size"] == 2 and real["p_value"] < 0.01 and real["rho"] > 0.005
     # the pair's sum (J_a - J_b) eps is the antithetic estimate: its signal share counts per pair
     assert real["cos_pred"] == pytest.approx(es_signal.predicted_cosine(real["rho"], 5))
-    blind = es_signal.analyse(grads, success[torch.randperm(2 * pairs, generator=gen)], groups,
+    blind = es_signal.analyse(grads @ grads.T, success[torch.randperm(2 * pairs, generator=gen)], groups,
                               omega=10, reps=200, seed=3)["real J"]
     assert blind["p_value"] > 0.01 and blind["rho"] < real["rho_ci"][0]
 
