@@ -74,7 +74,7 @@ def collect_trajectories(cfg, actor, num: int, *, progress: bool = False):
     collector = Collector(env, actor, frames_per_batch=num_envs * chunks_per_episode,
                           total_frames=-1, auto_register_policy_transforms=False)
     success_key = ("next", "success_once") if cfg.oes.mirrored else ("next", "success")
-    trajs, partial, count = [], {}, [0] * num_envs
+    trajs, partial = [], {}
     bar = tqdm(total=num, desc="trajectories", disable=not progress)
     try:
         with torch.no_grad():
@@ -84,8 +84,8 @@ def collect_trajectories(cfg, actor, num: int, *, progress: bool = False):
                     for t in torch.nonzero(row["next", "done"].reshape(-1)).flatten().tolist():
                         td = torch.cat(partial.pop(e, []) + [row[start : t + 1]])
                         start = t + 1
-                        pair = (e // 2, count[e]) if cfg.oes.mirrored else None
-                        count[e] += 1
+                        # the pair id TrajectoryPerturbation records (what SuccessRatioSampler reads)
+                        pair = int(td[perturbation.pair_key][-1]) if cfg.oes.mirrored else None
                         trajs.append({"td": td, "success": bool(td[success_key][-1].item()), "pair": pair})
                         bar.update(1)
                     if start < row.shape[0]:
