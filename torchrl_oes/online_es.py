@@ -257,14 +257,31 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     # configs at one eval seed evaluates it once; see benchmarks/oes_ablations.py)
     with_baseline = bool(ev.get("baseline", True))
 
+    # The frozen baseline's evaluation is a function of (episodes, eval seed) alone: a fresh eval
+    # env each time makes it reproducible, so each episode count is run once and reused at every
+    # later point (eval.reuse_baseline=false runs it again each time, e.g. on a nondeterministic sim).
+    # Before the first update the adapted policy is the baseline, so that evaluation is shared too.
+    reuse_baseline = bool(ev.get("reuse_baseline", True))
+    baseline_results: dict[int, object] = {}
+
+    def evaluate_baseline(episodes: int, label: str):
+        if not reuse_baseline:
+            return evaluate(baseline, episodes, label)
+        if episodes not in baseline_results:
+            baseline_results[episodes] = evaluate(baseline, episodes, label)
+        return baseline_results[episodes]
+
     def eval_point(update: int, episodes: int) -> dict:
         point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
                  "train_s": train_clock()}  # read before this point's evaluations run
-        adapted = evaluate(actor, episodes, f"adapted@{update}")
+        if update == 0 and reuse_baseline:  # no update yet: the adapted policy is the baseline
+            adapted = evaluate_baseline(episodes, f"SFT@{update}")
+        else:
+            adapted = evaluate(actor, episodes, f"adapted@{update}")
         point["adapted"] = adapted.to_dict(episodes=False)
         metrics = adapted.metrics("eval/")
         if with_baseline:
-            base = evaluate(baseline, episodes, f"baseline@{update}")
+            base = evaluate_baseline(episodes, f"baseline@{update}")
             point["baseline"] = base.to_dict(episodes=False)
             metrics.update(base.metrics("eval_baseline/"))
         log(metrics, update)
@@ -331,7 +348,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                      "train/episodes": episodes_run, "train/online_successes": successes_run}, updates)
                 bar.update(1)
                 bar.set_postfix(S=int(row["num_success"]), F=int(row["num_failure"]), eps=episodes_run)
-                if ev.every and updates % int(ev.every) == 0:
+                # the last update's point is the final evaluation below (more episodes)
+                last_with_final = updates == int(oes.num_updates) and int(ev.final_episodes)
+                if ev.every and updates % int(ev.every) == 0 and not last_with_final:
                     t_eval = time.perf_counter()
                     eval_point(updates, int(ev.episodes))
                     eval_time += time.perf_counter() - t_eval
@@ -351,7 +370,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     final = {}
     if int(ev.final_episodes):
         if with_baseline:
-            final["baseline"] = evaluate(baseline, int(ev.final_episodes), "baseline (SFT, no updates)")
+            final["baseline"] = evaluate_baseline(int(ev.final_episodes), "baseline (SFT, no updates)")
         final["adapted"] = evaluate(actor, int(ev.final_episodes), f"Online-ES ({updates} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
     if ev.every and final and (not curve or curve[-1]["update"] != updates):

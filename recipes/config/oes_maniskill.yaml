@@ -30,7 +30,7 @@ oes:
   # with the ES gradient, benchmarks/es_signal.py); 400 trajectories per update make it ~0.3-0.4.
   # The paper's small-|Omega| setting: oes.omega_size=10 oes.num_updates=60 oes.sigma=0.05
   # oes.lr=1e-6 oes.target=executed (torchrl_oes.online_es.SMALL_OMEGA_OVERRIDES, the ablations').
-  num_updates: 8               # optimizer updates (one per Omega)
+  num_updates: 4               # optimizer updates (one per Omega); the curve read 0.82 after 4, 0.84 after 8
   max_chunks: null             # optional budget of collected chunks (env steps of the chunked env); null = none
   omega_size: 400              # |Omega|, trajectories per update (the paper: 10)
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
@@ -59,12 +59,15 @@ oes:
                                # coin flips at the running success rate (same S:F mix, no signal)
 
 eval:
-  every: 4                     # evaluate adapted + baseline every this many updates (0: only before/after)
+  every: 2                     # evaluate adapted + baseline every this many updates (0: only before/after);
+                               # the last update's point is the final evaluation
   episodes: 50                 # episodes per point of the curve
   final_episodes: 200          # episodes of the final before/after evaluation (per policy)
   num_envs: 2                  # evaluation envs
   seed: 123                    # evaluation seed (same for adapted and baseline at each point)
   baseline: true               # also evaluate the SFT baseline (no-update control) at each point
+  reuse_baseline: true         # the frozen baseline's result depends only on (episodes, seed): run each
+                               # count once and reuse it (false: evaluate it again at every point)
 
 logger:
   backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow or none
