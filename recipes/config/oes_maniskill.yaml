@@ -1,6 +1,6 @@
 # Online-ES on ManiSkill: the project's main job.
 #
-#   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~25 min on 2 cores)
+#   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
 #   python recipes/oes_maniskill.py oes.num_updates=16 eval.final_episodes=400    # scale up
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #
@@ -12,6 +12,11 @@
 defaults:
   - sft_maniskill@sft          # the SFT baseline's config, under `sft` (override e.g. sft.train.steps=2000)
   - _self_
+
+sft:
+  eval:                        # this recipe evaluates the SFT baseline itself (eval.* below), so the SFT
+    every: 0                   # step's own evaluations are skipped here (~2 min on a fresh checkout); they
+    final_episodes: 0          # are not part of the SFT cache key, so the checkpoint is the same one
 
 env:
   num_envs: 2                  # rollout envs (CPU sim: one worker process each; GPU: one batched env)
@@ -62,7 +67,7 @@ eval:
   every: 2                     # evaluate adapted + baseline every this many updates (0: only before/after);
                                # the last update's point is the final evaluation
   episodes: 50                 # episodes per point of the curve
-  final_episodes: 200          # episodes of the final before/after evaluation (per policy)
+  final_episodes: 400          # episodes of the final before/after evaluation (per policy)
   num_envs: 2                  # evaluation envs
   seed: 123                    # evaluation seed (same for adapted and baseline at each point)
   baseline: true               # also evaluate the SFT baseline (no-update control) at each point
