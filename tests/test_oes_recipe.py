@@ -14,11 +14,23 @@ from torchrl_oes.online_es import run_online_es, validate_oes_config
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "recipes" / "config")
 
 
-def _cfg(tmp_path, *overrides):
+# The runs below need a policy that succeeds now and then (Omega needs |S| > 2|F|), so they share
+# one small SFT baseline trained once per module; the config checks never train and get 4 demos.
+RUN_SFT = ("sft.demos.num_demos=8", "sft.train.steps=600")
+
+
+@pytest.fixture(scope="module")
+def sft_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("sft_cache")
+
+
+def _cfg(tmp_path, *overrides, cache=None):
+    sft = RUN_SFT if cache is not None else ("sft.demos.num_demos=4", "sft.train.steps=150")
+    cache = tmp_path if cache is None else cache
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         cfg = compose(config_name="oes_maniskill", overrides=[
-            f"sft.demos.cache_dir={tmp_path / 'demos'}", f"sft.cache.dir={tmp_path / 'sft'}",
-            "sft.demos.num_demos=4", "sft.train.steps=150", "sft.eval.every=0",
+            f"sft.demos.cache_dir={cache / 'demos'}", f"sft.cache.dir={cache / 'sft'}",
+            *sft, "sft.eval.every=0",
             "sft.eval.final_episodes=0", "sft.logger.backend=none", "sft.logger.progress=false",
             "sft.env.max_episode_steps=90", "env.parallel=false", "eval.num_envs=1",
             "logger.progress=false", *overrides,
@@ -60,11 +72,22 @@ def test_bad_config_fails_before_work(tmp_path, override, match):
     assert not (tmp_path / "demos").exists()  # nothing was generated
 
 
-def test_recipe_runs_end_to_end(tmp_path):
+def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
+    from torchrl_oes import evaluation
+
+    evaluated = []  # (label, episodes) of every evaluation actually run
+
+    def counting(policy, env, *, num_episodes, label, **kwargs):
+        evaluated.append((label, num_episodes))
+        return evaluate_policy(policy, env, num_episodes=num_episodes, label=label, **kwargs)
+
+    evaluate_policy = evaluation.evaluate_policy
+    monkeypatch.setattr(evaluation, "evaluate_policy", counting)  # run_online_es imports it per call
     cfg = _cfg(
         tmp_path, "oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0",
-        "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=1", "eval.episodes=2",
+        "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=1", "eval.episodes=1",
         "eval.final_episodes=2", "logger.backend=csv", "oes.lr_schedule=cosine",
+        cache=sft_cache,
     )
     sigma = cfg.oes.sigma
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
@@ -75,22 +98,28 @@ def test_recipe_runs_end_to_end(tmp_path):
     for res in summary["final"].values():
         assert res["num_episodes"] == 2
     ckpt = torch.load(run / "oes_actor.pt", weights_only=True)
+    assert summary["updates"] == 2, "the tiny run must reach its updates for the checks below to mean anything"
     assert ckpt["extra"]["oes_updates"] == summary["updates"]
-    if summary["updates"]:
-        first = summary["train_stats"][0]
-        assert first["num_success"] == 1 and first["num_failure"] == 0
-        assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's
-        assert first["noise_norm"] > 0
-        # cosine schedule: the first update uses oes.lr, the second half of it (T_max = 2)
-        assert first["lr"] == pytest.approx(cfg.oes.lr)
-        if summary["updates"] == 2:
-            assert summary["train_stats"][1]["lr"] == pytest.approx(0.5 * cfg.oes.lr)
+    first = summary["train_stats"][0]
+    assert first["num_success"] == 1 and first["num_failure"] == 0
+    assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's
+    assert first["noise_norm"] > 0
+    # cosine schedule: the first update uses oes.lr, the second half of it (T_max = 2)
+    assert first["lr"] == pytest.approx(cfg.oes.lr)
+    assert summary["train_stats"][1]["lr"] == pytest.approx(0.5 * cfg.oes.lr)
+    # one point per update; the last one is the final evaluation (not a second, smaller one)
+    assert [p["update"] for p in summary["curve"]] == [0, 1, 2]
+    assert [p["adapted"]["num_episodes"] for p in summary["curve"]] == [1, 1, 2]
+    # the frozen baseline runs once per episode count (shared with the adapted policy before the
+    # first update) and is reused after: 4 evaluations instead of 6
+    assert [n for _, n in evaluated] == [1, 1, 2, 2] and evaluated[0][0] == "SFT@0"
+    assert summary["curve"][1]["baseline"] == summary["curve"][0]["baseline"] == summary["curve"][0]["adapted"]
     csv_logs = list(run.rglob("*.csv"))
     assert csv_logs, "the TorchRL CSV logger wrote nothing"
     assert OmegaConf.select(cfg, "oes.sigma") == sigma  # the run leaves its config as it was
 
 
-def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, monkeypatch):
+def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_cache, monkeypatch):
     import importlib.util
 
     root = Path(__file__).resolve().parents[1]
@@ -101,8 +130,8 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, monkey
         "--variants", "omega1", "success_only", "sigma_anneal", "random_outcome", "--updates", "2",
         "--final-episodes", "2", "--num-envs", "1", "--eval-num-envs", "1", "--window", "2",
         "--out", str(tmp_path / "out"),
-        "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}",
-        "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
+        "--sft", f"demos.cache_dir={sft_cache / 'demos'}", f"cache.dir={sft_cache / 'sft'}",
+        *(o.removeprefix("sft.") for o in RUN_SFT), "eval.every=0", "eval.final_episodes=0",
         "logger.backend=none", "logger.progress=false", "env.max_episode_steps=90",
         "--oes", "env.parallel=false", "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=40",
@@ -124,9 +153,9 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, monkey
     anneal = runs["sigma_anneal"]
     assert anneal["oes_config"]["sigma"] == 0.15 and anneal["oes_config"]["sigma_end"] == 0.05
     assert anneal["oes_config"]["anneal_updates"] == 2
-    if anneal["updates"] == 2:
-        sig = [row["sigma"] for row in anneal["train_stats"]]
-        assert sig[0] > sig[1] == pytest.approx(0.05)
+    assert all(summary["updates"] == 2 for summary in runs.values())
+    sig = [row["sigma"] for row in anneal["train_stats"]]
+    assert sig[0] > sig[1] == pytest.approx(0.05)
     for summary in runs.values():
         assert 0 <= summary["online_successes"] <= summary["episodes"]
     assert "SFT baseline" in result["table"] and Path(result["plot"]).is_file()
@@ -147,25 +176,27 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, monkey
     assert again["runs"]["omega1"]["final"] == runs["omega1"]["final"]
 
 
-def test_baseline_evaluation_can_be_skipped(tmp_path):
+def test_baseline_evaluation_can_be_skipped(tmp_path, sft_cache):
     cfg = _cfg(
         tmp_path, "oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=1", "eval.episodes=1",
-        "eval.final_episodes=1", "eval.baseline=false", "logger.backend=none",
+        "eval.final_episodes=1", "eval.baseline=false", "logger.backend=none", cache=sft_cache,
     )
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert summary["updates"] == 1
     assert set(summary["final"]) == {"adapted"}
     assert all("baseline" not in p and "adapted" in p for p in summary["curve"])
 
 
-def test_pool_run_reports_a_per_scene_breakdown(tmp_path):
+def test_pool_run_reports_a_per_scene_breakdown(tmp_path, sft_cache):
     cfg = _cfg(
         tmp_path, "oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=0",
         "eval.final_episodes=4", "env.scenes.mode=pool", "env.scenes.num_scenes=2",
-        "env.scenes.order=cycle", "logger.backend=none",
+        "env.scenes.order=cycle", "logger.backend=none", cache=sft_cache,
     )
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert summary["updates"] == 1
     rows = summary["per_scene"]
     assert len(rows) == 2 and {r["baseline_n"] for r in rows} == {2}
     assert sum(r["adapted_n"] for r in rows) == 4
@@ -256,13 +287,14 @@ def test_mirrored_pairs_are_counted_with_their_discordance():
         _count_pairs(batch, ("next", "success"), 0, 0)
 
 
-def test_mirrored_run_reports_pair_agreement(tmp_path):
+def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
     cfg = _cfg(
         tmp_path, "oes.mirrored=true", "env.num_envs=2", "oes.num_updates=1", "oes.omega_size=2",
         "oes.success_fraction=1.0", "oes.max_episodes_without_fill=4", "eval.every=0",
-        "eval.final_episodes=0", "logger.backend=none",
+        "eval.final_episodes=0", "logger.backend=none", cache=sft_cache,
     )
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert summary["updates"] == 1
     # every finished episode belongs to a pair that finished with it
     assert summary["pairs"] >= 1 and 2 * summary["pairs"] == summary["episodes"]
     assert 0 <= summary["discordant_pairs"] <= summary["pairs"]
