@@ -100,6 +100,9 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     ckpt = torch.load(run / "oes_actor.pt", weights_only=True)
     assert summary["updates"] == 2, "the tiny run must reach its updates for the checks below to mean anything"
     assert ckpt["extra"]["oes_updates"] == summary["updates"]
+    # the SFT metadata travels on whether the baseline was trained here (first use of the module's
+    # cache) or loaded: the adapted checkpoint can be evaluated on its own
+    assert ckpt["extra"]["env_id"] == "PushCube-v1" and ckpt["extra"]["chunk_size"] == cfg.sft.policy.chunk_size
     first = summary["train_stats"][0]
     assert first["num_success"] == 1 and first["num_failure"] == 0
     assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's

@@ -560,6 +560,7 @@ def train_sft(
     ckpt = run_dir / "actor.pt"
     _atomic_save(actor, ckpt, extra)
     _atomic_save(actor, cache_path(cfg), extra)
+    actor.checkpoint_extra = extra  # as load_checkpoint sets it: callers see the same metadata either way
     if logger is not None and hasattr(logger, "log_hparams"):
         try:
             logger.log_hparams(cfg)
