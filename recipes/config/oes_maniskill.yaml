@@ -1,7 +1,7 @@
 # Online-ES on ManiSkill: the project's main job.
 #
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
-#   python recipes/oes_maniskill.py oes.num_updates=16 eval.final_episodes=400    # scale up
+#   python recipes/oes_maniskill.py oes.num_updates=8 eval.every=4  # scale up (0.828-0.850 vs 0.760 after 4; ~25 min)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #
 # Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
