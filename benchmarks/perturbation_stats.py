@@ -33,10 +33,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     from torchrl_oes.envs import make_maniskill_env
     from torchrl_oes.evaluation import add_action_scaling
-    from torchrl_oes.online_es import _make_perturbation, _scenes
+    from torchrl_oes.online_es import SMALL_OMEGA_OVERRIDES, _make_perturbation, _scenes
     from torchrl_oes.sft import load_or_train_sft
-
-    from torchrl_oes.online_es import SMALL_OMEGA_OVERRIDES
 
     # the measured setting (sigma = 0.05 of the small-Omega runs) unless --sigma / overrides say otherwise
     overrides = ["logger.progress=false", *SMALL_OMEGA_OVERRIDES, *args.overrides]

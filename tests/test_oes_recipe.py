@@ -76,12 +76,12 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     from torchrl_oes import evaluation
 
     evaluated = []  # (label, episodes) of every evaluation actually run
+    evaluate_policy = evaluation.evaluate_policy
 
     def counting(policy, env, *, num_episodes, label, **kwargs):
         evaluated.append((label, num_episodes))
         return evaluate_policy(policy, env, num_episodes=num_episodes, label=label, **kwargs)
 
-    evaluate_policy = evaluation.evaluate_policy
     monkeypatch.setattr(evaluation, "evaluate_policy", counting)  # run_online_es imports it per call
     cfg = _cfg(
         tmp_path, "oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0",
