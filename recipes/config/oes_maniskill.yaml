@@ -32,10 +32,12 @@ env:
 oes:
   # The default is the large-|Omega| setting that measurably learns here (README, "Results on the
   # fixed scene"): with |Omega| = 10 an update's ES direction is almost pure noise (cosine <= 0.07
-  # with the ES gradient, benchmarks/es_signal.py); 400 trajectories per update make it ~0.3-0.4.
+  # with the ES gradient, benchmarks/es_signal.py); 400 trajectories per update make it ~0.5
+  # (3,000-trajectory measurement; the 50-scene pool's signal is ~6x weaker).
   # The paper's small-|Omega| setting: oes.omega_size=10 oes.num_updates=60 oes.sigma=0.05
   # oes.lr=1e-6 oes.target=executed (torchrl_oes.online_es.SMALL_OMEGA_OVERRIDES, the ablations').
-  num_updates: 4               # optimizer updates (one per Omega); the curve read 0.82 after 4, 0.84 after 8
+  num_updates: 4               # optimizer updates (one per Omega): 0.632 -> 0.760 after 4 (n = 400),
+                               # 0.828 (n = 400) / 0.850 (n = 200) after 8
   max_chunks: null             # optional budget of collected chunks (env steps of the chunked env); null = none
   omega_size: 400              # |Omega|, trajectories per update (the paper: 10)
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
