@@ -273,6 +273,18 @@ def test_loss_target_follows_oes_target(tmp_path):
         validate_oes_config(_cfg(tmp_path, "oes.target=clipped"))
 
 
+def test_fill_postfix_shows_what_the_next_update_waits_for():
+    from torchrl_oes.online_es import _fill_postfix
+
+    status = {"num_successes": 350, "num_failures": 120, "num_incomplete": 2,
+              "needed_successes": 320, "needed_failures": 80}
+    post = _fill_postfix(status, 3, 700, 455)
+    assert post == {"next": 3, "S": "320/320", "F": "80/80", "eps": 700, "online": "0.650"}
+    status.update(num_successes=12, num_failures=3, needed_successes=397)
+    post = _fill_postfix(status, 1, 0, 0)  # no episode yet: no division by zero
+    assert (post["S"], post["F"], post["online"]) == ("12/397", "3/80", "0.000")
+
+
 def test_mirrored_pairs_are_counted_with_their_discordance():
     from tensordict import TensorDict
 

@@ -167,6 +167,24 @@ def test_consumption():
     assert sampler.omega_status(rb.storage)["num_consumed"] == 4
 
 
+def test_last_status_tracks_the_fill_without_a_rescan():
+    sampler = SuccessRatioSampler(num_trajectories=5, success_fraction=0.8)  # 4:1
+    rb = make_rb(sampler)
+    assert sampler.last_status["num_successes"] == 0
+    rb.extend(chunks([(0, 2, True), (1, 1, False), (2, 2, False), (3, 3, None)]))
+    assert not rb.can_sample()
+    assert sampler.last_status == {"num_successes": 1, "num_failures": 2, "num_incomplete": 1,
+                                   "needed_successes": 4, "needed_failures": 1}
+    rb.extend(chunks([(4, 1, True), (5, 2, True), (6, 1, True), (7, 2, True)]))
+    assert rb.can_sample()
+    assert sampler.last_status["num_successes"] == 5
+    rb.sample()  # consumes 4 successes and 1 failure: the counts follow without a rescan
+    after = sampler.last_status
+    assert (after["num_successes"], after["num_failures"]) == (1, 1)
+    rescan = sampler.omega_status(rb.storage)
+    assert (rescan["num_successes"], rescan["num_failures"], rescan["num_incomplete"]) == (1, 1, 1)
+
+
 def test_staleness_drop_with_stamped_versions():
     sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, max_staleness=1)
     rb = make_rb(sampler)

@@ -303,7 +303,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     max_chunks = oes.get("max_chunks", None)
     control = oes.get("control", None)
     control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
-    t_train = time.perf_counter()
+    t_train = t_postfix = time.perf_counter()
     try:
         for batch in collector:
             flat = batch.reshape(-1)
@@ -347,7 +347,6 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                      "train/noise_norm": row.get("noise_norm", 0.0), "train/sigma": sigma,
                      "train/episodes": episodes_run, "train/online_successes": successes_run}, updates)
                 bar.update(1)
-                bar.set_postfix(S=int(row["num_success"]), F=int(row["num_failure"]), eps=episodes_run)
                 # the last update's point is the final evaluation below (more episodes)
                 last_with_final = updates == int(oes.num_updates) and int(ev.final_episodes)
                 if ev.every and updates % int(ev.every) == 0 and not last_with_final:
@@ -356,6 +355,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     eval_time += time.perf_counter() - t_eval
             if updates >= int(oes.num_updates):
                 break
+            if time.perf_counter() - t_postfix > 2.0:
+                # an update can take minutes of collection: show how far Omega has filled
+                bar.set_postfix(_fill_postfix(sampler.last_status, updates + 1, episodes_run, successes_run))
+                t_postfix = time.perf_counter()
             if max_chunks is not None and env_chunks >= int(max_chunks):
                 print(f"Online-ES: chunk budget oes.max_chunks={max_chunks} reached after {updates} updates.")
                 break
@@ -420,6 +423,24 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary
+
+
+def _fill_postfix(status: dict, update: int, episodes: int, successes: int) -> dict:
+    """The progress bar's postfix while Ω fills: what the next update still waits for.
+
+    ``status`` is :attr:`SuccessRatioSampler.last_status`; ``S`` / ``F`` read "available /
+    needed" for update ``update``, ``online`` is the running success rate of the perturbed
+    rollouts (the quantity ES climbs).
+    """
+    s_have, f_have = status["num_successes"], status["num_failures"]
+    s_need, f_need = status["needed_successes"], status["needed_failures"]
+    return {
+        "next": update,
+        "S": f"{min(s_have, s_need)}/{s_need}",
+        "F": f"{min(f_have, f_need)}/{f_need}",
+        "eps": episodes,
+        "online": f"{successes / max(1, episodes):.3f}",
+    }
 
 
 def _count_pairs(batch, success_key, pairs: int, discordant: int) -> tuple[int, int]:

@@ -325,6 +325,7 @@ class SuccessRatioSampler(Sampler):
         if not live.numel():
             self._first_stamp.clear()
             self._seen_complete.clear()
+            self._last_counts = (0, 0, 0)
             return status
         cols = self._read(storage, n)
         traj = cols[self.traj_key][live]
@@ -396,6 +397,7 @@ class SuccessRatioSampler(Sampler):
             groups.setdefault(pair[j] if self.mirrored else tid, []).append(traj_info)
         self._first_stamp = keep_first
         self._seen_complete = seen
+        self._last_counts = (len(status["successes"]), len(status["failures"]), status["incomplete"])
         # a mirrored group is eligible once none of its members is still running
         status["groups"] = [g for key, g in groups.items() if key not in incomplete_pairs]
         return status
@@ -497,6 +499,24 @@ class SuccessRatioSampler(Sampler):
             "policy_version": self._policy_version,
         }
 
+    @property
+    def last_status(self) -> dict:
+        """Ω's fill as of the last scan (``can_sample`` / ``sample`` / ``omega_status``), no rescan.
+
+        ``num_successes`` / ``num_failures``: complete, fresh, unconsumed trajectories available
+        then; ``needed_successes`` / ``needed_failures``: what the next Ω takes from them (the
+        failures up to the target, the rest successes), so a loop can show its progress cheaply.
+        """
+        s, f, incomplete = self._last_counts
+        n_f = min(self.num_failures_target, f)
+        return {
+            "num_successes": s,
+            "num_failures": f,
+            "num_incomplete": incomplete,
+            "needed_successes": self.num_trajectories - n_f,
+            "needed_failures": self.num_failures_target,
+        }
+
     def sample(self, storage: Storage, batch_size: int | None = None) -> tuple[torch.Tensor, dict]:
         """Returns the storage indices of every chunk of Ω's trajectories and ``info``.
 
@@ -526,6 +546,9 @@ class SuccessRatioSampler(Sampler):
             self._first_stamp.pop(t["tid"], None)
             self._seen_complete.discard(t["tid"])
         self._num_consumed += len(selected)
+        n_s_used = sum(t["success"] for t in selected)
+        s_left, f_left, incomplete = self._last_counts
+        self._last_counts = (s_left - n_s_used, f_left - (len(selected) - n_s_used), incomplete)
         self._episodes_since_fill = 0
         device = getattr(storage, "device", None)
         if isinstance(device, torch.device) or (isinstance(device, str) and device != "auto"):
@@ -569,6 +592,7 @@ class SuccessRatioSampler(Sampler):
         self._num_dropped_stale = 0
         self._num_dropped_broken = 0
         self._pending = None
+        self._last_counts = (0, 0, 0)
 
     def state_dict(self) -> dict[str, Any]:
         first_ids = sorted(self._first_stamp)
