@@ -64,7 +64,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         group_scene_config, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
         valid_steps,
     )
-    from torchrl_oes.sft import load_or_train_sft, validate_config
+    from torchrl_oes.sft import load_sft_baseline, validate_config
 
     validate_grpo_config(cfg)
     validate_config(cfg.sft)
@@ -75,8 +75,8 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     G, num_envs = int(grpo.group_size), int(env_cfg.num_envs)
 
     # ---- 1. models: the SFT flow policy (cached) and its SDE sampler (same weights); no critic
-    actor, sft_path, _ = load_or_train_sft(cfg.sft, run_dir=run_dir / "sft")
-    policy = make_sde_actor(actor, cfg.sde)
+    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+    policy = make_sde_actor(actor, cfg.sde).to(device)
 
     # ---- 2. envs: G consecutive episodes per scene (training), evaluation as Online-ES
     scenes = scenes_from_cfg(env_cfg)
@@ -151,7 +151,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             episodes_run += info["episodes"]
             successes_run += info["successes"]
             t_collect = time.perf_counter() - t0
-            rb = ReplayBuffer(storage=LazyTensorStorage(batch.numel()),
+            rb = ReplayBuffer(storage=LazyTensorStorage(batch.numel(), device=device),
                               sampler=SamplerWithoutReplacement(),
                               batch_size=min(int(grpo.minibatch_size), batch.numel()))
             rb.extend(batch)

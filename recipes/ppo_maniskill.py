@@ -57,7 +57,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         RunRecorder, clipped_policy_epochs, make_critic, make_optimizer, make_sde_actor,
         make_train_env, scenes_from_cfg,
     )
-    from torchrl_oes.sft import load_or_train_sft, validate_config
+    from torchrl_oes.sft import load_sft_baseline, validate_config
 
     validate_ppo_config(cfg)
     validate_config(cfg.sft)
@@ -67,9 +67,9 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     torch.manual_seed(int(ppo.seed))
 
     # ---- 1. models: the SFT flow policy (cached), its SDE sampler (same weights), a critic
-    actor, sft_path, _ = load_or_train_sft(cfg.sft, run_dir=run_dir / "sft")
-    policy = make_sde_actor(actor, cfg.sde)
-    critic = make_critic(actor, hidden=int(ppo.critic_hidden), depth=int(ppo.critic_depth))
+    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+    policy = make_sde_actor(actor, cfg.sde).to(device)
+    critic = make_critic(actor, hidden=int(ppo.critic_hidden), depth=int(ppo.critic_depth)).to(device)
 
     # ---- 2. envs: training env (episodes end at first success) and the evaluation bookkeeping
     scenes = scenes_from_cfg(env_cfg)
@@ -81,7 +81,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     frames = int(ppo.chunks_per_iteration)
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=-1,
                           auto_register_policy_transforms=False)
-    rb = ReplayBuffer(storage=LazyTensorStorage(frames), sampler=SamplerWithoutReplacement(),
+    rb = ReplayBuffer(storage=LazyTensorStorage(frames, device=device), sampler=SamplerWithoutReplacement(),
                       batch_size=int(ppo.minibatch_size))
     advantage = GAE(gamma=float(ppo.gamma), lmbda=float(ppo.lmbda), value_network=critic,
                     average_gae=False)

@@ -236,6 +236,28 @@ def test_bad_config():
         ChunkedAction(0)
 
 
+def test_gpu_sim_without_physx_gpu_library_fails_before_work(monkeypatch, tmp_path):
+    from torchrl_oes.envs import maniskill, physx_gpu_library
+
+    # a CUDA machine whose home has no ~/.sapien/physx/<version>/libPhysXGpu_64.so (the download
+    # SAPIEN would start from inside gym.make)
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    path, ready = physx_gpu_library()
+    assert not ready and path.is_relative_to(tmp_path) and path.name == "libPhysXGpu_64.so"
+    with pytest.raises(RuntimeError, match="PhysX GPU library is missing .*libPhysXGpu_64.so"):
+        maniskill._resolve_backend("physx_cuda")
+    with pytest.raises(RuntimeError, match="PhysX GPU library is missing"):
+        ManiSkillEnv("PushCube-v1", num_envs=4, sim_backend="gpu")
+    with pytest.warns(UserWarning, match="using the CPU sim"):
+        assert maniskill._resolve_backend("auto") == "physx_cpu"
+    path.parent.mkdir(parents=True)
+    path.touch()  # the library in place: the GPU sim is chosen (resolution only, no env built)
+    assert physx_gpu_library()[1]
+    assert maniskill._resolve_backend("auto") == "physx_cuda"
+    assert maniskill._resolve_backend("physx_cuda") == "physx_cuda"
+
+
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA for ManiSkill's GPU sim")
 def test_gpu_batched_env_partial_reset_and_fixed_scene():

@@ -179,6 +179,22 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_ca
     assert again["runs"]["omega1"]["final"] == runs["omega1"]["final"]
 
 
+def test_sft_baseline_can_be_made_in_a_child_process(tmp_path, sft_cache):
+    # the GPU-sim route: demos (CPU PhysX) and SFT in a spawned child, the checkpoint loaded here
+    from torchrl_oes.sft import load_sft_baseline
+
+    cfg = _cfg(tmp_path, cache=sft_cache)
+    child_actor, child_path, device = load_sft_baseline(cfg.sft, run_dir=tmp_path / "sft", isolate=True)
+    assert device == torch.device("cpu")
+    actor, path, _ = load_sft_baseline(cfg.sft, run_dir=tmp_path / "sft")  # in process: a cache hit
+    assert child_path.is_file() and path.is_file()  # the run's copy (trained) or the cache's
+    ref = actor.state_dict()
+    assert ref.keys() == child_actor.state_dict().keys()
+    for name, value in child_actor.state_dict().items():
+        torch.testing.assert_close(value, ref[name], rtol=0, atol=0)
+    assert child_actor.checkpoint_extra["env_id"] == cfg.sft.env.env_id
+
+
 def test_baseline_evaluation_can_be_skipped(tmp_path, sft_cache):
     cfg = _cfg(
         tmp_path, "oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",

@@ -539,9 +539,13 @@ def evaluate_policy(
     was_training = getattr(policy, "training", None)
     if isinstance(policy, torch.nn.Module):
         policy.eval()
+    # the policy's latent draws use its device's RNG: fork (and restore) that one too
+    rng_devices = []
+    if isinstance(policy, torch.nn.Module):
+        rng_devices = sorted({p.device.index or 0 for p in policy.parameters() if p.device.type == "cuda"})
     start = time.perf_counter()
     try:
-        with torch.random.fork_rng(devices=[]), torch.no_grad(), set_exploration_type(etype):
+        with torch.random.fork_rng(devices=rng_devices), torch.no_grad(), set_exploration_type(etype):
             if seed is not None:
                 torch.manual_seed(int(seed))
                 env.set_seed(int(seed))

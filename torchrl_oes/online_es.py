@@ -86,7 +86,7 @@ def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, ge
     measures what the update does without the ES signal. Unfinished steps are left as they are.
     """
     success = data[success_key]
-    coin = torch.rand(success.shape, generator=generator) < float(rate)
+    coin = (torch.rand(success.shape, generator=generator) < float(rate)).to(success.device)
     data.set(success_key, torch.where(done.reshape(success.shape), coin, success))
 
 
@@ -171,7 +171,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl_oes.evaluation import (
         evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene, plot_success_curve,
     )
-    from torchrl_oes.sft import load_or_train_sft, validate_config
+    from torchrl_oes.sft import load_sft_baseline, validate_config
 
     validate_oes_config(cfg)
     validate_config(cfg.sft)
@@ -191,7 +191,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 logger.log_scalar(name, float(value), step=step)
 
     # ---- 1. the SFT baseline (cached) and the frozen no-update control
-    actor, sft_path, _ = load_or_train_sft(cfg.sft, run_dir=run_dir / "sft")
+    # on the sim's device (a missing GPU sim fails here, before any work)
+    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
     # seed again after the SFT step, which consumes the global RNG only when it trains: the
     # adaptation then draws the same latents whether the SFT checkpoint came from the cache or not
     torch.manual_seed(int(oes.seed))
@@ -240,7 +241,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         success_key=("next", "success_once") if oes.mirrored else ("next", "success"),
     )
     storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
-    rb = ReplayBuffer(storage=LazyTensorStorage(storage_size), sampler=sampler, batch_size=int(oes.omega_size))
+    rb = ReplayBuffer(storage=LazyTensorStorage(storage_size, device=device), sampler=sampler,
+                      batch_size=int(oes.omega_size))
     loss_fn = make_oes_loss(cfg, actor, perturbation)
     params = [p for p in loss_fn.parameters() if p.requires_grad]
     if oes.optimizer == "adam":

@@ -42,6 +42,7 @@ __all__ = [
     "chunk_targets",
     "default_config",
     "load_or_train_sft",
+    "load_sft_baseline",
     "load_sft_checkpoint",
     "make_config",
     "train_sft",
@@ -605,3 +606,45 @@ def load_or_train_sft(
             if actor.checkpoint_extra.get("cache_key") == cache_key(cfg):
                 return actor, path, results
     return train_sft(cfg, run_dir=run_dir)
+
+
+def _sft_child(sft_yaml: str, run_dir: str | None) -> str:
+    """:func:`load_sft_baseline`'s child process: loads or trains the baseline, returns its path."""
+    _, path, _ = load_or_train_sft(OmegaConf.create(sft_yaml), run_dir=run_dir)
+    return str(path)
+
+
+def load_sft_baseline(
+    cfg: Mapping | DictConfig | None = None,
+    *,
+    run_dir: str | os.PathLike | None = None,
+    sim_backend: str = "cpu",
+    isolate: bool | None = None,
+) -> tuple[Any, Path, torch.device]:
+    """:func:`load_or_train_sft` for a job whose rollouts run on ``sim_backend``.
+
+    Returns ``(actor, checkpoint_path, device)`` with the actor on the sim's device (``cuda``
+    for ``physx_cuda``). A missing GPU sim (no CUDA, no PhysX GPU library) fails first, before
+    demos or training. The demos come from ManiSkill's CPU sim (motion planning, then a replay
+    into the control mode), and SAPIEN enables GPU PhysX only in a process that has not used
+    PhysX yet: with ``isolate`` (default: when the sim is ``physx_cuda``) the demos and the SFT
+    baseline are made, or loaded, in a spawned child process and this one loads the checkpoint
+    the child wrote.
+    """
+    from torchrl_oes.envs.maniskill import _resolve_backend
+
+    backend = _resolve_backend(sim_backend)
+    device = torch.device("cuda" if backend == "physx_cuda" else "cpu")
+    if isolate is None:
+        isolate = backend == "physx_cuda"
+    if isolate:
+        import multiprocessing
+
+        cfg = validate_config(cfg)
+        with multiprocessing.get_context("spawn").Pool(1) as pool:
+            path = Path(pool.apply(_sft_child, (
+                OmegaConf.to_yaml(cfg, resolve=True), None if run_dir is None else str(run_dir))))
+        actor, _ = load_sft_checkpoint(path)
+    else:
+        actor, path, _ = load_or_train_sft(cfg, run_dir=run_dir)
+    return actor.to(device), path, device

@@ -17,7 +17,10 @@ from __future__ import annotations
 import difflib
 import functools
 import importlib.util
+import platform
+import warnings
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Literal
 
 import torch
@@ -576,18 +579,61 @@ class ManiSkillEnv(ManiSkillWrapper):
         return self._env_id
 
 
+def physx_gpu_library() -> tuple[Path, bool]:
+    """Where SAPIEN loads its PhysX GPU library from, and whether the GPU sim can start now.
+
+    ManiSkill's GPU sim (``physx_cuda``) needs ``libPhysXGpu_64.so``, which SAPIEN does not ship
+    in its wheel: ``sapien.physx.enable_gpu()`` downloads it from GitHub into
+    ``~/.sapien/physx/<physx version>/`` the first time. On a machine that can't reach GitHub
+    that download fails (or hangs) in the middle of env construction. Returns ``(path, ready)``:
+    ``ready`` is true when GPU PhysX is already enabled in this process or the file is there.
+    """
+    import sapien.physx as physx
+
+    if platform.system() == "Windows":
+        name = "PhysXGpu_64.dll"
+    else:
+        name = "libPhysXGpu_64.so"
+    path = Path.home() / ".sapien" / "physx" / physx.version() / name
+    return path, bool(physx.is_gpu_enabled() or path.exists())
+
+
+def _check_gpu_sim() -> None:
+    if not torch.cuda.is_available():
+        raise ValueError("sim_backend='physx_cuda' needs CUDA, and torch.cuda.is_available() is False.")
+    path, ready = physx_gpu_library()
+    if not ready:
+        raise RuntimeError(
+            f"sim_backend='physx_cuda': SAPIEN's PhysX GPU library is missing ({path}). SAPIEN "
+            "downloads it from GitHub (github.com/sapien-sim/physx-precompiled, release "
+            f"{path.parent.name}, linux-so.zip) on first use; this machine has no copy, so the "
+            f"download would run now. Unzip that release into {path.parent} (e.g. copied from a "
+            "machine with internet access), or use sim_backend='cpu'."
+        )
+
+
 def _resolve_backend(sim_backend: str) -> str:
     aliases = {"cpu": "physx_cpu", "physx_cpu": "physx_cpu", "gpu": "physx_cuda",
                "cuda": "physx_cuda", "physx_cuda": "physx_cuda"}
     if sim_backend == "auto":
-        return "physx_cuda" if torch.cuda.is_available() else "physx_cpu"
+        if not torch.cuda.is_available():
+            return "physx_cpu"
+        path, ready = physx_gpu_library()
+        if not ready:
+            warnings.warn(
+                f"sim_backend='auto': CUDA is available but SAPIEN's PhysX GPU library is not "
+                f"({path}); using the CPU sim. See physx_gpu_library().",
+                stacklevel=3,
+            )
+            return "physx_cpu"
+        return "physx_cuda"
     if sim_backend not in aliases:
         raise ValueError(
             f"sim_backend must be 'auto', 'cpu' or 'physx_cuda', got {sim_backend!r}."
         )
     resolved = aliases[sim_backend]
-    if resolved == "physx_cuda" and not torch.cuda.is_available():
-        raise ValueError("sim_backend='physx_cuda' needs CUDA, and torch.cuda.is_available() is False.")
+    if resolved == "physx_cuda":
+        _check_gpu_sim()
     return resolved
 
 
