@@ -626,8 +626,9 @@ def load_sft_baseline(
     Returns ``(actor, checkpoint_path, device)`` with the actor on the sim's device (``cuda``
     for ``physx_cuda``). A missing GPU sim (no CUDA, no PhysX GPU library) fails first, before
     demos or training. The demos come from ManiSkill's CPU sim (motion planning, then a replay
-    into the control mode), and SAPIEN enables GPU PhysX only in a process that has not used
-    PhysX yet: with ``isolate`` (default: when the sim is ``physx_cuda``) the demos and the SFT
+    into the control mode), and SAPIEN has been reported to refuse GPU PhysX in a process that
+    already used PhysX (haosulab/SAPIEN#157): with ``isolate`` (default: when the sim is
+    ``physx_cuda``) the demos and the SFT
     baseline are made, or loaded, in a spawned child process and this one loads the checkpoint
     the child wrote.
     """
