@@ -122,6 +122,32 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     assert OmegaConf.select(cfg, "oes.sigma") == sigma  # the run leaves its config as it was
 
 
+def _gpu_sim_ready() -> bool:
+    if not torch.cuda.is_available():
+        return False
+    from torchrl_oes.envs import physx_gpu_library
+
+    return physx_gpu_library()[1]
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not _gpu_sim_ready(), reason="needs CUDA and SAPIEN's PhysX GPU library")
+def test_recipe_on_the_gpu_sim_fills_omega_from_one_batched_env(tmp_path, sft_cache):
+    # 64 envs of one batched physx_cuda env: Omega (16 successful trajectories) fills
+    # within a few collector batches; the policy, storage and loss on cuda; SFT made in a child
+    cfg = _cfg(
+        tmp_path, "env.sim_backend=physx_cuda", "env.num_envs=64", "eval.num_envs=64",
+        "oes.num_updates=2", "oes.omega_size=16", "oes.success_fraction=1.0",
+        "oes.max_episodes_without_fill=2000", "eval.every=0", "eval.final_episodes=64",
+        "logger.backend=none", cache=sft_cache,
+    )
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert summary["updates"] == 2
+    first = summary["train_stats"][0]
+    assert first["num_trajectories"] == 16 and first["drift"] < 1e-4
+    assert {r["num_episodes"] for r in summary["final"].values()} == {64}
+
+
 def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_cache, monkeypatch):
     import importlib.util
 
