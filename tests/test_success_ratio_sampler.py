@@ -116,6 +116,71 @@ def test_ratio_constraint_holds_over_random_fills():
             rb.sample()
 
 
+def test_quick_check_answers_as_the_full_scan_would():
+    # can_sample skips its full scan while Omega clearly can't fill: over random collector-like
+    # streams (trajectories continuing across batches, a small circular storage that overwrites,
+    # staleness, the fill timeout) every answer, every Omega and every timeout must be the same
+    # as a sampler that always scans, with far fewer scans
+    rng = random.Random(1)
+    scans = {"quick": 0, "full": 0}
+    for trial in range(60):
+        n = rng.choice([2, 5, 10])
+        kwargs = dict(num_trajectories=n, success_fraction=rng.choice([0.8, 1.0]),
+                      max_staleness=rng.choice([0, 1, None]),
+                      max_episodes_without_fill=rng.choice([None, 40]))
+        size = rng.choice([40, 90, 400])
+        quick, full = SuccessRatioSampler(**kwargs), SuccessRatioSampler(**kwargs)
+        full._cannot_fill_yet = lambda storage: False
+        for name, sampler in (("quick", quick), ("full", full)):
+            scan = sampler._scan
+
+            def counted(storage, _scan=scan, _name=name):
+                scans[_name] += 1
+                return _scan(storage)
+
+            sampler._scan = counted
+        rb_q, rb_f = make_rb(quick, size=size), make_rb(full, size=size)
+        rows = [None] * 4  # the trajectory each env row is running
+        next_id, p_success = 0, rng.choice([0.1, 0.3, 0.6])
+        for _ in range(60):
+            trajs = []
+            for r in range(len(rows)):
+                if rows[r] is None:
+                    rows[r], next_id = next_id, next_id + 1
+                length = rng.randint(1, 3)
+                outcome = None
+                if rng.random() < 0.4:
+                    outcome = rng.random() < p_success
+                trajs.append((rows[r], length, outcome))
+                if outcome is not None:
+                    rows[r] = None
+            batch = chunks(trajs)
+            rb_q.extend(batch.clone())
+            rb_f.extend(batch.clone())
+            answers = []
+            for rb in (rb_q, rb_f):
+                try:
+                    answers.append(rb.can_sample())
+                except OmegaFillTimeout:
+                    answers.append("timeout")
+            assert answers[0] == answers[1]
+            if answers[0] == "timeout":
+                break
+            if answers[0]:
+                a, b = rb_q.sample(), rb_f.sample()
+                assert a["collector", "traj_ids"].tolist() == b["collector", "traj_ids"].tolist()
+                assert a["feedback"].tolist() == b["feedback"].tolist()
+                quick.update_policy_version()
+                full.update_policy_version()
+        a, b = quick.omega_status(rb_q.storage), full.omega_status(rb_f.storage)
+        # only the stale drops are deferred: their counters may differ once the storage
+        # overwrites a stale trajectory before the next scan (it is dropped either way)
+        for k in ("num_dropped_stale", "num_dropped_broken"):
+            a.pop(k), b.pop(k)
+        assert a == b
+    assert scans["quick"] < 0.5 * scans["full"]
+
+
 def test_successes_stand_in_for_missing_failures():
     sampler = SuccessRatioSampler(num_trajectories=10, success_fraction=0.8)
     rb = make_rb(sampler)
@@ -282,6 +347,20 @@ def test_fill_resets_episode_counter():
     for start in range(0, 12, 3):
         rb.extend(chunks([(start, 1, False), (start + 1, 1, False), (start + 2, 1, True)]))
         rb.sample()  # a success every 3 episodes: never times out
+
+
+def test_a_broken_trajectory_stays_dropped_when_it_goes_on():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler, size=6)
+    rb.extend(chunks([(0, 4, None), (1, 2, None)]))  # slots 0-5
+    assert not rb.can_sample()
+    rb.extend(chunks([(2, 2, None)]))  # overwrites slots 0, 1: traj 0's start
+    assert not rb.can_sample()  # this scan drops traj 0 as broken
+    rb.extend(chunks([(0, 1, True)]))  # traj 0 ends: its tail alone is not a trajectory
+    assert not rb.can_sample()
+    with pytest.raises(OmegaNotReady):
+        rb.sample()
+    assert sampler.omega_status(rb.storage)["num_dropped_broken"] == 1
 
 
 def test_overwritten_start_is_dropped():

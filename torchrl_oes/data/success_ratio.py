@@ -314,6 +314,7 @@ class SuccessRatioSampler(Sampler):
             )
         n = len(storage)
         self._grow(n)
+        self._checked_write_count = self._write_count
         if n and (self._stamp[:n] < 0).any():
             # slots written without the extend hook (e.g. a pre-filled storage): adopt them
             fresh = torch.nonzero(self._stamp[:n] < 0).squeeze(-1)
@@ -364,11 +365,20 @@ class SuccessRatioSampler(Sampler):
         keep_first, seen, incomplete_pairs, groups = {}, set(), set(), {}
         for j, tid in enumerate(uniq.tolist()):
             slots = live[starts[j] : ends[j]]
+            if tid in self._broken_ids:
+                # more chunks of a trajectory already dropped as broken: dropped too
+                self._live[slots] = False
+                if done[j]:
+                    self._broken_ids.discard(tid)  # it ended: nothing more of it will come
+                continue
             known = self._first_stamp.get(tid)
             if known is not None and first_stamp[j] > known:
-                # its first chunks were overwritten: the rest is not a whole trajectory
+                # its first chunks were overwritten: the rest is not a whole trajectory, and
+                # neither is what it goes on with (remembered until it ends)
                 self._live[slots] = False
                 self._num_dropped_broken += 1
+                if not done[j]:
+                    self._broken_ids.add(tid)
                 continue
             keep_first[tid] = first_stamp[j] if known is None else known
             if not done[j]:
@@ -471,10 +481,64 @@ class SuccessRatioSampler(Sampler):
                 f"rb.sample({self.num_trajectories})."
             )
 
+    def _cannot_fill_yet(self, storage: Storage) -> bool:
+        """A vectorized check that spares ``can_sample`` the full scan while Ω clearly can't fill.
+
+        The live, finished successes are an upper bound on the available ones (a full scan can
+        only drop some as stale or broken): while it is short of the successes Ω needs, the full
+        scan would answer ``False`` too. The check keeps the bookkeeping a scan at this call
+        would keep (the first stamp of each new trajectory, for the broken-start test; the
+        episodes finished since the last fill, for the timeout), so answers, Ω's and timeouts
+        are those of a scan at every call. Deferred are only the stale drops (``omega_status``'s
+        drop counters can then split or count differently when the storage overwrites a stale
+        trajectory before the next scan).
+        """
+        n = len(storage)
+        if n == 0 or n > self._stamp.numel():
+            return False
+        stamp = self._stamp[:n]
+        if (stamp < 0).any():  # slots written without the extend hook: the scan adopts them
+            return False
+        cols = self._read(storage, n)
+        traj = cols[self.traj_key]
+        live = self._live[:n] & (traj >= 0)
+        finished = cols[self.done_key] & live
+        successes = finished & cols[self.success_key]
+        num_s = int(successes.sum())
+        if num_s >= self.num_trajectories - self.num_failures_target:
+            return False
+        idx = torch.nonzero(live).squeeze(-1)
+        uniq, inverse = torch.unique(traj[idx], return_inverse=True)
+        first = torch.full((uniq.numel(),), torch.iinfo(torch.long).max).scatter_reduce(
+            0, inverse, stamp[idx], reduce="amin"
+        )
+        first_of = dict(zip(uniq.tolist(), first.tolist()))
+        for tid, f in first_of.items():
+            if tid not in self._broken_ids:
+                self._first_stamp.setdefault(tid, f)
+        for tid in traj[finished & (stamp >= self._checked_write_count)].tolist():
+            # finished since the last check: counted as the scan counts it (once, not broken)
+            if (
+                tid not in self._seen_complete
+                and tid not in self._broken_ids
+                and first_of[tid] <= self._first_stamp[tid]
+            ):
+                self._episodes_since_fill += 1
+                self._seen_complete.add(tid)
+        self._checked_write_count = self._write_count
+        limit = self.max_episodes_without_fill
+        if limit is not None and self._episodes_since_fill > limit:
+            return False  # the scan raises the timeout with its counts
+        num_f = int(finished.sum()) - num_s
+        self._last_counts = (num_s, num_f, uniq.numel() - num_s - num_f)
+        return True
+
     def can_sample(self, storage: Storage, batch_size: int | None = None) -> bool:
         """Whether Ω can be filled now (raises :class:`OmegaFillTimeout` past the limit)."""
         self._check_batch_size(batch_size)
         if len(storage) == 0:
+            return False
+        if self._cannot_fill_yet(storage):
             return False
         status = self._scan(storage)
         if self._select(status["groups"]) is not None:
@@ -506,6 +570,9 @@ class SuccessRatioSampler(Sampler):
         ``num_successes`` / ``num_failures``: complete, fresh, unconsumed trajectories available
         then; ``needed_successes`` / ``needed_failures``: what the next Ω takes from them (the
         failures up to the target, the rest successes), so a loop can show its progress cheaply.
+        While ``can_sample`` answers from its quick check (Ω clearly short of successes) the
+        counts are that check's: finished, unconsumed trajectories, of which the next full scan
+        may still drop a few as stale.
         """
         s, f, incomplete = self._last_counts
         n_f = min(self.num_failures_target, f)
@@ -587,12 +654,14 @@ class SuccessRatioSampler(Sampler):
         self._write_count = 0
         self._first_stamp: dict[int, int] = {}
         self._seen_complete: set[int] = set()
+        self._broken_ids: set[int] = set()  # dropped as broken and still running
         self._episodes_since_fill = 0
         self._num_consumed = 0
         self._num_dropped_stale = 0
         self._num_dropped_broken = 0
         self._pending = None
         self._last_counts = (0, 0, 0)
+        self._checked_write_count = 0
 
     def state_dict(self) -> dict[str, Any]:
         first_ids = sorted(self._first_stamp)
@@ -616,6 +685,7 @@ class SuccessRatioSampler(Sampler):
                 [self._first_stamp[i] for i in first_ids], dtype=torch.long
             ),
             seen_complete=torch.as_tensor(sorted(self._seen_complete), dtype=torch.long),
+            broken_ids=torch.as_tensor(sorted(self._broken_ids), dtype=torch.long),
         )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -638,7 +708,10 @@ class SuccessRatioSampler(Sampler):
         vals = torch.as_tensor(state_dict["first_stamp_values"]).tolist()
         self._first_stamp = dict(zip(ids, vals))
         self._seen_complete = set(torch.as_tensor(state_dict["seen_complete"]).tolist())
+        broken = state_dict.get("broken_ids")  # absent in state dicts saved before it existed
+        self._broken_ids = set() if broken is None else set(torch.as_tensor(broken).tolist())
         self._pending = None
+        self._checked_write_count = 0  # finished trajectories already counted are in seen_complete
 
     def dumps(self, path) -> None:
         path = Path(path)
