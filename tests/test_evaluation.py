@@ -278,3 +278,25 @@ def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path):
     path = plot_per_scene({"baseline": res({0: (4, 1)}), "adapted": res({0: (4, 3)})},
                           tmp_path / "s.png", "t")
     assert Path(path).stat().st_size > 0
+
+
+def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes():
+    from torchrl_oes.evaluation import paired_comparison
+
+    def ev(outcomes):
+        return {"episodes": [{"index": i, "scene_seed": 1000 + i % 2, "success_once": bool(o)}
+                             for i, o in enumerate(outcomes)]}
+
+    # 20 episodes: 8 solved by a alone, 2 by b alone, 5 by both, 5 by neither
+    a = [1] * 8 + [0] * 2 + [1] * 5 + [0] * 5
+    b = [0] * 8 + [1] * 2 + [1] * 5 + [0] * 5
+    c = paired_comparison(ev(a), ev(b))
+    assert (c["n"], c["only_a"], c["only_b"]) == (20, 8, 2)
+    assert c["rate_a"] == 13 / 20 and c["rate_b"] == 7 / 20
+    assert c["p_value"] == pytest.approx(2 * (1 + 10 + 45) / 2**10)  # two-sided binomial, n = 10
+    assert c["scenes_up"] + c["scenes_down"] + c["scenes_equal"] == 2
+    assert paired_comparison(ev(a), ev(a))["p_value"] == 1.0
+    with pytest.raises(ValueError, match="did not run the same episodes"):
+        paired_comparison(ev(a), ev(b[:-1]))
+    with pytest.raises(ValueError, match="no per-episode records"):
+        paired_comparison({"episodes": []}, ev(b))

@@ -49,6 +49,7 @@ __all__ = [
     "add_action_scaling",
     "evaluate_policy",
     "make_policy_env",
+    "paired_comparison",
     "scene_config",
     "wilson_interval",
 ]
@@ -93,6 +94,55 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     if successes == n:
         high = 1.0
     return low, high
+
+
+def paired_comparison(a: dict, b: dict, key: str = "success_once") -> dict:
+    """Two evaluations of the same episodes (same env config, seed and count): a paired test.
+
+    ``a`` / ``b`` are :meth:`EvalResult.to_dict` outputs with their ``episodes`` (the CLI's
+    ``--json``). With the same seed the two policies meet the same scenes, initial states and
+    latent draws episode by episode, so the exact McNemar test on the discordant episodes
+    resolves differences that two separate Wilson intervals can't.
+
+    Returns:
+        ``{"n", "rate_a", "rate_b", "only_a", "only_b", "p_value", "scenes_up", "scenes_down",
+        "scenes_equal"}``: ``only_a`` episodes succeed under ``a`` alone; ``p_value`` is the
+        two-sided exact binomial test of ``only_a`` vs ``only_b``; the scene counts compare the
+        per-scene rates.
+    """
+    from scipy.stats import binomtest
+
+    eps = []
+    for name, res in (("a", a), ("b", b)):
+        episodes = res.get("episodes")
+        if not episodes:
+            raise ValueError(f"paired_comparison: evaluation {name} has no per-episode records "
+                             "(save it with episodes, e.g. the CLI's --json).")
+        eps.append(sorted(episodes, key=lambda e: e["index"]))
+    ea, eb = eps
+    if len(ea) != len(eb) or any(x["scene_seed"] != y["scene_seed"] for x, y in zip(ea, eb)):
+        raise ValueError("paired_comparison: the two evaluations did not run the same episodes "
+                         "(episode counts or scene sequences differ): use the same env config, "
+                         "seed and number of episodes.")
+    only_a = sum(bool(x[key]) and not y[key] for x, y in zip(ea, eb))
+    only_b = sum(bool(y[key]) and not x[key] for x, y in zip(ea, eb))
+    p = binomtest(only_a, only_a + only_b, 0.5).pvalue if only_a + only_b else 1.0
+    rates: dict[str, list[list[int]]] = {}
+    for x, y in zip(ea, eb):
+        r = rates.setdefault(x["scene_seed"], [[0, 0], [0, 0]])
+        r[0][0] += bool(x[key])
+        r[0][1] += 1
+        r[1][0] += bool(y[key])
+        r[1][1] += 1
+    up = sum(ra[0] / ra[1] > rb[0] / rb[1] for ra, rb in rates.values())
+    down = sum(ra[0] / ra[1] < rb[0] / rb[1] for ra, rb in rates.values())
+    return {
+        "n": len(ea),
+        "rate_a": sum(bool(x[key]) for x in ea) / len(ea),
+        "rate_b": sum(bool(y[key]) for y in eb) / len(eb),
+        "only_a": only_a, "only_b": only_b, "p_value": float(p),
+        "scenes_up": up, "scenes_down": down, "scenes_equal": len(rates) - up - down,
+    }
 
 
 # --------------------------------------------------------------------------------------------- #

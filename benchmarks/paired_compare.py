@@ -1,0 +1,66 @@
+"""Paired comparison of evaluations that ran the same episodes (``python -m torchrl_oes.evaluation
+--json``, same env config, seed and episode count): rates with 95% Wilson intervals, then for each
+pair the episodes only one policy solved, the exact McNemar p-value and the per-scene up/down
+counts (``torchrl_oes.evaluation.paired_comparison``).
+
+    python benchmarks/paired_compare.py sft=SFT.json oes=OES.json control=CONTROL.json [--plot P.png]
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+
+from torchrl_oes.evaluation import paired_comparison, wilson_interval
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="NAME=PATH of an evaluation JSON with episodes")
+    parser.add_argument("--key", default="success_once", choices=["success_once", "success_at_end"])
+    parser.add_argument("--plot", default=None, help="write the rates with their intervals as a PNG")
+    parser.add_argument("--title", default="paired evaluation")
+    args = parser.parse_args(argv)
+    runs = {}
+    for item in args.runs:
+        name, sep, path = item.partition("=")
+        if not sep:
+            parser.error(f"expected NAME=PATH, got {item!r}")
+        with open(path) as f:
+            runs[name] = json.load(f)
+    print(f"{'policy':12s}{'n':>6s}{'rate':>8s}{'95% CI':>18s}")
+    rows = []
+    for name, res in runs.items():
+        k = sum(bool(e[args.key]) for e in res["episodes"])
+        n = len(res["episodes"])
+        lo, hi = wilson_interval(k, n)
+        rows.append((name, k / n, lo, hi, n))
+        print(f"{name:12s}{n:6d}{k / n:8.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")
+    print(f"\n{'a vs b':24s}{'only a':>8s}{'only b':>8s}{'McNemar p':>12s}{'scenes a>b / a<b / =':>24s}")
+    for a, b in itertools.combinations(runs, 2):
+        c = paired_comparison(runs[a], runs[b], key=args.key)
+        scenes = f"{c['scenes_up']} / {c['scenes_down']} / {c['scenes_equal']}"
+        print(f"{a + ' vs ' + b:24s}{c['only_a']:8d}{c['only_b']:8d}{c['p_value']:12.2g}{scenes:>24s}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(1.6 + 1.2 * len(rows), 3.6))
+        x = range(len(rows))
+        rates = [r[1] for r in rows]
+        err = [[r[1] - r[2] for r in rows], [r[3] - r[1] for r in rows]]
+        ax.bar(x, rates, yerr=err, capsize=6, color="#4c72b0", alpha=0.85)
+        ax.set_xticks(list(x), [f"{r[0]}\n(n = {r[4]})" for r in rows])
+        ax.set_ylabel(f"{args.key} (95% Wilson CI)")
+        lo = min(r[2] for r in rows)
+        ax.set_ylim(max(0.0, lo - 0.1), min(1.0, max(r[3] for r in rows) + 0.05))
+        ax.set_title(args.title, fontsize=10)
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=120)
+        print(f"wrote {args.plot}")
+
+
+if __name__ == "__main__":
+    main()
