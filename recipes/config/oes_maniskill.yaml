@@ -3,6 +3,8 @@
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
 #   python recipes/oes_maniskill.py oes.num_updates=8 eval.every=4  # scale up (0.828-0.850 vs 0.760 after 4; ~25 min)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
+#   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
+#       eval.every=0 env.parallel=false                 # the pool setting that gains (0.614 -> 0.661, ~74 min)
 #
 # Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
 # -> Online-ES (perturbed rollouts, Omega with |S| > 2|F|, OnlineESLoss, one optimizer step per
