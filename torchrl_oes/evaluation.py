@@ -100,9 +100,10 @@ def paired_comparison(a: dict, b: dict, key: str = "success_once") -> dict:
     """Two evaluations of the same episodes (same env config, seed and count): a paired test.
 
     ``a`` / ``b`` are :meth:`EvalResult.to_dict` outputs with their ``episodes`` (the CLI's
-    ``--json``). With the same seed the two policies meet the same scenes, initial states and
-    latent draws episode by episode, so the exact McNemar test on the discordant episodes
-    resolves differences that two separate Wilson intervals can't.
+    ``--json``). With the same env config and seed the two policies meet the same scene and
+    initial state in each episode (checked through the scene sequence; the latent draws part
+    once episode lengths differ), so the exact McNemar test on the discordant episodes resolves
+    differences that two separate Wilson intervals can't.
 
     Returns:
         ``{"n", "rate_a", "rate_b", "only_a", "only_b", "p_value", "scenes_up", "scenes_down",
