@@ -283,9 +283,11 @@ def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path):
 def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes():
     from torchrl_oes.evaluation import paired_comparison
 
-    def ev(outcomes):
-        return {"episodes": [{"index": i, "scene_seed": 1000 + i % 2, "success_once": bool(o)}
-                             for i, o in enumerate(outcomes)]}
+    def ev(outcomes):  # what the CLI's --json holds: EvalResult.to_dict() with its episodes
+        episodes = [{"index": i, "env_row": 0, "scene_id": i % 2, "scene_seed": 1000 + i % 2,
+                     "success_once": bool(o), "success_at_end": bool(o), "num_chunks": 1,
+                     "return": 0.0} for i, o in enumerate(outcomes)]
+        return EvalResult.from_episodes(episodes).to_dict()
 
     # 20 episodes: 8 solved by a alone, 2 by b alone, 5 by both, 5 by neither
     a = [1] * 8 + [0] * 2 + [1] * 5 + [0] * 5

@@ -109,7 +109,7 @@ def paired_comparison(a: dict, b: dict, key: str = "success_once") -> dict:
         ``{"n", "rate_a", "rate_b", "only_a", "only_b", "p_value", "scenes_up", "scenes_down",
         "scenes_equal"}``: ``only_a`` episodes succeed under ``a`` alone; ``p_value`` is the
         two-sided exact binomial test of ``only_a`` vs ``only_b``; the scene counts compare the
-        per-scene rates.
+        per-scene rates (:func:`per_scene_comparison`).
     """
     from scipy.stats import binomtest
 
@@ -128,21 +128,15 @@ def paired_comparison(a: dict, b: dict, key: str = "success_once") -> dict:
     only_a = sum(bool(x[key]) and not y[key] for x, y in zip(ea, eb))
     only_b = sum(bool(y[key]) and not x[key] for x, y in zip(ea, eb))
     p = binomtest(only_a, only_a + only_b, 0.5).pvalue if only_a + only_b else 1.0
-    rates: dict[str, list[list[int]]] = {}
-    for x, y in zip(ea, eb):
-        r = rates.setdefault(x["scene_seed"], [[0, 0], [0, 0]])
-        r[0][0] += bool(x[key])
-        r[0][1] += 1
-        r[1][0] += bool(y[key])
-        r[1][1] += 1
-    up = sum(ra[0] / ra[1] > rb[0] / rb[1] for ra, rb in rates.values())
-    down = sum(ra[0] / ra[1] < rb[0] / rb[1] for ra, rb in rates.values())
+    scenes = per_scene_comparison({"a": a, "b": b}, key=key)
+    up = sum(r["a_rate"] > r["b_rate"] for r in scenes)
+    down = sum(r["a_rate"] < r["b_rate"] for r in scenes)
     return {
         "n": len(ea),
         "rate_a": sum(bool(x[key]) for x in ea) / len(ea),
         "rate_b": sum(bool(y[key]) for y in eb) / len(eb),
         "only_a": only_a, "only_b": only_b, "p_value": float(p),
-        "scenes_up": up, "scenes_down": down, "scenes_equal": len(rates) - up - down,
+        "scenes_up": up, "scenes_down": down, "scenes_equal": len(scenes) - up - down,
     }
 
 
@@ -588,11 +582,9 @@ def evaluate_policy(
     max_chunk_steps = 100 * num_episodes if max_chunk_steps is None else int(max_chunk_steps)
 
     was_training = getattr(policy, "training", None)
+    rng_devices = []  # the policy's latent draws use its device's RNG: fork (and restore) that one too
     if isinstance(policy, torch.nn.Module):
         policy.eval()
-    # the policy's latent draws use its device's RNG: fork (and restore) that one too
-    rng_devices = []
-    if isinstance(policy, torch.nn.Module):
         rng_devices = sorted({p.device.index or 0 for p in policy.parameters() if p.device.type == "cuda"})
     start = time.perf_counter()
     try:
@@ -810,11 +802,12 @@ def plot_success_curve(curve: list[dict], path, title: str, label: str, x: str =
     return path
 
 
-def per_scene_comparison(results: dict[str, dict]) -> list[dict]:
+def per_scene_comparison(results: dict[str, dict], key: str = "success_once") -> list[dict]:
     """Rows ``{scene_id, scene_seed, <name>_n, <name>_rate, ...}`` joining several evaluations.
 
     ``results`` maps a name (e.g. ``"baseline"``, ``"adapted"``) to an ``EvalResult.to_dict()``;
-    scenes absent from one evaluation get ``n = 0`` and ``rate = nan`` there.
+    the rate is that of ``key`` (``success_once`` or ``success_at_end``); scenes absent from one
+    evaluation get ``n = 0`` and ``rate = nan`` there.
     """
     rows: dict[tuple[int, int], dict] = {}
     for name, res in results.items():
@@ -822,7 +815,7 @@ def per_scene_comparison(results: dict[str, dict]) -> list[dict]:
             row = rows.setdefault((int(s["scene_id"]), int(s["scene_seed"])),
                                   {"scene_id": int(s["scene_id"]), "scene_seed": int(s["scene_seed"])})
             row[f"{name}_n"] = int(s["n"])
-            row[f"{name}_rate"] = s["success_once"] / s["n"] if s["n"] else float("nan")
+            row[f"{name}_rate"] = s[key] / s["n"] if s["n"] else float("nan")
     for row in rows.values():
         for name in results:
             row.setdefault(f"{name}_n", 0)
