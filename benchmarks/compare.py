@@ -148,14 +148,9 @@ def curve_xy(summary: dict) -> tuple[list[dict], bool]:
 
 def sft_fingerprint(path: str | Path) -> str:
     """A hash of a checkpoint's weights and normalization (same start = same fingerprint)."""
-    import hashlib
+    from torchrl_oes.sft import weights_fingerprint
 
-    state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
-    digest = hashlib.sha256()
-    for key in sorted(state):
-        digest.update(key.encode())
-        digest.update(state[key].contiguous().numpy().tobytes())
-    return digest.hexdigest()[:16]
+    return weights_fingerprint(torch.load(path, map_location="cpu", weights_only=True)["state_dict"])
 
 
 def _wilson(k: int, n: int) -> tuple[float, float]:

@@ -56,10 +56,8 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.data.replay_buffers import SamplerWithoutReplacement
     from torchrl.objectives import ClipPPOLoss
-    from tqdm.auto import tqdm
-
     from torchrl_oes.rl import (
-        RunRecorder, clipped_policy_epochs, episode_returns, group_ids_for_rollout,
+        RunRecorder, budget_bar, clipped_policy_epochs, episode_returns, group_ids_for_rollout,
         group_normalized_advantages,
         group_scene_config, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
         valid_steps,
@@ -140,7 +138,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     if cfg.eval.every:
         recorder.eval_point(0, chunks=0, episodes_run=0)
     updates, episodes_run, successes_run, chunks_run, resets = 0, 0, 0, 0, 0
-    bar = tqdm(total=int(grpo.iterations), desc="GRPO iterations", disable=not cfg.logger.progress)
+    bar, advance = budget_bar("GRPO", int(grpo.iterations), grpo.max_chunks, disable=not cfg.logger.progress)
     recorder.start_training()
     try:
         for iteration in range(1, int(grpo.iterations) + 1):
@@ -176,8 +174,8 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 "train/return_mean": row["batch_return_mean"],
                 "train/groups_without_signal": row["groups_without_signal"],
                 "train/sigma": row["sigma_mean"]})
-            bar.update(1)
-            bar.set_postfix(eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
+            advance(batch.numel())
+            bar.set_postfix(it=iteration, eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
             recorder.maybe_eval(iteration, chunks=chunks_run, episodes_run=episodes_run)
             if grpo.max_chunks is not None and chunks_run >= int(grpo.max_chunks):
                 break

@@ -51,10 +51,8 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl.data.replay_buffers import SamplerWithoutReplacement
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
-    from tqdm.auto import tqdm
-
     from torchrl_oes.rl import (
-        RunRecorder, clipped_policy_epochs, make_critic, make_optimizer, make_sde_actor,
+        RunRecorder, budget_bar, clipped_policy_epochs, make_critic, make_optimizer, make_sde_actor,
         make_train_env, scenes_from_cfg,
     )
     from torchrl_oes.sft import load_sft_baseline, validate_config
@@ -99,7 +97,8 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     if cfg.eval.every:
         recorder.eval_point(0, chunks=0, episodes_run=0)
     updates, episodes_run, successes_run, chunks = 0, 0, 0, 0
-    bar = tqdm(total=int(ppo.iterations), desc="PPO iterations", disable=not cfg.logger.progress)
+    bar, advance = budget_bar("PPO", int(ppo.iterations), ppo.max_chunks, chunks_per_iteration=frames,
+                              disable=not cfg.logger.progress)
     recorder.start_training()
     try:
         for iteration, data in enumerate(collector, start=1):
@@ -133,8 +132,8 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 if episodes else 0.0, "train/reward_per_chunk": row["reward_per_chunk"],
                 "train/sigma": row["sigma_mean"],
                 "train/explained_variance": row.get("explained_variance", 0.0)})
-            bar.update(1)
-            bar.set_postfix(eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
+            advance(data.numel())
+            bar.set_postfix(it=iteration, eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
             recorder.maybe_eval(iteration, chunks=chunks, episodes_run=episodes_run)
             if iteration >= int(ppo.iterations) or (
                 ppo.max_chunks is not None and chunks >= int(ppo.max_chunks)

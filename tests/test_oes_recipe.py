@@ -63,6 +63,8 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.num_updates=0", "oes.num_updates must be"),
         ("env.scenes.mode=sometimes", "env.scenes.mode must be"),
         ("oes.lr_schedule=step", "oes.lr_schedule must be"),
+        ("oes.resume=maybe", "oes.resume must be"),
+        ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, override, match):
@@ -120,6 +122,81 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     csv_logs = list(run.rglob("*.csv"))
     assert csv_logs, "the TorchRL CSV logger wrote nothing"
     assert OmegaConf.select(cfg, "oes.sigma") == sigma  # the run leaves its config as it was
+
+
+RESUME_RUN = (
+    "oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
+    "env.num_envs=1", "eval.every=1", "eval.episodes=1", "eval.final_episodes=1",
+    "logger.backend=csv", "oes.sigma_end=0.01", "oes.anneal_updates=4",
+)
+
+
+def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache):
+    from torchrl_oes.online_es import STATE_FILE
+    from torchrl_oes.transforms import LinearSigma
+
+    run = tmp_path / "run"
+    # auto with nothing to resume: a fresh run, which saves its state after its update
+    first = run_online_es(_cfg(tmp_path, "oes.num_updates=1", "oes.resume=auto", *RESUME_RUN,
+                               cache=sft_cache), run_dir=run)
+    assert first["updates"] == 1 and first["resumed"] == [] and first["state"] == str(run / STATE_FILE)
+    saved = torch.load(run / STATE_FILE, weights_only=True)
+    assert saved["updates"] == 1
+    adapted = torch.load(run / "oes_actor.pt", weights_only=True)["state_dict"]
+    torch.testing.assert_close(saved["actor"], adapted, rtol=0, atol=0)
+    sft = torch.load(first["sft_checkpoint"], weights_only=True)["state_dict"]
+    assert not all(torch.equal(sft[k], v) for k, v in adapted.items())  # the update moved it
+
+    # resumed with nothing left to do: no collection, the saved weights are the adapted policy
+    again = run_online_es(_cfg(tmp_path, "oes.num_updates=1", "oes.resume=true", *RESUME_RUN,
+                               cache=sft_cache), run_dir=run)
+    assert again["updates"] == 1 and again["resumed"] == [1] and again["episodes"] == first["episodes"]
+    # exactly (one Adam step moves each weight by ~lr = 1e-5: inside assert_close's default atol)
+    torch.testing.assert_close(torch.load(run / "oes_actor.pt", weights_only=True)["state_dict"], saved["actor"], rtol=0, atol=0)
+    for key in ("num_success_once", "num_chunk_steps"):
+        assert again["final"]["adapted"][key] == first["final"]["adapted"][key]
+
+    # resumed with more updates: the first segment's update, curve and counters are kept
+    second = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", *RESUME_RUN,
+                                cache=sft_cache), run_dir=run)
+    assert second["updates"] == 3 and second["resumed"] == [1, 1]
+    assert second["train_stats"][0] == first["train_stats"][0]
+    assert [p["update"] for p in second["curve"]] == [0, 1, 2, 3]
+    assert second["curve"][:2] == first["curve"]
+    assert second["episodes"] > first["episodes"] and second["chunks"] > first["chunks"]
+    assert second["time"]["train_s"] > first["time"]["train_s"]
+    # the sigma schedule and Adam's moments went on from the saved ones instead of restarting
+    schedule = LinearSigma(0.02, 0.01, 4)
+    assert [r["sigma"] for r in second["train_stats"]] == pytest.approx([schedule(u) for u in (1, 2, 3)])
+    saved = torch.load(run / STATE_FILE, weights_only=True)
+    assert int(saved["perturbation"]["update_idx"]) == 3
+    assert {int(s["step"]) for s in saved["optimizer"]["state"].values()} == {3}
+    # the frozen baseline's final evaluation was reused, not run again
+    assert second["final"]["baseline"] == first["final"]["baseline"]
+    steps = [int(line.split(",")[0]) for line in
+             (run / "oes_maniskill" / "scalars" / "loss" / "oes.csv").read_text().split()]
+    assert steps == [1, 2, 3]  # the CSV logger's rows go on where the first segment stopped
+    with pytest.raises(ValueError, match="the state has 3 updates, oes.num_updates=2"):
+        run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.resume=true", *RESUME_RUN,
+                           cache=sft_cache), run_dir=run)
+
+
+def test_resume_refuses_a_changed_method_before_any_work(tmp_path, sft_cache):
+    from torchrl_oes.online_es import STATE_FILE
+
+    run = tmp_path / "run"
+    with pytest.raises(FileNotFoundError, match="oes.resume=true, but there is no training state"):
+        run_online_es(_cfg(tmp_path, "oes.resume=true", *RESUME_RUN, cache=sft_cache), run_dir=run)
+    assert not run.exists()
+    run_online_es(_cfg(tmp_path, "oes.num_updates=1", *RESUME_RUN, cache=sft_cache), run_dir=run)
+    before = (run / STATE_FILE).read_bytes()
+    with pytest.raises(ValueError, match=r"cannot resume(.|\n)*oes.sigma: 0.02 in the state, 0.05 now"):
+        run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.resume=true", "oes.sigma=0.05",
+                           *RESUME_RUN, cache=sft_cache), run_dir=run)
+    with pytest.raises(ValueError, match="cosine lr schedule spans oes.num_updates"):
+        run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.resume=true", "oes.lr_schedule=cosine",
+                           *RESUME_RUN, cache=sft_cache), run_dir=run)
+    assert (run / STATE_FILE).read_bytes() == before  # nothing saved was touched
 
 
 def _gpu_sim_ready() -> bool:

@@ -351,6 +351,23 @@ def test_grpo_recipe_runs(caches, tmp_path):
     assert abs(stats[0]["first_mean_ratio"] - 1.0) < 1e-3
 
 
+def test_budget_bar_counts_chunks_when_a_chunk_budget_ends_the_run():
+    from torchrl_oes.rl import budget_bar  # enabled bars (a disabled tqdm does not count)
+
+    bar, advance = budget_bar("PPO", 1000, None, disable=False)
+    advance(128)
+    assert (bar.total, bar.n) == (1000, 1)  # no budget: iterations
+    bar, advance = budget_bar("PPO", 1000, 300, chunks_per_iteration=128, disable=False)
+    for _ in range(3):  # 384 chunks: the last iteration overshoots the budget, the bar stops full
+        advance(128)
+    assert (bar.total, bar.n) == (300, 300)
+    bar, advance = budget_bar("PPO", 2, 300, chunks_per_iteration=128, disable=False)
+    assert bar.total == 256  # the iterations end the run before the budget
+    bar, advance = budget_bar("GRPO", 1000, 300, disable=False)  # iterations of varying size
+    advance(170)
+    assert (bar.total, bar.n) == (300, 170)
+
+
 def test_training_env_truncates_at_the_time_limit_and_gae_bootstraps_there():
     torch.manual_seed(0)
     flow = make_flow_actor(35, 4, 8, hidden=16, depth=1, num_steps=2)  # PushCube state / ee-delta

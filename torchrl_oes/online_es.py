@@ -16,14 +16,30 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-__all__ = ["run_online_es", "validate_oes_config"]
+__all__ = ["STATE_FILE", "resume_mismatches", "run_online_es", "validate_oes_config"]
+
+#: the training state :func:`run_online_es` writes to its run dir after every
+#: ``oes.checkpoint_every`` updates, and reads back with ``oes.resume``
+STATE_FILE = "oes_state.pt"
+STATE_FORMAT = 1
+
+# what a resumed run may change: how long it runs, how many envs collect, how it is evaluated
+# and logged. Everything else (the method, the scenes, the eval seed, the SFT baseline) must match.
+_FREE_ON_RESUME = (
+    "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume",
+    "oes.checkpoint_every", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
+    "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "logger",
+    "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
+)
 
 
 # The small-|Omega| setting of the ablations, the comparison and the first measurements (the
@@ -75,6 +91,12 @@ def validate_oes_config(cfg: DictConfig) -> None:
         )
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+    resume = oes.get("resume", False)
+    if resume not in (False, True, "auto"):
+        raise ValueError(f"oes.resume must be false, true or auto, got {resume!r}.")
+    every = oes.get("checkpoint_every", 1)
+    if not (isinstance(every, int) and every >= 0):
+        raise ValueError(f"oes.checkpoint_every must be an int >= 0 (0: never), got {every!r}.")
 
 
 def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, generator=None) -> None:
@@ -129,6 +151,57 @@ def _make_perturbation(cfg: DictConfig):
     return TrajectoryPerturbation(sigma_schedule=schedule, **kwargs)
 
 
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in d.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str) -> list[str]:
+    """What keeps ``state`` (a saved :data:`STATE_FILE`) from resuming under ``cfg``; empty: nothing.
+
+    A resumed run may change how long it runs and how it is evaluated (``_FREE_ON_RESUME``:
+    ``oes.num_updates``, ``oes.max_chunks``, ``env.num_envs``, ``eval.*`` but ``eval.seed``, the
+    logger, ...); everything else must be what the state was trained with, and the SFT baseline
+    must be the same one (``sft`` cache key and weights fingerprint ``sft_fingerprint``).
+    With ``oes.lr_schedule=cosine`` the schedule's length is ``oes.num_updates``, so it is fixed too.
+    """
+    from torchrl_oes.sft import cache_key
+
+    if int(state.get("format", -1)) != STATE_FORMAT:
+        return [f"state format {state.get('format')!r}, this version reads {STATE_FORMAT}"]
+    old, now = _flat(state["config"]), _flat(OmegaConf.to_container(cfg, resolve=True))
+    missing = object()
+
+    def free(key: str) -> bool:
+        return any(key == k or key.startswith(k + ".") for k in _FREE_ON_RESUME)
+
+    problems = [
+        f"{key}: {old.get(key, '<absent>')!r} in the state, {now.get(key, '<absent>')!r} now"
+        for key in sorted(set(old) | set(now))
+        if not free(key) and old.get(key, missing) != now.get(key, missing)
+    ]
+    if now.get("oes.lr_schedule") == "cosine" and old.get("oes.num_updates") != now.get("oes.num_updates"):
+        problems.append(f"oes.num_updates: {old.get('oes.num_updates')} in the state, "
+                        f"{now.get('oes.num_updates')} now (the cosine lr schedule spans oes.num_updates)")
+    if state["sft_cache_key"] != cache_key(cfg.sft):
+        problems.append(f"SFT baseline: cache key {state['sft_cache_key']} in the state, {cache_key(cfg.sft)} now")
+    elif state["sft_fingerprint"] != sft_fingerprint:
+        problems.append(f"SFT baseline: weights {state['sft_fingerprint']} in the state, {sft_fingerprint} now "
+                        "(same config, retrained weights)")
+    return problems
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)  # a crash while saving leaves the previous state intact
+
+
 def make_oes_env(cfg: DictConfig, actor):
     """The recipe's rollout env for ``actor``: chunked ManiSkill env, action scaling, perturbation.
 
@@ -171,14 +244,30 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl_oes.evaluation import (
         evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene, plot_success_curve,
     )
-    from torchrl_oes.sft import load_sft_baseline, validate_config
+    from torchrl_oes.evaluation import EvalResult
+    from torchrl_oes.sft import cache_key, load_sft_baseline, validate_config, weights_fingerprint
 
     validate_oes_config(cfg)
     validate_config(cfg.sft)
     run_dir = Path(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
     oes, env_cfg, ev = cfg.oes, cfg.env, cfg.eval
+    # ---- 0. resume: the saved training state is checked against the config before any work
+    state_path, resume = run_dir / STATE_FILE, oes.get("resume", False)
+    state = None
+    if resume is True and not state_path.is_file():
+        raise FileNotFoundError(
+            f"oes.resume=true, but there is no training state {state_path}: point run_dir at the "
+            "run to resume, or use oes.resume=auto (resume if it is there, else start fresh)."
+        )
+    if resume and state_path.is_file():
+        state = torch.load(state_path, map_location="cpu", weights_only=True)
+        problems = resume_mismatches(state, cfg, state.get("sft_fingerprint"))
+        if not problems and int(state["updates"]) > int(oes.num_updates):
+            problems = [f"the state has {state['updates']} updates, oes.num_updates={oes.num_updates}"]
+        if problems:
+            raise ValueError(f"cannot resume from {state_path}:\n  " + "\n  ".join(problems))
+    run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(int(oes.seed))
 
     logger = None
@@ -199,12 +288,22 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     baseline = copy.deepcopy(actor).eval()
     for p in baseline.parameters():
         p.requires_grad_(False)
+    sft_fingerprint = weights_fingerprint(baseline.state_dict())
+    if state is not None:
+        problems = resume_mismatches(state, cfg, sft_fingerprint)
+        if problems:
+            raise ValueError(f"cannot resume from {state_path}:\n  " + "\n  ".join(problems))
+        actor.load_state_dict(state["actor"])  # before the collector reads the policy
     sft_env = cfg.sft.env
     env_id, control_mode = sft_env.env_id, sft_env.control_mode
     scenes = _scenes(cfg)
 
     # ---- 2. envs: rollout env (perturbed, episodes end at first success) and evaluation env
     env, perturbation = make_oes_env(cfg, actor)
+    if state is not None:
+        # new episodes after a resume, not the first segment's again (the env states and the
+        # partly filled Omega of the interrupted run are not saved)
+        env.set_seed(int(oes.seed) + 104_729 * int(state["updates"]))
 
     def make_eval_env():
         return make_policy_env(
@@ -252,6 +351,20 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     # cosine: lr decays from oes.lr to 0 over oes.num_updates (stepped once per update)
     scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
                  if oes.get("lr_schedule", "constant") == "cosine" else None)
+    control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
+    if state is not None:
+        optim.load_state_dict(state["optimizer"])
+        if scheduler is not None:
+            scheduler.load_state_dict(state["scheduler"])
+        perturbation.load_state_dict(state["perturbation"])  # sigma and the schedule's position
+        sampler.update_policy_version(int(state["updates"]))
+        rng = state["rng"]
+        torch.set_rng_state(rng["torch"])  # the policy's latent draws
+        if rng.get("cuda") is not None and device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"], device)
+        if rng.get("perturbation") is not None:
+            perturbation._get_generator(device).set_state(rng["perturbation"])
+        control_rng.set_state(rng["control"])
 
     # ---- 5. loop: collect until Omega fills, one update per Omega, evaluate on a schedule
     curve: list[dict] = []
@@ -293,21 +406,59 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
     pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
     eval_time, t_train = 0.0, None
+    # earlier segments of a resumed run: their clocks, and the updates at which each resume began
+    offsets, resumed = {"train_s": 0.0, "eval_s": 0.0, "total_s": 0.0}, []
+    stats: list[dict] = []
+    if state is not None:
+        c = state["counters"]
+        updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
+        env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
+        stats, curve, offsets = list(state["stats"]), list(state["curve"]), dict(state["time"])
+        resumed = [*state["resumed"], updates]
+        if ev.get("reuse_baseline", True):
+            baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
+        print(f"Online-ES: resumed from {state_path} after {updates} updates "
+              f"({episodes_run} episodes, {env_chunks} chunks).")
 
     def train_clock() -> float:
         """Seconds spent collecting and updating so far (evaluations excluded)."""
-        return 0.0 if t_train is None else time.perf_counter() - t_train - eval_time
+        return offsets["train_s"] + (0.0 if t_train is None else time.perf_counter() - t_train - eval_time)
 
-    if ev.every:
+    every_save = int(oes.get("checkpoint_every", 1))
+
+    def save_state(train_s: float | None = None) -> None:
+        """The training state after ``updates`` updates, for ``oes.resume`` (atomic write)."""
+        gen = perturbation.generator
+        _atomic_torch_save({
+            "format": STATE_FORMAT, "config": OmegaConf.to_container(cfg, resolve=True),
+            "sft_cache_key": cache_key(cfg.sft), "sft_fingerprint": sft_fingerprint,
+            "updates": updates, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
+            "scheduler": None if scheduler is None else scheduler.state_dict(),
+            "perturbation": perturbation.state_dict(),
+            "rng": {"torch": torch.get_rng_state(),
+                    "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+                    "perturbation": None if gen is None else gen.get_state(),
+                    "control": control_rng.get_state()},
+            "counters": {"episodes": episodes_run, "online_successes": successes_run,
+                         "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run},
+            "stats": stats, "curve": curve,
+            "baseline_results": {str(n): r.to_dict() for n, r in baseline_results.items()},
+            "time": {"train_s": train_clock() if train_s is None else train_s,
+                     "eval_s": offsets["eval_s"] + eval_time,
+                     "total_s": offsets["total_s"] + time.perf_counter() - t_start},
+            "resumed": resumed,
+        }, state_path)
+
+    if ev.every and state is None:
         eval_point(0, int(ev.episodes))
-    stats: list[dict] = []
-    bar = tqdm(total=int(oes.num_updates), desc="Online-ES updates", disable=not cfg.logger.progress)
+    bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
+               disable=not cfg.logger.progress)
     max_chunks = oes.get("max_chunks", None)
     control = oes.get("control", None)
-    control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
     t_train = t_postfix = time.perf_counter()
     try:
-        for batch in collector:
+        # a resumed run that already has its updates goes straight to the final evaluation
+        for batch in (collector if updates < int(oes.num_updates) else ()):
             flat = batch.reshape(-1)
             env_chunks += flat.numel()
             done = flat["next", "done"].reshape(-1)
@@ -355,6 +506,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     t_eval = time.perf_counter()
                     eval_point(updates, int(ev.episodes))
                     eval_time += time.perf_counter() - t_eval
+                if every_save and (updates % every_save == 0 or updates == int(oes.num_updates)):
+                    save_state()
             if updates >= int(oes.num_updates):
                 break
             if time.perf_counter() - t_postfix > 2.0:
@@ -381,6 +534,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     if ev.every and final and (not curve or curve[-1]["update"] != updates):
         curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
                       "train_s": train_time, **finals})
+    if every_save and updates:
+        # again with the final evaluation: a later resume (more updates) keeps this point of the
+        # curve and reuses the baseline's result
+        save_state(train_time)
 
     ckpt = run_dir / "oes_actor.pt"
     actor.save_checkpoint(ckpt, extra={
@@ -420,8 +577,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "final": finals,
         "curve": curve, "train_stats": stats, "table": table, "plot": plot,
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
-        "time": {"train_s": train_time, "eval_s": eval_time, "total_s": time.perf_counter() - t_start},
+        "time": {"train_s": train_time, "eval_s": offsets["eval_s"] + eval_time,
+                 "total_s": offsets["total_s"] + time.perf_counter() - t_start},
         "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
+        "state": str(state_path) if state_path.is_file() else None, "resumed": resumed,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary

@@ -37,6 +37,7 @@ from torchrl_oes.evaluation import plot_success_curve
 
 __all__ = [
     "RunRecorder",
+    "budget_bar",
     "episode_returns",
     "group_ids_for_rollout",
     "group_normalized_advantages",
@@ -285,6 +286,27 @@ def clipped_policy_epochs(
             if target_kl is not None and float(out["kl_approx"]) > float(target_kl):
                 return {k: sum(v) / len(v) for k, v in metrics.items()}, steps, first_ratio, True
     return {k: sum(v) / len(v) for k, v in metrics.items()}, steps, first_ratio, False
+
+
+def budget_bar(name: str, iterations: int, max_chunks: int | None, *, chunks_per_iteration: int | None = None,
+               disable: bool = False):
+    """The training progress bar: iterations, or collected chunks when a chunk budget ends the run.
+
+    Returns ``(bar, advance)``; call ``advance(chunks)`` once per iteration with the chunks it
+    collected. With ``max_chunks`` the bar's total is the budget (or ``iterations *
+    chunks_per_iteration`` when that is smaller), so it ends full instead of at a few percent of
+    ``iterations``.
+    """
+    from tqdm.auto import tqdm
+
+    if max_chunks is None:
+        bar = tqdm(total=int(iterations), desc=f"{name} iterations", disable=disable)
+        return bar, lambda chunks: bar.update(1)
+    total = int(max_chunks)
+    if chunks_per_iteration is not None:
+        total = min(total, int(iterations) * int(chunks_per_iteration))
+    bar = tqdm(total=total, desc=f"{name} chunks", unit="chunk", disable=disable)
+    return bar, lambda chunks: bar.update(min(int(chunks), bar.total - bar.n))
 
 
 class RunRecorder:

@@ -47,6 +47,7 @@ __all__ = [
     "make_config",
     "train_sft",
     "validate_config",
+    "weights_fingerprint",
 ]
 
 #: bump when a change of the training code makes old cached checkpoints stale
@@ -190,6 +191,15 @@ def cache_key(cfg: Mapping | DictConfig) -> str:
     blob = json.dumps(data, sort_keys=True, separators=(",", ":"))
     digest = hashlib.sha1(blob.encode()).hexdigest()[:16]
     return f"{cfg.env.env_id}__{cfg.env.control_mode}__{digest}"
+
+
+def weights_fingerprint(state_dict: Mapping[str, torch.Tensor]) -> str:
+    """A short hash of a state dict's names and values (same weights = same fingerprint)."""
+    digest = hashlib.sha256()
+    for key in sorted(state_dict):
+        digest.update(key.encode())
+        digest.update(state_dict[key].detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()[:16]
 
 
 def _cache_root(cfg: DictConfig) -> Path:

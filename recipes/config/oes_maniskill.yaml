@@ -66,6 +66,11 @@ oes:
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
   control: null                # random_outcome: a control run, not a method: outcomes replaced by
                                # coin flips at the running success rate (same S:F mix, no signal)
+  checkpoint_every: 1          # save the training state (policy, optimizer, sigma schedule, RNGs, curve)
+                               # to run_dir/oes_state.pt every this many updates; 0 = never
+  resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
+                               # auto: resume if it is there, else start fresh. It may raise num_updates,
+                               # change env.num_envs / eval.* / logger; the rest must match (checked first)
 
 eval:
   every: 2                     # evaluate adapted + baseline every this many updates (0: only before/after);
