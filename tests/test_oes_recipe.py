@@ -199,6 +199,36 @@ def test_resume_refuses_a_changed_method_before_any_work(tmp_path, sft_cache):
     assert (run / STATE_FILE).read_bytes() == before  # nothing saved was touched
 
 
+def test_a_given_checkpoint_is_adapted_without_demos_or_sft(tmp_path, sft_cache):
+    from torchrl_oes.modules import FlowMatchingActor
+    from torchrl_oes.sft import load_or_train_sft
+
+    _, path, _ = load_or_train_sft(_cfg(tmp_path, cache=sft_cache).sft)  # the module's cached baseline
+    fresh = tmp_path / "fresh_cache"  # demos / SFT caches that must stay untouched
+    cfg = _cfg(tmp_path, f"base_checkpoint='{path}'", "oes.num_updates=1", "oes.omega_size=1",
+               "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40", "env.num_envs=1",
+               "eval.every=0", "eval.final_episodes=1", "logger.backend=none", cache=fresh)
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert not fresh.exists(), "a base checkpoint must not make demos or train an SFT baseline"
+    assert summary["updates"] == 1 and summary["sft_checkpoint"] == str(path)
+    assert summary["final"]["baseline"]["label"] == "baseline (base, no updates)"
+    base = torch.load(path, weights_only=True)["state_dict"]
+    adapted = torch.load(summary["checkpoint"], weights_only=True)["state_dict"]
+    moved = max(float((adapted[k].float() - base[k].float()).abs().max()) for k in base)
+    assert 0 < moved < 1e-3  # one small step away from the given weights, not from a fresh net
+
+    # a checkpoint of another env / control mode, or no such file: one clear error, before any env
+    other = tmp_path / "other.pt"
+    actor = FlowMatchingActor.load_checkpoint(path)
+    actor.save_checkpoint(other, extra={**actor.checkpoint_extra, "env_id": "PullCube-v1"})
+    with pytest.raises(ValueError, match=r"env_id='PullCube-v1' \(the recipe runs 'PushCube-v1'\)"):
+        run_online_es(_cfg(tmp_path, f"base_checkpoint='{other}'", cache=fresh), run_dir=tmp_path / "r2")
+    with pytest.raises(FileNotFoundError, match="base_checkpoint: no such file"):
+        run_online_es(_cfg(tmp_path, f"base_checkpoint='{tmp_path / 'nope.pt'}'", cache=fresh),
+                      run_dir=tmp_path / "r3")
+    assert not fresh.exists() and not (tmp_path / "r3").exists()
+
+
 def _gpu_sim_ready() -> bool:
     if not torch.cuda.is_available():
         return False

@@ -58,6 +58,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
     if cfg.get("tasks"):
         raise ValueError(f"tasks={list(cfg.tasks)} is a multi-task config: run it with "
                          "run_online_es_tasks (the recipe does), not run_online_es.")
+    base = cfg.get("base_checkpoint", None)
+    if base is not None and not Path(str(base)).expanduser().is_file():
+        raise FileNotFoundError(f"base_checkpoint: no such file: {base}")
     if not (isinstance(oes.num_updates, int) and oes.num_updates >= 1):
         raise ValueError(f"oes.num_updates must be an int >= 1, got {oes.num_updates!r}.")
     if not (isinstance(oes.omega_size, int) and oes.omega_size >= 1):
@@ -188,12 +191,45 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str) -> lis
     if now.get("oes.lr_schedule") == "cosine" and old.get("oes.num_updates") != now.get("oes.num_updates"):
         problems.append(f"oes.num_updates: {old.get('oes.num_updates')} in the state, "
                         f"{now.get('oes.num_updates')} now (the cosine lr schedule spans oes.num_updates)")
-    if state["sft_cache_key"] != cache_key(cfg.sft):
+    if cfg.get("base_checkpoint", None) is None and state["sft_cache_key"] != cache_key(cfg.sft):
         problems.append(f"SFT baseline: cache key {state['sft_cache_key']} in the state, {cache_key(cfg.sft)} now")
     elif state["sft_fingerprint"] != sft_fingerprint:
         problems.append(f"SFT baseline: weights {state['sft_fingerprint']} in the state, {sft_fingerprint} now "
                         "(same config, retrained weights)")
     return problems
+
+
+def load_base_checkpoint(path: str | Path, cfg: DictConfig):
+    """The policy to adapt from a :class:`~torchrl_oes.modules.FlowMatchingActor` checkpoint.
+
+    ``base_checkpoint=PATH`` replaces the demos + SFT step: an earlier run's ``oes_actor.pt``, an
+    SFT checkpoint, or a flow policy trained elsewhere and saved with ``save_checkpoint``. The
+    checkpoint's ``extra`` must name the env and control mode the recipe runs (``sft.env``), and
+    its chunk size must be what the recipe's env chunks by; checked here, before any env exists.
+    Returns ``(actor, path, device)`` like :func:`~torchrl_oes.sft.load_sft_baseline`.
+    """
+    from torchrl_oes.envs.maniskill import _resolve_backend
+    from torchrl_oes.modules import FlowMatchingActor
+
+    path = Path(str(path)).expanduser()
+    try:
+        actor = FlowMatchingActor.load_checkpoint(path)
+    except Exception as err:  # noqa: BLE001  (one clear error for any unreadable file)
+        raise ValueError(f"base_checkpoint: cannot load {path} as a FlowMatchingActor checkpoint: {err}") from err
+    extra = dict(getattr(actor, "checkpoint_extra", {}) or {})
+    sft_env = cfg.sft.env
+    wanted = {"env_id": sft_env.env_id, "control_mode": sft_env.control_mode, "obs_mode": sft_env.obs_mode}
+    wrong = [f"{k}={extra.get(k)!r} (the recipe runs {v!r})" for k, v in wanted.items() if extra.get(k, v) != v]
+    if "env_id" not in extra or "control_mode" not in extra:
+        wrong.append("no env_id / control_mode in its extra (save it with extra={'env_id': ..., "
+                     "'control_mode': ..., 'chunk_size': ...})")
+    if int(extra.get("chunk_size", actor.chunk_size)) != actor.chunk_size:
+        wrong.append(f"chunk_size={extra['chunk_size']} in its extra, {actor.chunk_size} in its weights")
+    if wrong:
+        raise ValueError(f"base_checkpoint {path} does not fit this run: " + "; ".join(wrong))
+    device = torch.device("cuda" if _resolve_backend(cfg.env.sim_backend) == "physx_cuda" else "cpu")
+    actor.eval()
+    return actor.to(device), path, device
 
 
 def _atomic_torch_save(obj, path: Path) -> None:
@@ -281,7 +317,12 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     # ---- 1. the SFT baseline (cached) and the frozen no-update control
     # on the sim's device (a missing GPU sim fails here, before any work)
-    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+    if cfg.get("base_checkpoint", None) is not None:  # a given policy: no demos, no SFT
+        actor, sft_path, device = load_base_checkpoint(cfg.base_checkpoint, cfg)
+        base_name = "base"
+    else:
+        actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+        base_name = "SFT"
     # seed again after the SFT step, which consumes the global RNG only when it trains: the
     # adaptation then draws the same latents whether the SFT checkpoint came from the cache or not
     torch.manual_seed(int(oes.seed))
@@ -390,7 +431,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
                  "train_s": train_clock()}  # read before this point's evaluations run
         if update == 0 and reuse_baseline:  # no update yet: the adapted policy is the baseline
-            adapted = evaluate_baseline(episodes, f"SFT@{update}")
+            adapted = evaluate_baseline(episodes, f"{base_name}@{update}")
         else:
             adapted = evaluate(actor, episodes, f"adapted@{update}")
         point["adapted"] = adapted.to_dict(episodes=False)
@@ -528,7 +569,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     final = {}
     if int(ev.final_episodes):
         if with_baseline:
-            final["baseline"] = evaluate_baseline(int(ev.final_episodes), "baseline (SFT, no updates)")
+            final["baseline"] = evaluate_baseline(int(ev.final_episodes), f"baseline ({base_name}, no updates)")
         final["adapted"] = evaluate(actor, int(ev.final_episodes), f"Online-ES ({updates} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
     if ev.every and final and (not curve or curve[-1]["update"] != updates):
@@ -648,6 +689,9 @@ def run_online_es_tasks(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     tasks = list(cfg.tasks or [])
     if not tasks or len(set(tasks)) != len(tasks):
         raise ValueError(f"tasks must be a non-empty list of distinct ManiSkill env ids, got {tasks!r}.")
+    if cfg.get("base_checkpoint", None) is not None:
+        raise ValueError("base_checkpoint is one policy for one task; it cannot be combined with tasks "
+                         "(each task makes its own SFT baseline).")
     cfgs = {task: _task_config(cfg, task) for task in tasks}
     for task_cfg in cfgs.values():
         validate_oes_config(task_cfg)

@@ -90,4 +90,8 @@ logger:
 
 tasks: null                    # a list of env ids (e.g. [PushCube-v1,PullCube-v1]): the whole job per task
                                # (own demos + SFT baseline each, same settings), one table + tasks.png
+base_checkpoint: null          # a FlowMatchingActor checkpoint (.pt) to adapt instead of the SFT baseline:
+                               # an earlier run's oes_actor.pt, an SFT checkpoint or your own flow policy. No demos
+                               # or SFT are made; it is also the no-update control. Its extra must name sft.env's
+                               # env_id and control_mode (checked before any env is made)
 run_dir: null                  # null = Hydra's run dir
