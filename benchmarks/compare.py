@@ -280,7 +280,42 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--grpo", nargs="*", default=[], help="extra Hydra overrides for GRPO")
     p.add_argument("--progress", action="store_true", help="tqdm bars")
     p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/compare/<time>)")
+    p.add_argument("--from-summaries", nargs="+", default=None, metavar="METHOD=SUMMARY",
+                   help="run nothing: table and plot from recipe summaries already made (METHOD in "
+                        "oes / ppo / grpo; repeat a method for its seeds), e.g. runs at a larger "
+                        "budget started with the recipes themselves; they must share one SFT start")
     return p
+
+
+def from_summaries(specs: list[str], target: float, out: Path) -> dict:
+    """``--from-summaries``: the comparison's table and plot from summaries of runs already made."""
+    runs: dict = {}
+    starts: dict[str, str] = {}
+    for spec in specs:
+        method, sep, path = spec.partition("=")
+        if not sep or method not in METHODS:
+            raise SystemExit(f"--from-summaries: expected METHOD=PATH with METHOD in {sorted(METHODS)}, got {spec!r}")
+        summary = json.loads(Path(path).read_text())
+        if "baseline" not in summary.get("final", {}):
+            raise SystemExit(f"--from-summaries: {path} has no final baseline evaluation (eval.baseline=false?)")
+        scenes = summary["scenes"]["mode"]
+        starts[path] = sft_fingerprint(summary["sft_checkpoint"])
+        by_seed = runs.setdefault(scenes, {"sft": {}}).setdefault(method, {})
+        by_seed[len(by_seed)] = summary
+        runs[scenes]["sft"].setdefault(len(by_seed) - 1, summary)
+    if len(set(starts.values())) != 1:
+        raise SystemExit(f"--from-summaries: the runs start from different SFT weights: {starts}")
+    sft_path = next(iter(runs.values()))["sft"][0]["sft_checkpoint"]
+    chunk_size = int(torch.load(sft_path, map_location="cpu", weights_only=True)["config"]["chunk_size"])
+    budget = max(int(s.get("chunks", 0)) for ms in runs.values() for m, by in ms.items() if m != "sft"
+                 for s in by.values())
+    agg = aggregate(runs, target, chunk_size)
+    table = format_table(agg, target, budget, chunk_size)
+    fig = plot(runs, out / "compare.png", chunk_size)
+    (out / "table.txt").write_text(table + "\n")
+    print(table)
+    print(f"plot: {fig}")
+    return {"aggregate": agg, "table": table, "plot": str(fig), "sft_fingerprint": next(iter(starts.values()))}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -288,6 +323,8 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(1)
     out = args.out or ROOT / "outputs" / "compare" / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
+    if args.from_summaries:
+        return from_summaries(args.from_summaries, float(args.target), out)
     t0 = time.perf_counter()
     # the shared start: train (or find in the cache) the SFT checkpoint once, before any run
     from torchrl_oes.sft import load_or_train_sft

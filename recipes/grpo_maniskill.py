@@ -176,8 +176,11 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 "train/sigma": row["sigma_mean"]})
             advance(batch.numel())
             bar.set_postfix(it=iteration, eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
-            recorder.maybe_eval(iteration, chunks=chunks_run, episodes_run=episodes_run)
-            if grpo.max_chunks is not None and chunks_run >= int(grpo.max_chunks):
+            last = iteration == int(grpo.iterations) or (
+                grpo.max_chunks is not None and chunks_run >= int(grpo.max_chunks)
+            )
+            recorder.maybe_eval(iteration, chunks=chunks_run, episodes_run=episodes_run, last=last)
+            if last:
                 break
     finally:
         bar.close()

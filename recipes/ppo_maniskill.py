@@ -134,10 +134,11 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 "train/explained_variance": row.get("explained_variance", 0.0)})
             advance(data.numel())
             bar.set_postfix(it=iteration, eps=episodes_run, succ=successes_run, kl=f"{row['kl_approx']:.3f}")
-            recorder.maybe_eval(iteration, chunks=chunks, episodes_run=episodes_run)
-            if iteration >= int(ppo.iterations) or (
+            last = iteration >= int(ppo.iterations) or (
                 ppo.max_chunks is not None and chunks >= int(ppo.max_chunks)
-            ):
+            )
+            recorder.maybe_eval(iteration, chunks=chunks, episodes_run=episodes_run, last=last)
+            if last:
                 break
     finally:
         bar.close()

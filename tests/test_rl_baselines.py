@@ -320,6 +320,8 @@ def _check_summary(summary, run, method):
     assert set(summary["final"]) == {"baseline", "adapted"}
     assert all(r["num_episodes"] == 2 for r in summary["final"].values())
     assert [p["update"] for p in summary["curve"]] == [0, 1, 2]
+    # the last point is the final evaluation (2 episodes), not a 1-episode one run just before it
+    assert [p["adapted"]["num_episodes"] for p in summary["curve"]] == [1, 1, 2]
     assert list(run.rglob("*.csv")), "the TorchRL CSV logger wrote nothing"
 
 

@@ -406,9 +406,15 @@ class RunRecorder:
         self.curve.append(point)
         return point
 
-    def maybe_eval(self, update: int, *, chunks: int, episodes_run: int) -> None:
+    def maybe_eval(self, update: int, *, chunks: int, episodes_run: int, last: bool = False) -> None:
         """Evaluates every ``eval.every`` updates, or each time ``chunks`` crosses a multiple of
-        ``eval.every_chunks`` when that is set (the comparison's schedule in env steps)."""
+        ``eval.every_chunks`` when that is set (the comparison's schedule in env steps).
+
+        ``last``: the run ends after this iteration; with a final evaluation (``eval.final_episodes``)
+        that is this point of the curve (more episodes), so no smaller one is run before it.
+        """
+        if last and int(self.cfg.eval.final_episodes):
+            return
         every_chunks = self.cfg.eval.get("every_chunks", None)
         if every_chunks:
             last = self.curve[-1]["chunks"] if self.curve else 0
