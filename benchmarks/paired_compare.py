@@ -11,7 +11,7 @@ import argparse
 import itertools
 import json
 
-from torchrl_oes.evaluation import paired_comparison, wilson_interval
+from torchrl_oes.evaluation import EvalResult, paired_comparison
 
 
 def main(argv=None) -> None:
@@ -31,11 +31,10 @@ def main(argv=None) -> None:
     print(f"{'policy':12s}{'n':>6s}{'rate':>8s}{'95% CI':>18s}")
     rows = []
     for name, res in runs.items():
-        k = sum(bool(e[args.key]) for e in res["episodes"])
-        n = len(res["episodes"])
-        lo, hi = wilson_interval(k, n)
-        rows.append((name, k / n, lo, hi, n))
-        print(f"{name:12s}{n:6d}{k / n:8.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")
+        result = EvalResult.from_dict(res)  # recounted from the episodes
+        rate, (lo, hi), n = getattr(result, args.key), getattr(result, f"{args.key}_ci"), result.num_episodes
+        rows.append((name, rate, lo, hi, n))
+        print(f"{name:12s}{n:6d}{rate:8.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")
     print(f"\n{'a vs b':24s}{'only a':>8s}{'only b':>8s}{'McNemar p':>12s}{'scenes a>b / a<b / =':>24s}")
     for a, b in itertools.combinations(runs, 2):
         c = paired_comparison(runs[a], runs[b], key=args.key)

@@ -18,7 +18,6 @@ import copy
 import json
 import os
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -164,13 +163,14 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
-def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str) -> list[str]:
+def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None = None) -> list[str]:
     """What keeps ``state`` (a saved :data:`STATE_FILE`) from resuming under ``cfg``; empty: nothing.
 
     A resumed run may change how long it runs and how it is evaluated (``_FREE_ON_RESUME``:
     ``oes.num_updates``, ``oes.max_chunks``, ``env.num_envs``, ``eval.*`` but ``eval.seed``, the
     logger, ...); everything else must be what the state was trained with, and the SFT baseline
-    must be the same one (``sft`` cache key and weights fingerprint ``sft_fingerprint``).
+    must be the same one (``sft`` cache key, and weights fingerprint ``sft_fingerprint`` when
+    given: the weights are known only once the baseline is loaded).
     With ``oes.lr_schedule=cosine`` the schedule's length is ``oes.num_updates``, so it is fixed too.
     """
     from torchrl_oes.sft import cache_key
@@ -193,7 +193,7 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str) -> lis
                         f"{now.get('oes.num_updates')} now (the cosine lr schedule spans oes.num_updates)")
     if cfg.get("base_checkpoint", None) is None and state["sft_cache_key"] != cache_key(cfg.sft):
         problems.append(f"SFT baseline: cache key {state['sft_cache_key']} in the state, {cache_key(cfg.sft)} now")
-    elif state["sft_fingerprint"] != sft_fingerprint:
+    elif sft_fingerprint is not None and state["sft_fingerprint"] != sft_fingerprint:
         problems.append(f"SFT baseline: weights {state['sft_fingerprint']} in the state, {sft_fingerprint} now "
                         "(same config, retrained weights)")
     return problems
@@ -208,7 +208,7 @@ def load_base_checkpoint(path: str | Path, cfg: DictConfig):
     its chunk size must be what the recipe's env chunks by; checked here, before any env exists.
     Returns ``(actor, path, device)`` like :func:`~torchrl_oes.sft.load_sft_baseline`.
     """
-    from torchrl_oes.envs.maniskill import _resolve_backend
+    from torchrl_oes.envs.maniskill import _sim_device
     from torchrl_oes.modules import FlowMatchingActor
 
     path = Path(str(path)).expanduser()
@@ -227,7 +227,7 @@ def load_base_checkpoint(path: str | Path, cfg: DictConfig):
         wrong.append(f"chunk_size={extra['chunk_size']} in its extra, {actor.chunk_size} in its weights")
     if wrong:
         raise ValueError(f"base_checkpoint {path} does not fit this run: " + "; ".join(wrong))
-    device = torch.device("cuda" if _resolve_backend(cfg.env.sim_backend) == "physx_cuda" else "cpu")
+    device = _sim_device(cfg.env.sim_backend)
     actor.eval()
     return actor.to(device), path, device
 
@@ -278,9 +278,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     from torchrl_oes.data import OmegaFillTimeout, SuccessRatioSampler
     from torchrl_oes.evaluation import (
-        evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene, plot_success_curve,
+        EvalResult, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
+        plot_success_curve,
     )
-    from torchrl_oes.evaluation import EvalResult
     from torchrl_oes.sft import cache_key, load_sft_baseline, validate_config, weights_fingerprint
 
     validate_oes_config(cfg)
@@ -298,7 +298,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         )
     if resume and state_path.is_file():
         state = torch.load(state_path, map_location="cpu", weights_only=True)
-        problems = resume_mismatches(state, cfg, state.get("sft_fingerprint"))
+        problems = resume_mismatches(state, cfg)
         if not problems and int(state["updates"]) > int(oes.num_updates):
             problems = [f"the state has {state['updates']} updates, oes.num_updates={oes.num_updates}"]
         if problems:
@@ -331,7 +331,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         p.requires_grad_(False)
     sft_fingerprint = weights_fingerprint(baseline.state_dict())
     if state is not None:
-        problems = resume_mismatches(state, cfg, sft_fingerprint)
+        problems = resume_mismatches(state, cfg, sft_fingerprint)  # now with the loaded weights
         if problems:
             raise ValueError(f"cannot resume from {state_path}:\n  " + "\n  ".join(problems))
         actor.load_state_dict(state["actor"])  # before the collector reads the policy
@@ -466,13 +466,14 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         return offsets["train_s"] + (0.0 if t_train is None else time.perf_counter() - t_train - eval_time)
 
     every_save = int(oes.get("checkpoint_every", 1))
+    saved_config, saved_key = OmegaConf.to_container(cfg, resolve=True), cache_key(cfg.sft)
 
     def save_state(train_s: float | None = None) -> None:
         """The training state after ``updates`` updates, for ``oes.resume`` (atomic write)."""
         gen = perturbation.generator
         _atomic_torch_save({
-            "format": STATE_FORMAT, "config": OmegaConf.to_container(cfg, resolve=True),
-            "sft_cache_key": cache_key(cfg.sft), "sft_fingerprint": sft_fingerprint,
+            "format": STATE_FORMAT, "config": saved_config,
+            "sft_cache_key": saved_key, "sft_fingerprint": sft_fingerprint,
             "updates": updates, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
             "scheduler": None if scheduler is None else scheduler.state_dict(),
             "perturbation": perturbation.state_dict(),

@@ -642,12 +642,11 @@ def load_sft_baseline(
     baseline are made, or loaded, in a spawned child process and this one loads the checkpoint
     the child wrote.
     """
-    from torchrl_oes.envs.maniskill import _resolve_backend
+    from torchrl_oes.envs.maniskill import _sim_device
 
-    backend = _resolve_backend(sim_backend)
-    device = torch.device("cuda" if backend == "physx_cuda" else "cpu")
+    device = _sim_device(sim_backend)
     if isolate is None:
-        isolate = backend == "physx_cuda"
+        isolate = device.type == "cuda"
     if isolate:
         import multiprocessing
 

@@ -637,6 +637,12 @@ def _resolve_backend(sim_backend: str) -> str:
     return resolved
 
 
+def _sim_device(sim_backend: str) -> torch.device:
+    """The torch device of ``sim_backend``'s data (``cuda`` for the GPU sim), resolved as
+    :func:`_resolve_backend` does (a missing GPU sim fails here)."""
+    return torch.device("cuda" if _resolve_backend(sim_backend) == "physx_cuda" else "cpu")
+
+
 def _make_worker(env_id: str, worker_index: int, num_workers: int, kwargs: dict) -> ManiSkillEnv:
     # unbatched workers: the batched env stacks them into [num_workers]
     return ManiSkillEnv(
