@@ -60,7 +60,10 @@ oes:
   lr: 1.0e-5                   # learning rate. Adam's steps are sign-like (their size does not follow the
                                # gradient's): 8 steps of 1e-5 over |Omega| = 400 gain 0.632 -> 0.828
                                # where an outcome-blind control loses (0.615); at |Omega| = 10, 60
-                               # steps of 1e-5 lost 0.66 -> 0.42 and 1e-6 moved as far as its control
+                               # steps of 1e-5 lost 0.66 -> 0.42 and 1e-6 moved as far as its control.
+                               # 1e-4 is faster but seed-fragile: after 4 updates 0.870 / 0.623 / 0.915
+                               # for oes.seed=0/1/2 (seed 0: 0.953 on a fresh eval seed after 8), while
+                               # its outcome-blind control collapses to 0.307 (README, "A larger step")
   lr_schedule: constant        # constant or cosine (decays oes.lr to 0 over oes.num_updates)
   grad_clip: null              # max gradient norm; null disables
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
