@@ -65,10 +65,13 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.lr_schedule=step", "oes.lr_schedule must be"),
         ("oes.resume=maybe", "oes.resume must be"),
         ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
+        ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
+        ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
+        ("oes.step_check.z=2 oes.max_staleness=null", "oes.step_check needs a bounded oes.max_staleness"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, override, match):
-    cfg = _cfg(tmp_path, override)
+    cfg = _cfg(tmp_path, *override.split())
     with pytest.raises(ValueError, match=match):
         run_online_es(cfg, run_dir=tmp_path / "run")
     assert not (tmp_path / "demos").exists()  # nothing was generated
@@ -179,6 +182,43 @@ def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache)
     with pytest.raises(ValueError, match="the state has 3 updates, oes.num_updates=2"):
         run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.resume=true", *RESUME_RUN,
                            cache=sft_cache), run_dir=run)
+
+
+def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_path, sft_cache, monkeypatch):
+    from torchrl_oes import online_es
+
+    calls = []  # (p0, n0, p, n) of every comparison the check made
+
+    def rejects(p0, n0, p, n, z):
+        calls.append((p0, n0, p, n))
+        return len(calls) == 1  # the first step is rejected, everything after is accepted
+
+    monkeypatch.setattr(online_es.SuccessStepCheck, "rejects", staticmethod(rejects))
+    run = tmp_path / "run"
+    first = run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.step_check.z=2.0", *RESUME_RUN,
+                               cache=sft_cache), run_dir=run)
+    assert first["updates"] == 2
+    # judged after update 1 (rejected: shrunk to half) and after the backtrack (accepted); the
+    # first Omega, the SFT policy's, had nothing to be compared with
+    assert len(calls) == 2
+    assert [(r["after_update"], r["verdict"], r["step_scale"]) for r in first["rejections"]] == [(1, "backtrack", 0.5)]
+    assert all("rejected" not in row for row in first["train_stats"])  # one row per update
+    # each finished episode is judged at most once: the rejected policy's episodes are not reused
+    judged = [r["judged_episodes"] for r in first["train_stats"]] + [r["judged_episodes"] for r in first["rejections"]]
+    assert all(n >= 1 for n in judged) and sum(judged) <= first["episodes"]
+    saved = torch.load(run / online_es.STATE_FILE, weights_only=True)
+    assert saved["sampler_version"] == 2 + 2  # 2 updates, one discard past max_staleness = 1
+    assert saved["step_check"]["num_rejected"] == 1 and saved["step_check"]["scale"] == 1.0
+    # the check's state and its rejections go on in a resumed run
+    second = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.step_check.z=2.0", "oes.resume=true",
+                                *RESUME_RUN, cache=sft_cache), run_dir=run)
+    assert second["updates"] == 3 and second["rejections"] == first["rejections"] and len(calls) == 3
+    assert torch.load(run / online_es.STATE_FILE, weights_only=True)["sampler_version"] == 3 + 2
+    # a run saved before the check existed resumes as one without it; switching it on is refused
+    del saved["config"]["oes"]["step_check"]
+    problems = online_es.resume_mismatches(saved, _cfg(tmp_path, "oes.step_check.z=2.0", *RESUME_RUN))
+    assert "oes.step_check.z: None in the state, 2.0 now" in problems
+    assert not [p for p in online_es.resume_mismatches(saved, _cfg(tmp_path, *RESUME_RUN)) if "step_check" in p]
 
 
 def test_resume_refuses_a_changed_method_before_any_work(tmp_path, sft_cache):

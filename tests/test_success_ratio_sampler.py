@@ -268,6 +268,23 @@ def test_staleness_drop_with_stamped_versions():
     assert sorted(traj_summary(rb.sample())) == [3, 4]
 
 
+def test_discard_stored_drops_everything_stored_so_far():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, max_staleness=1)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 2, True), (2, 1, None)]))
+    assert rb.can_sample()
+    assert sampler.discard_stored() == 2  # past max_staleness = 1
+    assert not rb.can_sample()  # the complete ones are gone
+    rb.extend(chunks([(2, 1, True), (3, 2, True)]))  # 2 started before the call: dropped too
+    assert not rb.can_sample()
+    rb.extend(chunks([(4, 1, True)]))
+    assert sorted(traj_summary(rb.sample())) == [3, 4]
+    status = sampler.omega_status(rb.storage)
+    assert status["num_dropped_stale"] == 3
+    with pytest.raises(ValueError, match="needs a bounded max_staleness"):
+        SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, max_staleness=None).discard_stored()
+
+
 def test_staleness_strict_and_from_version_key():
     sampler = SuccessRatioSampler(
         num_trajectories=1, success_fraction=1.0, max_staleness=0, version_key="policy_version"

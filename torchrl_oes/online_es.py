@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, OmegaConf, open_dict
 
-__all__ = ["STATE_FILE", "resume_mismatches", "run_online_es", "validate_oes_config"]
+__all__ = ["STATE_FILE", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
 #: the training state :func:`run_online_es` writes to its run dir after every
 #: ``oes.checkpoint_every`` updates, and reads back with ``oes.resume``
@@ -39,6 +39,8 @@ _FREE_ON_RESUME = (
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
 )
+# settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
+_ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2}
 
 
 # The small-|Omega| setting of the ablations, the comparison and the first measurements (the
@@ -96,6 +98,18 @@ def validate_oes_config(cfg: DictConfig) -> None:
     resume = oes.get("resume", False)
     if resume not in (False, True, "auto"):
         raise ValueError(f"oes.resume must be false, true or auto, got {resume!r}.")
+    check = oes.get("step_check", None) or {}
+    if check.get("z", None) is not None:
+        if not float(check.z) >= 0:
+            raise ValueError(f"oes.step_check.z must be >= 0 or null (off), got {check.z!r}.")
+        if not 0 < float(check.get("shrink", 0.5)) < 1:
+            raise ValueError(f"oes.step_check.shrink must be in (0, 1), got {check.shrink!r}.")
+        retries = check.get("max_retries", 2)
+        if not (isinstance(retries, int) and retries >= 0):
+            raise ValueError(f"oes.step_check.max_retries must be an int >= 0, got {retries!r}.")
+        if oes.max_staleness is None:
+            raise ValueError("oes.step_check needs a bounded oes.max_staleness: the episodes of a "
+                             "rejected step are discarded as stale.")
     every = oes.get("checkpoint_every", 1)
     if not (isinstance(every, int) and every >= 0):
         raise ValueError(f"oes.checkpoint_every must be an int >= 0 (0: never), got {every!r}.")
@@ -112,6 +126,117 @@ def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, ge
     success = data[success_key]
     coin = (torch.rand(success.shape, generator=generator) < float(rate)).to(success.device)
     data.set(success_key, torch.where(done.reshape(success.shape), coin, success))
+
+
+class SuccessStepCheck:
+    """Backtracking on the online success rate: a step that makes the policy worse is shrunk.
+
+    Online-ES's updates are one optimizer step per Ω; with a large step (Adam moves every weight
+    by about ``lr`` per update, whatever the gradient's size) one Ω that points the wrong way can
+    undo what earlier updates gained (README, "A larger step"). The episodes that fill the next Ω
+    measure the stepped policy anyway, so this check costs no extra episodes: it compares their
+    online (perturbed) success rate ``p`` with the rate ``p0`` of the episodes the step was
+    computed from, and rejects the step when ``p < p0 - z · se`` (``se`` the standard error of
+    the difference of the two rates). A rejected step is retried at ``shrink`` times its length
+    along the same direction, ``θ = θ0 + shrink^k · Δ``; after ``max_retries`` rejections in a
+    row the parameters go back to ``θ0`` and the next measurement is accepted as it is (a fresh
+    rate for ``θ0``, and a new step from fresh data). The episodes of a rejected policy must not
+    reach the loss: the loop discards them (:meth:`SuccessRatioSampler.discard_stored`).
+
+    The optimizer's state (Adam's moments, the lr schedule) is left as it is: a rejection
+    changes where the parameters are, not the gradient history. The check reads real outcomes,
+    so under ``oes.control=random_outcome`` it still selects on them (a random-search control).
+
+    Args:
+        params (iterable of tensors): the parameters the optimizer steps.
+        z (float): rejection threshold in standard errors (``2.0``: a one-sided ~2% false
+            rejection rate when nothing changed).
+        shrink (float): the factor a rejected step's length is multiplied by, in (0, 1).
+        max_retries (int): shrunk retries before going back to ``θ0``.
+
+    Examples:
+        >>> check = SuccessStepCheck(actor.parameters(), z=2.0)
+        >>> verdict = check.judge(successes, episodes)   # episodes of the current policy
+        >>> if verdict == "accept":
+        ...     check.before_step(); optim.step(); check.after_step()
+        ... else:
+        ...     sampler.discard_stored()                   # its episodes must not be used
+    """
+
+    def __init__(self, params, *, z: float = 2.0, shrink: float = 0.5, max_retries: int = 2) -> None:
+        self.params = [p for p in params]
+        if not self.params:
+            raise ValueError("SuccessStepCheck: no parameters to check.")
+        if not float(z) >= 0:
+            raise ValueError(f"SuccessStepCheck: z must be >= 0, got {z!r}.")
+        if not 0.0 < float(shrink) < 1.0:
+            raise ValueError(f"SuccessStepCheck: shrink must be in (0, 1), got {shrink!r}.")
+        if not (isinstance(max_retries, int) and max_retries >= 0):
+            raise ValueError(f"SuccessStepCheck: max_retries must be an int >= 0, got {max_retries!r}.")
+        self.z, self.shrink, self.max_retries = float(z), float(shrink), int(max_retries)
+        self._origin: list[torch.Tensor] | None = None  # θ0, the last accepted point
+        self._delta: list[torch.Tensor] | None = None  # the step taken from θ0
+        self._reference: tuple[int, int] | None = None  # (successes, episodes) measured at θ0
+        self.scale = 1.0  # the fraction of the step the parameters now sit at
+        self.retries = 0
+        self.num_rejected = 0
+
+    @staticmethod
+    def rejects(p0: float, n0: int, p: float, n: int, z: float) -> bool:
+        """Whether rate ``p`` (``n`` episodes) is below ``p0`` (``n0``) by more than ``z`` std errors."""
+        se = (p0 * (1 - p0) / max(n0, 1) + p * (1 - p) / max(n, 1)) ** 0.5
+        return p < p0 - z * se
+
+    def judge(self, successes: int, episodes: int) -> str:
+        """Judges the current parameters from ``successes`` of ``episodes`` run with them.
+
+        Returns ``"accept"`` (they become the new ``θ0``; take the next step from here),
+        ``"backtrack"`` (the parameters were moved to a shorter step) or ``"revert"`` (they were
+        moved back to ``θ0``). After anything but ``"accept"`` the caller must discard the
+        episodes, collect new ones and judge again.
+        """
+        successes, episodes = int(successes), int(episodes)
+        if episodes < 1 or not 0 <= successes <= episodes:
+            raise ValueError(f"SuccessStepCheck.judge: {successes} successes of {episodes} episodes.")
+        if self._reference is not None and self._delta is not None and self.scale > 0:
+            s0, n0 = self._reference
+            if self.rejects(s0 / n0, n0, successes / episodes, episodes, self.z):
+                self.num_rejected += 1
+                self.retries += 1
+                self.scale = self.shrink * self.scale if self.retries <= self.max_retries else 0.0
+                self._place()
+                return "backtrack" if self.scale > 0 else "revert"
+        self._reference = (successes, episodes)
+        self.retries, self.scale = 0, 1.0
+        return "accept"
+
+    @torch.no_grad()
+    def before_step(self) -> None:
+        """Records the accepted point ``θ0``; call right before the optimizer step."""
+        self._origin = [p.detach().clone() for p in self.params]
+
+    @torch.no_grad()
+    def after_step(self) -> None:
+        """Records the step ``Δ = θ - θ0``; call right after the optimizer step."""
+        if self._origin is None:
+            raise RuntimeError("SuccessStepCheck.after_step called without before_step.")
+        self._delta = [p.detach() - o for p, o in zip(self.params, self._origin)]
+        self.scale = 1.0
+
+    @torch.no_grad()
+    def _place(self) -> None:
+        for p, o, d in zip(self.params, self._origin, self._delta):
+            p.copy_(o + self.scale * d)
+
+    def state_dict(self) -> dict:
+        return {"origin": self._origin, "delta": self._delta, "reference": self._reference,
+                "scale": self.scale, "retries": self.retries, "num_rejected": self.num_rejected}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._origin, self._delta = state["origin"], state["delta"]
+        self._reference = None if state["reference"] is None else tuple(int(v) for v in state["reference"])
+        self.scale, self.retries = float(state["scale"]), int(state["retries"])
+        self.num_rejected = int(state["num_rejected"])
 
 
 def make_oes_loss(cfg: DictConfig, actor, perturbation):
@@ -178,6 +303,7 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     if int(state.get("format", -1)) != STATE_FORMAT:
         return [f"state format {state.get('format')!r}, this version reads {STATE_FORMAT}"]
     old, now = _flat(state["config"]), _flat(OmegaConf.to_container(cfg, resolve=True))
+    old = {**{k: v for k, v in _ADDED_DEFAULTS.items() if k not in old}, **old}
     missing = object()
 
     def free(key: str) -> bool:
@@ -393,12 +519,19 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
                  if oes.get("lr_schedule", "constant") == "cosine" else None)
     control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
+    check_cfg = oes.get("step_check", None) or {}
+    step_check = None
+    if check_cfg.get("z", None) is not None:
+        step_check = SuccessStepCheck(params, z=float(check_cfg.z), shrink=float(check_cfg.get("shrink", 0.5)),
+                                      max_retries=int(check_cfg.get("max_retries", 2)))
     if state is not None:
         optim.load_state_dict(state["optimizer"])
+        if step_check is not None and state.get("step_check") is not None:
+            step_check.load_state_dict(state["step_check"])
         if scheduler is not None:
             scheduler.load_state_dict(state["scheduler"])
         perturbation.load_state_dict(state["perturbation"])  # sigma and the schedule's position
-        sampler.update_policy_version(int(state["updates"]))
+        sampler.update_policy_version(int(state.get("sampler_version", state["updates"])))
         rng = state["rng"]
         torch.set_rng_state(rng["torch"])  # the policy's latent draws
         if rng.get("cuda") is not None and device.type == "cuda":
@@ -445,16 +578,20 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         return point
 
     updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
+    judged = (0, 0)  # (episodes, online successes) when the last Omega was judged / used
     pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
     eval_time, t_train = 0.0, None
     # earlier segments of a resumed run: their clocks, and the updates at which each resume began
     offsets, resumed = {"train_s": 0.0, "eval_s": 0.0, "total_s": 0.0}, []
     stats: list[dict] = []
+    rejections: list[dict] = []  # oes.step_check: the steps it rejected (not in stats: no update)
     if state is not None:
         c = state["counters"]
         updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
         env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
+        judged = (int(c.get("judged_episodes", episodes_run)), int(c.get("judged_successes", successes_run)))
         stats, curve, offsets = list(state["stats"]), list(state["curve"]), dict(state["time"])
+        rejections = list(state.get("rejections", []))
         resumed = [*state["resumed"], updates]
         if ev.get("reuse_baseline", True):
             baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
@@ -482,8 +619,11 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     "perturbation": None if gen is None else gen.get_state(),
                     "control": control_rng.get_state()},
             "counters": {"episodes": episodes_run, "online_successes": successes_run,
-                         "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run},
-            "stats": stats, "curve": curve,
+                         "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run,
+                         "judged_episodes": judged[0], "judged_successes": judged[1]},
+            "sampler_version": sampler.policy_version,
+            "step_check": None if step_check is None else step_check.state_dict(),
+            "stats": stats, "curve": curve, "rejections": rejections,
             "baseline_results": {str(n): r.to_dict() for n, r in baseline_results.items()},
             "time": {"train_s": train_clock() if train_s is None else train_s,
                      "eval_s": offsets["eval_s"] + eval_time,
@@ -517,6 +657,27 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             rb.extend(flat)
             while updates < int(oes.num_updates) and rb.can_sample():
                 omega = rb.sample()
+                # the episodes finished since the last Omega: the current policy's online success
+                n_new, s_new = episodes_run - judged[0], successes_run - judged[1]
+                judged = (episodes_run, successes_run)
+                if step_check is not None:
+                    verdict = step_check.judge(s_new, max(n_new, 1))
+                    if verdict != "accept":
+                        # the policy that filled this Omega is rejected: its episodes, and those
+                        # still running, never reach the loss; the next Omega judges the new point
+                        sampler.discard_stored()
+                        collector.update_policy_weights_()
+                        log({"train/rejected_steps": step_check.num_rejected,
+                             "train/step_scale": step_check.scale}, updates)
+                        rejections.append({
+                            "after_update": updates, "verdict": verdict, "episodes": episodes_run,
+                            "online_successes": successes_run, "judged_episodes": n_new,
+                            "judged_successes": s_new, "step_scale": step_check.scale})
+                        bar.set_postfix({"rejected": step_check.num_rejected, "scale": step_check.scale})
+                        if every_save:
+                            save_state()
+                        continue
+                    step_check.before_step()
                 out = loss_fn(omega)
                 optim.zero_grad()
                 out["loss_oes"].backward()
@@ -524,6 +685,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     torch.nn.utils.clip_grad_norm_(params, float(oes.grad_clip))
                 lr_used = optim.param_groups[0]["lr"]
                 optim.step()
+                if step_check is not None:
+                    step_check.after_step()
                 if scheduler is not None:
                     scheduler.step()
                 sampler.update_policy_version()
@@ -532,7 +695,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 updates += 1
                 row = {k: float(v.detach()) for k, v in out.items()}
                 row.update(update=updates, sigma=float(sigma), episodes=episodes_run, lr=lr_used,
-                           online_successes=successes_run)
+                           online_successes=successes_run, judged_episodes=n_new, judged_successes=s_new)
                 if oes.mirrored:
                     row.update(pairs=pairs_run, discordant_pairs=discordant_run)
                     log({"train/pairs": pairs_run, "train/discordant_pairs": discordant_run}, updates)
@@ -617,7 +780,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "chunks": env_chunks,
         **({"pairs": pairs_run, "discordant_pairs": discordant_run} if oes.mirrored else {}),
         "final": finals,
-        "curve": curve, "train_stats": stats, "table": table, "plot": plot,
+        "curve": curve, "train_stats": stats, "rejections": rejections, "table": table, "plot": plot,
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
         "time": {"train_s": train_time, "eval_s": offsets["eval_s"] + eval_time,
                  "total_s": offsets["total_s"] + time.perf_counter() - t_start},

@@ -66,6 +66,11 @@ oes:
                                # its outcome-blind control collapses to 0.307 (README, "A larger step")
   lr_schedule: constant        # constant or cosine (decays oes.lr to 0 over oes.num_updates)
   grad_clip: null              # max gradient norm; null disables
+  step_check:                  # backtracking on the online success (torchrl_oes.online_es.SuccessStepCheck):
+    z: null                    # reject a step when the next Omega's online success is more than z standard
+                               # errors below the one it was computed from; null = off
+    shrink: 0.5                # a rejected step is retried at this fraction of its length
+    max_retries: 2             # shrunk retries before going back to the last accepted weights
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
   control: null                # random_outcome: a control run, not a method: outcomes replaced by
                                # coin flips at the running success rate (same S:F mix, no signal)

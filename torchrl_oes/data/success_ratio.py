@@ -234,6 +234,23 @@ class SuccessRatioSampler(Sampler):
         self._policy_version = self._policy_version + 1 if version is None else int(version)
         return self._policy_version
 
+    def discard_stored(self) -> int:
+        """Makes every trajectory with a chunk stored so far ineligible: it is never returned.
+
+        For a training loop that rejects the policy which collected them (e.g.
+        :class:`~torchrl_oes.online_es.SuccessStepCheck` backtracking a step): the policy version
+        jumps past ``max_staleness``, so those trajectories -- and episodes still running, whose
+        first chunks are already stored -- are dropped as stale; trajectories that start after
+        the call are eligible as usual. Returns the new policy version. Needs a bounded
+        ``max_staleness`` (with ``None`` nothing is ever stale).
+        """
+        if self.max_staleness is None:
+            raise ValueError(
+                "SuccessRatioSampler.discard_stored needs a bounded max_staleness (it drops the "
+                "stored trajectories as stale); this sampler has max_staleness=None."
+            )
+        return self.update_policy_version(self._policy_version + int(self.max_staleness) + 1)
+
     # ------------------------------------------------------------------ write hooks
     def _grow(self, size: int) -> None:
         cur = self._stamp.numel()

@@ -1,0 +1,99 @@
+"""SuccessStepCheck: backtracking a step from the online success rate of the episodes after it."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_oes.online_es import SuccessStepCheck
+
+
+def _stepped(check, param, delta):
+    """One 'optimizer step' of +delta, recorded the way the loop records it."""
+    check.before_step()
+    with torch.no_grad():
+        param.add_(delta)
+    check.after_step()
+
+
+def test_rejection_threshold_is_z_standard_errors():
+    # 0.8 vs 0.7 on 400 episodes each: se = 0.0304, the drop is 3.3 se
+    assert SuccessStepCheck.rejects(0.8, 400, 0.7, 400, z=2.0)
+    assert not SuccessStepCheck.rejects(0.8, 400, 0.7, 400, z=4.0)
+    assert not SuccessStepCheck.rejects(0.8, 400, 0.78, 400, z=2.0)  # within the noise
+    assert not SuccessStepCheck.rejects(0.8, 400, 0.9, 400, z=0.0)  # better is never rejected
+
+
+def test_a_worse_step_is_shrunk_then_reverted_and_a_better_one_kept():
+    param = torch.nn.Parameter(torch.tensor([1.0, -2.0]))
+    origin = param.detach().clone()
+    check = SuccessStepCheck([param], z=2.0, shrink=0.5, max_retries=2)
+    assert check.judge(80, 100) == "accept"  # the first measurement: nothing to compare with
+    step = torch.tensor([0.4, 0.8])
+    _stepped(check, param, step)
+    assert check.judge(50, 100) == "backtrack"
+    torch.testing.assert_close(param.detach(), origin + 0.5 * step)
+    assert check.judge(55, 100) == "backtrack"
+    torch.testing.assert_close(param.detach(), origin + 0.25 * step)
+    assert check.judge(60, 100) == "revert"  # the third rejection in a row: back to θ0
+    torch.testing.assert_close(param.detach(), origin)
+    assert check.num_rejected == 3 and check.scale == 0.0
+    # back at θ0 the next measurement is a fresh rate for θ0, accepted whatever it is
+    assert check.judge(30, 100) == "accept"
+    torch.testing.assert_close(param.detach(), origin)
+    # a step from there that does as well (or better) stays where the optimizer put it
+    _stepped(check, param, -step)
+    assert check.judge(33, 100) == "accept"
+    torch.testing.assert_close(param.detach(), origin - step)
+    assert check.retries == 0 and check.scale == 1.0 and check.num_rejected == 3
+
+
+def test_the_reference_is_the_accepted_point():
+    param = torch.nn.Parameter(torch.zeros(3))
+    check = SuccessStepCheck([param], z=2.0)
+    assert check.judge(300, 400) == "accept"
+    _stepped(check, param, torch.ones(3))
+    assert check.judge(360, 400) == "accept"  # better: 0.9 is the new reference
+    _stepped(check, param, torch.ones(3))
+    # 0.8 is above the first point's 0.75 but 4 se below the accepted 0.9: rejected
+    assert check.judge(320, 400) == "backtrack"
+    torch.testing.assert_close(param.detach(), torch.full((3,), 1.5))
+
+
+def test_state_dict_round_trip_continues_the_same_way():
+    def run(resume_after: int | None):
+        param = torch.nn.Parameter(torch.tensor([0.5]))
+        check = SuccessStepCheck([param], z=2.0, max_retries=1)
+        verdicts = []
+        script = [(80, 100), "step", (40, 100), (45, 100), (50, 100), "step", (20, 100)]
+        for i, item in enumerate(script):
+            if item == "step":
+                _stepped(check, param, torch.tensor([1.0]))
+            else:
+                verdicts.append(check.judge(*item))
+            if i == resume_after:
+                state = check.state_dict()
+                param2 = torch.nn.Parameter(param.detach().clone())
+                check = SuccessStepCheck([param2], z=2.0, max_retries=1)
+                check.load_state_dict(state)
+                param = param2
+        return verdicts, float(param.detach())
+
+    assert run(None) == run(2) == run(3)
+    assert run(None)[0] == ["accept", "backtrack", "revert", "accept", "backtrack"]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"z": -1.0}, "z must be >= 0"),
+    ({"shrink": 1.0}, "shrink must be in"),
+    ({"max_retries": -1}, "max_retries must be"),
+])
+def test_bad_settings(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        SuccessStepCheck([torch.nn.Parameter(torch.zeros(1))], **kwargs)
+    with pytest.raises(ValueError, match="no parameters"):
+        SuccessStepCheck([])
+    check = SuccessStepCheck([torch.nn.Parameter(torch.zeros(1))])
+    with pytest.raises(ValueError, match="3 successes of 2 episodes"):
+        check.judge(3, 2)
+    with pytest.raises(RuntimeError, match="without before_step"):
+        check.after_step()
