@@ -43,6 +43,7 @@ def test_default_config_composes_with_the_sft_section():
         cfg = compose(config_name="oes_maniskill")
     assert cfg.sft.env.env_id == "PushCube-v1" and cfg.oes.omega_size == 400
     assert cfg.oes.target == "perturbed" and cfg.oes.feedback == "failure_aware"
+    assert cfg.oes.lr == 1e-4 and cfg.oes.step_check.z == 2.0
     assert cfg.env.max_episode_steps == cfg.sft.env.max_episode_steps
     validate_oes_config(cfg)
     # the benchmarks' small-Omega reference setting composes on top of it
@@ -51,7 +52,14 @@ def test_default_config_composes_with_the_sft_section():
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         small = compose(config_name="oes_maniskill", overrides=list(SMALL_OMEGA_OVERRIDES))
     assert (small.oes.omega_size, small.oes.sigma, small.oes.lr, small.oes.target) == (10, 0.05, 1e-6, "executed")
+    assert small.oes.step_check.z is None  # measured without the check
     validate_oes_config(small)
+    # and so does the previous default (Adam 1e-5, no check), which older README results name
+    from torchrl_oes.online_es import ADAM_1E5_OVERRIDES
+
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        old = compose(config_name="oes_maniskill", overrides=list(ADAM_1E5_OVERRIDES))
+    assert (old.oes.lr, old.oes.step_check.z, old.oes.omega_size) == (1e-5, None, 400)
 
 
 @pytest.mark.parametrize(
@@ -218,7 +226,8 @@ def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_pat
     del saved["config"]["oes"]["step_check"]
     problems = online_es.resume_mismatches(saved, _cfg(tmp_path, "oes.step_check.z=2.0", *RESUME_RUN))
     assert "oes.step_check.z: None in the state, 2.0 now" in problems
-    assert not [p for p in online_es.resume_mismatches(saved, _cfg(tmp_path, *RESUME_RUN)) if "step_check" in p]
+    off = _cfg(tmp_path, "oes.step_check.z=null", *RESUME_RUN)
+    assert not [p for p in online_es.resume_mismatches(saved, off) if "step_check" in p]
 
 
 def test_resume_refuses_a_changed_method_before_any_work(tmp_path, sft_cache):

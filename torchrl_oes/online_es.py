@@ -45,12 +45,16 @@ _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.
 
 # The small-|Omega| setting of the ablations, the comparison and the first measurements (the
 # recipe's default before 2026-12-13): |Omega| = 10, sigma = 0.05, Adam 1e-6, 60 updates,
-# regression onto the executed chunk. Benchmarks that reproduce those tables pin it; the
-# recipe's default is now the large-|Omega| setting (see recipes/config/oes_maniskill.yaml).
+# regression onto the executed chunk, no step check. Benchmarks that reproduce those tables pin
+# it; the recipe's default is now the large-|Omega| setting (see recipes/config/oes_maniskill.yaml).
 SMALL_OMEGA_OVERRIDES = (
     "oes.omega_size=10", "oes.num_updates=60", "oes.sigma=0.05", "oes.lr=1e-6",
     "oes.target=executed", "oes.max_episodes_without_fill=500", "eval.every=20",
+    "oes.step_check.z=null",
 )
+# The recipe's default from 2026-12-13 to 2026-12-14 (|Omega| = 400, Adam 1e-5, no step check):
+# the README's results measured with it name these overrides on top of today's default.
+ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null")
 
 
 def validate_oes_config(cfg: DictConfig) -> None:

@@ -1,10 +1,10 @@
 # Online-ES on ManiSkill: the project's main job.
 #
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
-#   python recipes/oes_maniskill.py oes.num_updates=8 eval.every=4  # scale up (0.828-0.850 vs 0.760 after 4; ~25 min)
+#   python recipes/oes_maniskill.py oes.num_updates=8     # scale up (>= 0.95 on 3 of 4 training seeds; ~30 min)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
-#       eval.every=0 env.parallel=false                 # the pool setting that gains (0.614 -> 0.661, ~74 min)
+#       eval.every=0 env.parallel=false oes.step_check.z=null  # the pool at Adam 1e-4 (0.614 -> 0.863, ~80 min)
 #
 # Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
 # -> Online-ES (perturbed rollouts, Omega with |S| > 2|F|, OnlineESLoss, one optimizer step per
@@ -38,8 +38,8 @@ oes:
   # (3,000-trajectory measurement; the 50-scene pool's signal is ~6x weaker).
   # The paper's small-|Omega| setting: oes.omega_size=10 oes.num_updates=60 oes.sigma=0.05
   # oes.lr=1e-6 oes.target=executed (torchrl_oes.online_es.SMALL_OMEGA_OVERRIDES, the ablations').
-  num_updates: 4               # optimizer updates (one per Omega): 0.632 -> 0.760 after 4 (n = 400),
-                               # 0.828 (n = 400) / 0.850 (n = 200) after 8
+  num_updates: 4               # optimizer updates (one per Omega): 0.632 -> 0.870 after 4 (n = 400),
+                               # 0.928 after 8 (0.953 on a fresh eval seed; README, "Backtracking")
   max_chunks: null             # optional budget of collected chunks (env steps of the chunked env); null = none
   omega_size: 400              # |Omega|, trajectories per update (the paper: 10)
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
@@ -57,18 +57,19 @@ oes:
                                # = eps exactly, the ES estimator) or executed (clip(refit(tau + eps)):
                                # adds a clipping pull that does not depend on the outcome)
   optimizer: adam              # adam or sgd
-  lr: 1.0e-5                   # learning rate. Adam's steps are sign-like (their size does not follow the
-                               # gradient's): 8 steps of 1e-5 over |Omega| = 400 gain 0.632 -> 0.828
-                               # where an outcome-blind control loses (0.615); at |Omega| = 10, 60
-                               # steps of 1e-5 lost 0.66 -> 0.42 and 1e-6 moved as far as its control.
-                               # 1e-4 is faster but seed-fragile: after 4 updates 0.870 / 0.623 / 0.915
-                               # for oes.seed=0/1/2 (seed 0: 0.953 on a fresh eval seed after 8), while
-                               # its outcome-blind control collapses to 0.307 (README, "A larger step")
+  lr: 1.0e-4                   # learning rate. Adam's steps are sign-like (their size does not follow the
+                               # gradient's), so with 4-8 updates the lr sets how far the policy moves:
+                               # 1e-5 (the default until 2026-12-14) gains 0.632 -> 0.760 in 4 updates,
+                               # 1e-4 0.632 -> 0.870, 3e-4 overshoots (0.782). Without step_check, 1e-4
+                               # is seed-fragile (oes.seed=1: 0.623 after 4); with it, 0.81-0.94 over
+                               # seeds 0-3. Its outcome-blind control collapses (0.307; 0.41 with the
+                               # check). At |Omega| = 10 use ~1e-6 (SMALL_OMEGA_OVERRIDES)
   lr_schedule: constant        # constant or cosine (decays oes.lr to 0 over oes.num_updates)
   grad_clip: null              # max gradient norm; null disables
   step_check:                  # backtracking on the online success (torchrl_oes.online_es.SuccessStepCheck):
-    z: null                    # reject a step when the next Omega's online success is more than z standard
-                               # errors below the one it was computed from; null = off
+    z: 2.0                     # reject a step when the next Omega's online success is more than z standard
+                               # errors below the one it was computed from; null = off. Costs no episodes
+                               # unless it fires (then one Omega's collection); seed 1 at 1e-4: 0.623 -> 0.938
     shrink: 0.5                # a rejected step is retried at this fraction of its length
     max_retries: 2             # shrunk retries before going back to the last accepted weights
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
