@@ -97,3 +97,34 @@ def test_bad_settings(kwargs, match):
         check.judge(3, 2)
     with pytest.raises(RuntimeError, match="without before_step"):
         check.after_step()
+
+
+def test_best_reference_catches_a_decline_spread_over_steps():
+    """Training seed 4 at Adam 1e-4, the recorded rates: each step within the noise of the last."""
+    rates = [(321, 480), (319, 452), (320, 425), (320, 452), (320, 489)]  # 0.669 .. 0.753 .. 0.654
+
+    def verdicts(reference):
+        param = torch.nn.Parameter(torch.zeros(1))
+        check = SuccessStepCheck([param], z=2.0, reference=reference)
+        out = []
+        for s, n in rates:
+            out.append(check.judge(s, n))
+            if out[-1] == "accept":
+                _stepped(check, param, torch.ones(1))
+        return out
+
+    assert verdicts("last") == ["accept"] * 5
+    assert verdicts("best") == ["accept"] * 4 + ["backtrack"]  # 3.3 se below the best, 0.753
+
+
+def test_best_reference_is_reset_by_a_revert():
+    param = torch.nn.Parameter(torch.zeros(1))
+    check = SuccessStepCheck([param], z=2.0, max_retries=0, reference="best")
+    assert check.judge(360, 400) == "accept"  # 0.90
+    _stepped(check, param, torch.ones(1))
+    assert check.judge(300, 400) == "revert"  # max_retries = 0: straight back
+    assert check.judge(320, 400) == "accept"  # θ0 measured again: 0.80 is the new reference
+    _stepped(check, param, torch.ones(1))
+    assert check.judge(318, 400) == "accept"  # 0.795: fine against 0.80, not against the old 0.90
+    with pytest.raises(ValueError, match="reference must be last or best"):
+        SuccessStepCheck([param], reference="max")

@@ -40,7 +40,8 @@ _FREE_ON_RESUME = (
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
 )
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
-_ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2}
+_ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
+                   "oes.step_check.reference": "last"}
 
 
 # The small-|Omega| setting of the ablations, the comparison and the first measurements (the
@@ -108,6 +109,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
             raise ValueError(f"oes.step_check.z must be >= 0 or null (off), got {check.z!r}.")
         if not 0 < float(check.get("shrink", 0.5)) < 1:
             raise ValueError(f"oes.step_check.shrink must be in (0, 1), got {check.shrink!r}.")
+        if check.get("reference", "last") not in ("last", "best"):
+            raise ValueError(f"oes.step_check.reference must be last or best, got {check.reference!r}.")
         retries = check.get("max_retries", 2)
         if not (isinstance(retries, int) and retries >= 0):
             raise ValueError(f"oes.step_check.max_retries must be an int >= 0, got {retries!r}.")
@@ -147,6 +150,11 @@ class SuccessStepCheck:
     rate for ``θ0``, and a new step from fresh data). The episodes of a rejected policy must not
     reach the loss: the loop discards them (:meth:`SuccessRatioSampler.discard_stored`).
 
+    ``reference="last"`` compares with the last accepted point; ``"best"`` with the best rate
+    accepted so far (reset by a revert), which also catches a decline spread over several steps
+    each within the noise (training seed 4 at Adam 1e-4: 0.753 → 0.708 → 0.654, 1.5 and 1.8
+    standard errors per step, 3.3 from the best).
+
     The optimizer's state (Adam's moments, the lr schedule) is left as it is: a rejection
     changes where the parameters are, not the gradient history. The check reads real outcomes,
     so under ``oes.control=random_outcome`` it still selects on them (a random-search control).
@@ -157,6 +165,8 @@ class SuccessStepCheck:
             rejection rate when nothing changed).
         shrink (float): the factor a rejected step's length is multiplied by, in (0, 1).
         max_retries (int): shrunk retries before going back to ``θ0``.
+        reference (str): what a new rate is compared with: ``"last"`` (the last accepted point,
+            default) or ``"best"`` (the best accepted rate since the last revert).
 
     Examples:
         >>> check = SuccessStepCheck(actor.parameters(), z=2.0)
@@ -167,7 +177,8 @@ class SuccessStepCheck:
         ...     sampler.discard_stored()                   # its episodes must not be used
     """
 
-    def __init__(self, params, *, z: float = 2.0, shrink: float = 0.5, max_retries: int = 2) -> None:
+    def __init__(self, params, *, z: float = 2.0, shrink: float = 0.5, max_retries: int = 2,
+                 reference: str = "last") -> None:
         self.params = [p for p in params]
         if not self.params:
             raise ValueError("SuccessStepCheck: no parameters to check.")
@@ -177,7 +188,10 @@ class SuccessStepCheck:
             raise ValueError(f"SuccessStepCheck: shrink must be in (0, 1), got {shrink!r}.")
         if not (isinstance(max_retries, int) and max_retries >= 0):
             raise ValueError(f"SuccessStepCheck: max_retries must be an int >= 0, got {max_retries!r}.")
+        if reference not in ("last", "best"):
+            raise ValueError(f"SuccessStepCheck: reference must be last or best, got {reference!r}.")
         self.z, self.shrink, self.max_retries = float(z), float(shrink), int(max_retries)
+        self.reference = reference
         self._origin: list[torch.Tensor] | None = None  # θ0, the last accepted point
         self._delta: list[torch.Tensor] | None = None  # the step taken from θ0
         self._reference: tuple[int, int] | None = None  # (successes, episodes) measured at θ0
@@ -202,7 +216,8 @@ class SuccessStepCheck:
         successes, episodes = int(successes), int(episodes)
         if episodes < 1 or not 0 <= successes <= episodes:
             raise ValueError(f"SuccessStepCheck.judge: {successes} successes of {episodes} episodes.")
-        if self._reference is not None and self._delta is not None and self.scale > 0:
+        tested = self._reference is not None and self._delta is not None and self.scale > 0
+        if tested:
             s0, n0 = self._reference
             if self.rejects(s0 / n0, n0, successes / episodes, episodes, self.z):
                 self.num_rejected += 1
@@ -210,7 +225,9 @@ class SuccessStepCheck:
                 self.scale = self.shrink * self.scale if self.retries <= self.max_retries else 0.0
                 self._place()
                 return "backtrack" if self.scale > 0 else "revert"
-        self._reference = (successes, episodes)
+        s0, n0 = self._reference if self._reference is not None else (0, 1)
+        if not (tested and self.reference == "best") or successes / episodes > s0 / n0:
+            self._reference = (successes, episodes)
         self.retries, self.scale = 0, 1.0
         return "accept"
 
@@ -234,7 +251,8 @@ class SuccessStepCheck:
 
     def state_dict(self) -> dict:
         return {"origin": self._origin, "delta": self._delta, "reference": self._reference,
-                "scale": self.scale, "retries": self.retries, "num_rejected": self.num_rejected}
+                "scale": self.scale, "retries": self.retries, "num_rejected": self.num_rejected,
+                "reference_mode": self.reference}
 
     def load_state_dict(self, state: dict) -> None:
         self._origin, self._delta = state["origin"], state["delta"]
@@ -527,7 +545,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     step_check = None
     if check_cfg.get("z", None) is not None:
         step_check = SuccessStepCheck(params, z=float(check_cfg.z), shrink=float(check_cfg.get("shrink", 0.5)),
-                                      max_retries=int(check_cfg.get("max_retries", 2)))
+                                      max_retries=int(check_cfg.get("max_retries", 2)),
+                                      reference=str(check_cfg.get("reference", "last")))
     if state is not None:
         optim.load_state_dict(state["optimizer"])
         if step_check is not None and state.get("step_check") is not None:
