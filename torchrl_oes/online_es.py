@@ -153,7 +153,8 @@ class SuccessStepCheck:
     ``reference="last"`` compares with the last accepted point; ``"best"`` with the best rate
     accepted so far (reset by a revert), which also catches a decline spread over several steps
     each within the noise (training seed 4 at Adam 1e-4: 0.753 → 0.708 → 0.654, 1.5 and 1.8
-    standard errors per step, 3.3 from the best).
+    standard errors per step, 3.3 from the best; there the policy still ended no better than
+    with ``"last"``, README "Training seeds and the step check").
 
     The optimizer's state (Adam's moments, the lr schedule) is left as it is: a rejection
     changes where the parameters are, not the gradient history. The check reads real outcomes,

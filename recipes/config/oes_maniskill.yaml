@@ -72,7 +72,8 @@ oes:
                                # unless it fires (then one Omega's collection); seed 1 at 1e-4: 0.623 -> 0.938
     shrink: 0.5                # a rejected step is retried at this fraction of its length
     max_retries: 2             # shrunk retries before going back to the last accepted weights
-    reference: last            # compare with the last accepted point (last) or the best rate so far (best)
+    reference: last            # compare with the last accepted point (last) or the best rate so far (best;
+                               # seed 4: rejected its drifting step, ended lower: 0.786 vs 0.819 fresh)
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
   control: null                # random_outcome: a control run, not a method: outcomes replaced by
                                # coin flips at the running success rate (same S:F mix, no signal)
