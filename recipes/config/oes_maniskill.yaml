@@ -1,7 +1,8 @@
 # Online-ES on ManiSkill: the project's main job.
 #
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
-#   python recipes/oes_maniskill.py oes.num_updates=8     # scale up (>= 0.95 on 3 of 5 training seeds; ~30 min)
+#   python recipes/oes_maniskill.py run_dir=R oes.resume=true oes.num_updates=8  # 4 more updates on run R: the
+#                                                       # fresh-seed >= 0.95 of 3 of 5 training seeds (~15 min)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
 #       eval.every=0 env.parallel=false oes.step_check.z=null  # the pool at Adam 1e-4 (0.614 -> 0.863, ~80 min)
