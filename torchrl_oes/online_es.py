@@ -103,17 +103,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
     resume = oes.get("resume", False)
     if resume not in (False, True, "auto"):
         raise ValueError(f"oes.resume must be false, true or auto, got {resume!r}.")
-    check = oes.get("step_check", None) or {}
-    if check.get("z", None) is not None:
-        if not float(check.z) >= 0:
-            raise ValueError(f"oes.step_check.z must be >= 0 or null (off), got {check.z!r}.")
-        if not 0 < float(check.get("shrink", 0.5)) < 1:
-            raise ValueError(f"oes.step_check.shrink must be in (0, 1), got {check.shrink!r}.")
-        if check.get("reference", "last") not in ("last", "best"):
-            raise ValueError(f"oes.step_check.reference must be last or best, got {check.reference!r}.")
-        retries = check.get("max_retries", 2)
-        if not (isinstance(retries, int) and retries >= 0):
-            raise ValueError(f"oes.step_check.max_retries must be an int >= 0, got {retries!r}.")
+    check = _step_check_settings(oes)
+    if check is not None:
+        SuccessStepCheck.check_settings(**check, prefix="oes.step_check.")
         if oes.max_staleness is None:
             raise ValueError("oes.step_check needs a bounded oes.max_staleness: the episodes of a "
                              "rejected step are discarded as stale.")
@@ -183,14 +175,7 @@ class SuccessStepCheck:
         self.params = [p for p in params]
         if not self.params:
             raise ValueError("SuccessStepCheck: no parameters to check.")
-        if not float(z) >= 0:
-            raise ValueError(f"SuccessStepCheck: z must be >= 0, got {z!r}.")
-        if not 0.0 < float(shrink) < 1.0:
-            raise ValueError(f"SuccessStepCheck: shrink must be in (0, 1), got {shrink!r}.")
-        if not (isinstance(max_retries, int) and max_retries >= 0):
-            raise ValueError(f"SuccessStepCheck: max_retries must be an int >= 0, got {max_retries!r}.")
-        if reference not in ("last", "best"):
-            raise ValueError(f"SuccessStepCheck: reference must be last or best, got {reference!r}.")
+        self.check_settings(z=z, shrink=shrink, max_retries=max_retries, reference=reference)
         self.z, self.shrink, self.max_retries = float(z), float(shrink), int(max_retries)
         self.reference = reference
         self._origin: list[torch.Tensor] | None = None  # θ0, the last accepted point
@@ -199,6 +184,18 @@ class SuccessStepCheck:
         self.scale = 1.0  # the fraction of the step the parameters now sit at
         self.retries = 0
         self.num_rejected = 0
+
+    @staticmethod
+    def check_settings(*, z, shrink, max_retries, reference, prefix: str = "SuccessStepCheck: ") -> None:
+        """One clear error for a bad setting (``prefix`` names where it came from)."""
+        if not float(z) >= 0:
+            raise ValueError(f"{prefix}z must be >= 0, got {z!r}.")
+        if not 0.0 < float(shrink) < 1.0:
+            raise ValueError(f"{prefix}shrink must be in (0, 1), got {shrink!r}.")
+        if not (isinstance(max_retries, int) and max_retries >= 0):
+            raise ValueError(f"{prefix}max_retries must be an int >= 0, got {max_retries!r}.")
+        if reference not in ("last", "best"):
+            raise ValueError(f"{prefix}reference must be last or best, got {reference!r}.")
 
     @staticmethod
     def rejects(p0: float, n0: int, p: float, n: int, z: float) -> bool:
@@ -260,6 +257,15 @@ class SuccessStepCheck:
         self._reference = None if state["reference"] is None else tuple(int(v) for v in state["reference"])
         self.scale, self.retries = float(state["scale"]), int(state["retries"])
         self.num_rejected = int(state["num_rejected"])
+
+
+def _step_check_settings(oes: DictConfig) -> dict | None:
+    """``oes.step_check`` as :class:`SuccessStepCheck` keyword arguments; ``None`` when it is off."""
+    check = oes.get("step_check", None) or {}
+    if check.get("z", None) is None:
+        return None
+    return {"z": check.z, "shrink": check.get("shrink", 0.5), "max_retries": check.get("max_retries", 2),
+            "reference": check.get("reference", "last")}
 
 
 def make_oes_loss(cfg: DictConfig, actor, perturbation):
@@ -542,12 +548,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
                  if oes.get("lr_schedule", "constant") == "cosine" else None)
     control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
-    check_cfg = oes.get("step_check", None) or {}
-    step_check = None
-    if check_cfg.get("z", None) is not None:
-        step_check = SuccessStepCheck(params, z=float(check_cfg.z), shrink=float(check_cfg.get("shrink", 0.5)),
-                                      max_retries=int(check_cfg.get("max_retries", 2)),
-                                      reference=str(check_cfg.get("reference", "last")))
+    check_settings = _step_check_settings(oes)
+    step_check = None if check_settings is None else SuccessStepCheck(params, **check_settings)
     if state is not None:
         optim.load_state_dict(state["optimizer"])
         if step_check is not None and state.get("step_check") is not None:
