@@ -2,10 +2,10 @@
 #
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
 #   python recipes/oes_maniskill.py run_dir=R oes.resume=true oes.num_updates=8  # 4 more updates on run R: the
-#                                                       # fresh-seed >= 0.95 of 3 of 5 training seeds (~15 min)
+#                                                       # fresh-seed >= 0.95 of 3 of 5 training seeds (README)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
-#       eval.every=0 env.parallel=false oes.step_check.z=null  # the pool at Adam 1e-4 (0.614 -> 0.863, ~80 min)
+#       eval.every=0 env.parallel=false oes.step_check.z=null  # the pool at Adam 1e-4 (0.614 -> 0.863, 54 min)
 #
 # Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
 # -> Online-ES (perturbed rollouts, Omega with |S| > 2|F|, OnlineESLoss, one optimizer step per
