@@ -73,6 +73,7 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.lr_schedule=step", "oes.lr_schedule must be"),
         ("oes.resume=maybe", "oes.resume must be"),
         ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
+        ("oes.success=sometimes", "oes.success must be once"),
         ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
         ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
         ("oes.step_check.z=2 oes.max_staleness=null", "oes.step_check needs a bounded oes.max_staleness"),
@@ -455,6 +456,29 @@ def test_random_outcome_control_relabels_finished_episodes_only():
 def test_unknown_control_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="oes.control must be"):
         validate_oes_config(_cfg(tmp_path, "oes.control=shuffle"))
+
+
+def test_success_at_end_feedback_runs_episodes_to_the_horizon(tmp_path, sft_cache):
+    from torchrl_oes.online_es import feedback_success_key, make_oes_env
+    from torchrl_oes.sft import load_sft_baseline
+
+    assert feedback_success_key(_cfg(tmp_path).oes) == ("next", "success")  # default: first success
+    assert feedback_success_key(_cfg(tmp_path, "oes.mirrored=true").oes) == ("next", "success_once")
+    cfg = _cfg(tmp_path, "oes.success=at_end", "env.num_envs=1", cache=sft_cache)
+    validate_oes_config(cfg)
+    assert feedback_success_key(cfg.oes) == ("next", "success_at_end")
+    actor, _, _ = load_sft_baseline(cfg.sft, run_dir=tmp_path / "sft")
+    env, _ = make_oes_env(cfg, actor)
+    try:
+        td = env.rollout(100, actor, break_when_any_done=True)
+    finally:
+        env.close()
+    # the episode is not cut at a success: it runs its whole horizon, and J's key is in the data
+    assert td.shape[-1] == -(-int(cfg.env.max_episode_steps) // actor.chunk_size)
+    assert not td["next", "terminated"].any() and bool(td["next", "done"][..., -1, :].all())
+    end, once = td["next", "success_at_end"], td["next", "success_once"]
+    assert end.shape == td["next", "done"].shape
+    assert bool((once | ~end).all())  # solved now implies solved at some step
 
 
 def test_loss_target_follows_oes_target(tmp_path):

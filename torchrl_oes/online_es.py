@@ -41,7 +41,7 @@ _FREE_ON_RESUME = (
 )
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
-                   "oes.step_check.reference": "last"}
+                   "oes.step_check.reference": "last", "oes.success": "once"}
 
 
 # The small-|Omega| setting of the ablations, the comparison and the first measurements (the
@@ -77,6 +77,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.sigma_end must be > 0 or null, got {oes.sigma_end!r}.")
     if oes.feedback not in ("failure_aware", "success_only"):
         raise ValueError(f"oes.feedback must be failure_aware or success_only, got {oes.feedback!r}.")
+    if oes.get("success", "once") not in ("once", "at_end"):
+        raise ValueError(f"oes.success must be once (J from the first success; episodes end there) or "
+                         f"at_end (J from the state at the horizon), got {oes.success!r}.")
     if oes.get("control", None) not in (None, "random_outcome"):
         raise ValueError(f"oes.control must be null or random_outcome, got {oes.control!r}.")
     if oes.optimizer not in ("adam", "sgd"):
@@ -112,6 +115,19 @@ def validate_oes_config(cfg: DictConfig) -> None:
     every = oes.get("checkpoint_every", 1)
     if not (isinstance(every, int) and every >= 0):
         raise ValueError(f"oes.checkpoint_every must be an int >= 0 (0: never), got {every!r}.")
+
+
+def feedback_success_key(oes: DictConfig) -> tuple[str, str]:
+    """The key of the rollout data that decides an episode's J (read at its last step).
+
+    ``oes.success=once``: ``("next", "success")`` (episodes end at the first success), or
+    ``("next", "success_once")`` with ``oes.mirrored`` (pairs run to the horizon in lock step);
+    ``oes.success=at_end``: ``("next", "success_at_end")`` (the task solved when the horizon ends:
+    J then rewards holding the goal, not only reaching it).
+    """
+    if oes.get("success", "once") == "at_end":
+        return ("next", "success_at_end")
+    return ("next", "success_once") if oes.mirrored else ("next", "success")
 
 
 def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, generator=None) -> None:
@@ -399,8 +415,9 @@ def make_oes_env(cfg: DictConfig, actor):
     Returns ``(env, perturbation)``: the env (batch ``[cfg.env.num_envs]``, seeded with
     ``oes.seed``) with the :class:`~torchrl_oes.transforms.TrajectoryPerturbation` that
     ``cfg.oes`` describes as its last transform. Episodes end at first success, or run to the
-    horizon with ``oes.mirrored`` (pairs stay in lock step; J then comes from ``success_once``),
-    in which case ``actor.mirror_noise`` is switched on: rows ``2i`` / ``2i + 1`` share ``z``.
+    horizon with ``oes.success=at_end`` (J from ``success_at_end``) or ``oes.mirrored`` (pairs stay
+    in lock step; J then comes from ``success_once``), in which case ``actor.mirror_noise`` is
+    switched on: rows ``2i`` / ``2i + 1`` share ``z``.
     """
     from torchrl_oes.envs import make_maniskill_env
     from torchrl_oes.evaluation import add_action_scaling
@@ -410,7 +427,7 @@ def make_oes_env(cfg: DictConfig, actor):
         sft_env.env_id, num_envs=int(env_cfg.num_envs), sim_backend=env_cfg.sim_backend,
         chunk_size=actor.chunk_size, parallel=bool(env_cfg.parallel), scenes=_scenes(cfg),
         control_mode=sft_env.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
-        ignore_terminations=bool(oes.mirrored),
+        ignore_terminations=bool(oes.mirrored) or oes.get("success", "once") == "at_end",
     )
     env = add_action_scaling(env, actor)
     actor.mirror_noise = bool(oes.mirrored)
@@ -533,7 +550,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         int(oes.omega_size), float(oes.success_fraction), feedback=oes.feedback,
         max_staleness=oes.max_staleness, mirrored=bool(oes.mirrored),
         max_episodes_without_fill=oes.max_episodes_without_fill,
-        success_key=("next", "success_once") if oes.mirrored else ("next", "success"),
+        success_key=feedback_success_key(oes),
     )
     storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
     rb = ReplayBuffer(storage=LazyTensorStorage(storage_size, device=device), sampler=sampler,

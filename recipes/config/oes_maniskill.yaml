@@ -45,6 +45,9 @@ oes:
   omega_size: 400              # |Omega|, trajectories per update (the paper: 10)
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
   feedback: failure_aware      # failure_aware (J = +1/-1) or success_only (J = 1/0)
+  success: once                # what counts as a success for J: once (solved at some step; episodes end
+                               # there) or at_end (solved when the horizon ends; episodes run to it, so J
+                               # also rewards holding the goal: success_at_end falls for fast runs with once)
   max_staleness: 1             # drop trajectories older than this many updates (0 = strictly on-policy)
   max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
   sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
