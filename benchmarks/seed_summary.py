@@ -1,0 +1,143 @@
+"""Training-seed spread of Online-ES runs: success after each evaluated update, per seed, and how
+many seeds reach a target.
+
+Reads the recipe's ``summary.json`` of each run (its curve: the adapted policy's evaluations at
+the updates ``eval.every`` chose; a resumed run's summary carries the earlier points too) and,
+optionally, a fresh evaluation of each run's final checkpoint (``python -m
+torchrl_oes.evaluation ... --json``). Prints a markdown table (success_once with its 95% Wilson
+interval at every update where all runs that got that far were evaluated on at least
+``--min-episodes`` episodes, the fresh evaluation last), then per update how many runs were at or
+above ``--target``; ``--plot`` draws success vs updates, one line per run.
+
+    python benchmarks/seed_summary.py s0=RUN0/summary.json s1=RUN1/summary.json \\
+        --fresh s0=FRESH0.json s1=FRESH1.json --target 0.95 --plot seeds.png
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+from torchrl_oes.evaluation import wilson_interval
+
+
+def _pairs(items: list[str], what: str, parser) -> dict[str, str]:
+    out = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            parser.error(f"{what}: expected NAME=PATH, got {item!r}")
+        if name in out:
+            parser.error(f"{what}: {name!r} given twice")
+        out[name] = path
+    return out
+
+
+def curve_points(summary: dict, min_episodes: int) -> dict[int, tuple[int, int]]:
+    """update -> (successes, episodes) of the adapted policy, for points with enough episodes."""
+    points = {}
+    for point in summary.get("curve", []):
+        res = point.get("adapted")
+        if res is None or int(res["num_episodes"]) < min_episodes:
+            continue
+        points[int(point["update"])] = (int(res["num_success_once"]), int(res["num_episodes"]))
+    if not points and "curve" not in summary:
+        raise ValueError("not an Online-ES recipe summary (no 'curve'): pass RUN/summary.json")
+    return points
+
+
+def _cell(k: int, n: int) -> str:
+    lo, hi = wilson_interval(k, n)
+    return f"{k / n:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs", nargs="+", help="NAME=PATH of a recipe summary.json")
+    parser.add_argument("--fresh", nargs="*", default=[], help="NAME=PATH of a fresh evaluation JSON of that run")
+    parser.add_argument("--fresh-baseline", default=None, help="the SFT baseline's fresh evaluation JSON")
+    parser.add_argument("--target", type=float, default=0.95)
+    parser.add_argument("--min-episodes", type=int, default=200,
+                        help="curve points evaluated on fewer episodes are left out")
+    parser.add_argument("--plot", default=None, help="write success vs updates as a PNG")
+    args = parser.parse_args(argv)
+    if not 0 < args.target <= 1:
+        parser.error(f"--target must be in (0, 1], got {args.target}")
+    runs = _pairs(args.runs, "runs", parser)
+    fresh_paths = _pairs(args.fresh, "--fresh", parser)
+    unknown = sorted(set(fresh_paths) - set(runs))
+    if unknown:
+        parser.error(f"--fresh names runs that are not given: {unknown}")
+    points, baseline = {}, None
+    for name, path in runs.items():
+        with open(path) as f:
+            summary = json.load(f)
+        points[name] = curve_points(summary, args.min_episodes)
+        base = summary.get("final", {}).get("baseline")
+        if base is not None and baseline is None:
+            baseline = (int(base["num_success_once"]), int(base["num_episodes"]))
+    fresh = {}
+    if args.fresh_baseline:
+        fresh_paths = {"SFT baseline": args.fresh_baseline, **fresh_paths}
+    for name, path in fresh_paths.items():
+        with open(path) as f:
+            res = json.load(f)
+        fresh[name] = (int(res["num_success_once"]), int(res["num_episodes"]))
+    updates = sorted({u for p in points.values() for u in p})
+    fresh_n = sorted({n for _, n in fresh.values()})
+    head = ["run"] + [f"after {u} (n = {sorted({p[u][1] for p in points.values() if u in p})[0]})"
+                      for u in updates]
+    if fresh:
+        head.append(f"fresh eval (n = {'/'.join(map(str, fresh_n))})")
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    if baseline is not None:  # the frozen SFT policy, the same at every point (same eval seed)
+        row = ["SFT baseline (no updates)"] + [_cell(*baseline) for _ in updates]
+        if fresh:
+            row.append(_cell(*fresh["SFT baseline"]) if "SFT baseline" in fresh else "–")
+        lines.append("| " + " | ".join(row) + " |")
+    for name in runs:
+        row = [name] + [_cell(*points[name][u]) if u in points[name] else "–" for u in updates]
+        if fresh:
+            row.append(_cell(*fresh[name]) if name in fresh else "–")
+        lines.append("| " + " | ".join(row) + " |")
+    print("\n".join(lines))
+    print()
+    for u in updates:
+        got = [name for name in runs if u in points[name]]
+        hit = [name for name in got if points[name][u][0] / points[name][u][1] >= args.target]
+        print(f"after {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} ({', '.join(hit) or 'none'})")
+    fresh_runs = {name: v for name, v in fresh.items() if name in runs}
+    if fresh_runs:
+        hit = [name for name, (k, n) in fresh_runs.items() if k / n >= args.target]
+        print(f"fresh evaluation: {len(hit)} of {len(fresh_runs)} runs at or above {args.target} ({', '.join(hit) or 'none'})")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for name in runs:
+            line = dict(points[name])
+            if baseline is not None:
+                line.setdefault(0, baseline)  # every run starts at the SFT policy
+            us = sorted(line)
+            ks = [line[u] for u in us]
+            rate = [k / n for k, n in ks]
+            ci = [wilson_interval(k, n) for k, n in ks]
+            ax.errorbar(us, rate, yerr=[[r - lo for r, (lo, _) in zip(rate, ci)],
+                                        [hi - r for r, (_, hi) in zip(rate, ci)]],
+                        marker="o", capsize=3, label=name)
+        if baseline is not None:
+            ax.axhline(baseline[0] / baseline[1], color="gray", ls=":", label="SFT baseline")
+        ax.axhline(args.target, color="k", ls="--", lw=0.8, label=f"target {args.target}")
+        ax.set_xlabel("Online-ES updates")
+        ax.set_ylabel("success_once (95% Wilson CI)")
+        ax.set_title(f"training seeds (points with n >= {args.min_episodes})")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(args.plot, dpi=120)
+        print(f"plot: {args.plot}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+"""benchmarks/seed_summary.py: the per-seed table and target counts from recipe summaries."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _module():
+    spec = importlib.util.spec_from_file_location("seed_summary", ROOT / "benchmarks" / "seed_summary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _res(k, n):
+    return {"num_success_once": k, "num_episodes": n}
+
+
+def _summary(path, points, baseline=(253, 400)):
+    curve = [{"update": u, "adapted": _res(k, n)} for u, (k, n) in points.items()]
+    path.write_text(json.dumps({"curve": curve, "final": {"baseline": _res(*baseline)}}))
+    return str(path)
+
+
+def test_table_counts_runs_at_the_target_and_skips_small_points(tmp_path, capsys):
+    mod = _module()
+    a = _summary(tmp_path / "a.json", {2: (49, 50), 4: (380, 400), 8: (390, 400)})
+    b = _summary(tmp_path / "b.json", {4: (300, 400)})  # stopped after 4
+    fresh = tmp_path / "fa.json"
+    fresh.write_text(json.dumps(_res(940, 1000)))
+    mod.main([f"a={a}", f"b={b}", "--fresh", f"a={fresh}", "--target", "0.95",
+              "--plot", str(tmp_path / "p.png")])
+    out = capsys.readouterr().out
+    assert "after 2" not in out  # n = 50 < --min-episodes
+    assert "| a | 0.950 [" in out and "| b | 0.750 [" in out
+    assert "after 4 updates: 1 of 2 runs at or above 0.95 (a)" in out
+    assert "after 8 updates: 1 of 1 runs" in out  # b was not evaluated there
+    assert "fresh evaluation: 0 of 1 runs" in out  # 0.940 < 0.95
+    assert (tmp_path / "p.png").stat().st_size > 0
+
+
+def test_bad_arguments_are_named(tmp_path):
+    mod = _module()
+    a = _summary(tmp_path / "a.json", {4: (380, 400)})
+    with pytest.raises(SystemExit):
+        mod.main([a])  # no NAME=
+    with pytest.raises(SystemExit):
+        mod.main([f"a={a}", "--fresh", f"z={a}"])  # fresh for a run that is not given
+    (tmp_path / "x.json").write_text(json.dumps({"num_episodes": 3}))
+    with pytest.raises(ValueError, match="not an Online-ES recipe summary"):
+        mod.main([f"x={tmp_path / 'x.json'}"])
