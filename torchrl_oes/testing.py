@@ -2,6 +2,10 @@
 
 * :class:`ToyChunkEnv`: a TorchRL :class:`~torchrl.envs.EnvBase` whose action is a chunk
   ``[*B, H, A]`` and which reports ``"success"`` / ``"done"`` like the ManiSkill env does.
+* :class:`FakeManiSkillEnv`: a batched stand-in for a ManiSkill3 GPU-sim env (the part of
+  ManiSkill's ``BaseEnv`` API that :class:`~torchrl_oes.envs.ManiSkillWrapper` uses: ``num_envs``
+  rows in one object, partial resets through ``options["env_idx"]``, ``get_state_dict`` /
+  ``reset_to_env_states``), so the wrapper's batched path runs on machines without CUDA.
 * :class:`ToyChunkPolicy`: a linear policy ``chunk = W [enc(obs), z] + b`` that follows the
   *regenerate contract* of ``docs/design.md`` (writes ``"action"`` and ``"flow_noise"``, and
   ``regenerate(td)`` recomputes the chunk from the stored ``z`` with gradients).
@@ -20,7 +24,7 @@ from torch import nn
 from torchrl.data.tensor_specs import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["ToyChunkEnv", "ToyChunkPolicy"]
+__all__ = ["FakeManiSkillEnv", "ToyChunkEnv", "ToyChunkPolicy"]
 
 
 class ToyChunkEnv(EnvBase):
@@ -189,6 +193,111 @@ class ToyChunkEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             self._generator.manual_seed(int(seed))
+
+
+class FakeManiSkillEnv:
+    """A CPU stand-in for ``gym.make(task, num_envs=N, sim_backend="physx_cuda")``.
+
+    ManiSkill's GPU sim holds all ``N`` envs in one object and returns batched torch tensors;
+    the CPU sim allows ``num_envs=1`` only. This class mimics the batched API closely enough for
+    :class:`~torchrl_oes.envs.ManiSkillWrapper` (and everything above it: chunking, the
+    perturbation transform, a TorchRL collector, the Online-ES sampler) to run its GPU code path
+    without a GPU: the physics is a point mass (``pos += speed * clip(action)`` per step) that
+    must reach a goal (``success`` when ``||pos - goal|| < radius``; ManiSkill's ``terminated`` on
+    success, ``truncated`` at ``max_episode_steps``).
+
+    As on ManiSkill's GPU sim: ``reset(seed=s, options={"env_idx": idx})`` resets only the rows
+    ``idx`` (all rows without it) and draws their placements from one generator seeded by ``s``
+    (the batch's scenes come from the one seed); ``options["reset_to_env_states"] = {"env_states":
+    state}`` restores the rows ``idx`` to ``state`` (a :meth:`get_state_dict` slice); ``reset``
+    and ``step`` return observations and infos of all rows. There is no auto-reset.
+
+    Args:
+        num_envs (int): ``N``. Defaults to ``8``.
+
+    Keyword Args:
+        action_dim (int): ``A``; the observation is ``[pos, goal]`` (``2 A``). Defaults to ``2``.
+        max_episode_steps (int): the time limit. Defaults to ``20``.
+        radius (float): success radius. Defaults to ``0.15``.
+        speed (float): distance per unit action and step. Defaults to ``0.1``.
+        device: the "simulator" device. Defaults to CPU.
+
+    Examples:
+        >>> from torchrl_oes.envs import ManiSkillWrapper
+        >>> from torchrl_oes.testing import FakeManiSkillEnv
+        >>> env = ManiSkillWrapper(FakeManiSkillEnv(4), scenes="fixed")
+        >>> env.batch_size, env.rollout(3)["next", "success"].shape
+        (torch.Size([4]), torch.Size([4, 3, 1]))
+    """
+
+    spec = None
+
+    def __init__(self, num_envs: int = 8, *, action_dim: int = 2, max_episode_steps: int = 20,
+                 radius: float = 0.15, speed: float = 0.1, device="cpu") -> None:
+        import gymnasium as gym
+        import numpy as np
+
+        self.num_envs, self.device = int(num_envs), torch.device(device)
+        self.single_action_space = gym.spaces.Box(-1.0, 1.0, (action_dim,), np.float32)
+        self.single_observation_space = gym.spaces.Box(-np.inf, np.inf, (2 * action_dim,), np.float32)
+        self.max_episode_steps, self.radius, self.speed = int(max_episode_steps), float(radius), float(speed)
+        shape = (self.num_envs, int(action_dim))
+        self.pos = torch.zeros(shape, device=self.device)
+        self.goal = torch.zeros(shape, device=self.device)
+        self.elapsed_steps = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
+        self.reset_calls: list[dict] = []  # (rows, seed, restored) of every reset, for tests
+        self._generator = torch.Generator().manual_seed(0)
+
+    @property
+    def unwrapped(self) -> "FakeManiSkillEnv":
+        return self
+
+    def _obs(self) -> torch.Tensor:
+        return torch.cat([self.pos, self.goal], -1)
+
+    def get_info(self) -> dict:
+        success = (self.pos - self.goal).norm(dim=-1) < self.radius
+        return {"success": success, "fail": torch.zeros_like(success),
+                "elapsed_steps": self.elapsed_steps.clone()}
+
+    def get_state_dict(self) -> dict:
+        return {"actors": {"cube": self.pos.clone(), "goal": self.goal.clone()}}
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        options = dict(options or {})
+        idx = options.get("env_idx")
+        idx = (torch.arange(self.num_envs, device=self.device) if idx is None
+               else torch.as_tensor(idx, device=self.device).long().reshape(-1))
+        if seed is not None:
+            self._generator.manual_seed(int(seed))
+        states = options.get("reset_to_env_states")
+        if states is not None:
+            actors = states["env_states"]["actors"]
+            if actors["cube"].shape[0] != idx.numel():
+                raise ValueError(f"reset_to_env_states has {actors['cube'].shape[0]} rows for "
+                                 f"{idx.numel()} envs in env_idx")
+            self.pos[idx], self.goal[idx] = actors["cube"].to(self.device), actors["goal"].to(self.device)
+        else:
+            a = self.pos.shape[-1]
+            for row in idx.tolist():  # row by row: the first row's scene does not depend on N
+                self.pos[row] = (0.05 * torch.randn(a, generator=self._generator)).to(self.device)
+                self.goal[row] = (0.2 + 0.2 * torch.rand(a, generator=self._generator)).to(self.device)
+        self.elapsed_steps[idx] = 0
+        self.reset_calls.append({"rows": idx.tolist(), "seed": seed, "restored": states is not None})
+        return self._obs(), self.get_info()
+
+    def step(self, action):
+        action = torch.as_tensor(action, device=self.device, dtype=torch.float32)
+        if tuple(action.shape) != tuple(self.pos.shape):
+            raise ValueError(f"action of shape {tuple(action.shape)}, expected {tuple(self.pos.shape)}")
+        self.pos = self.pos + self.speed * action.clamp(-1.0, 1.0)
+        self.elapsed_steps = self.elapsed_steps + 1
+        info = self.get_info()
+        truncated = self.elapsed_steps >= self.max_episode_steps
+        return self._obs(), info["success"].float(), info["success"].clone(), truncated, info
+
+    def close(self) -> None:
+        pass
 
 
 class ToyChunkPolicy(TensorDictModuleBase):

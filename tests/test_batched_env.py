@@ -1,0 +1,108 @@
+"""The wrapper's batched (GPU-sim) code path, on a CPU stand-in for ManiSkill's GPU sim.
+
+ManiSkill's CPU sim runs one env per process, so the batched path of ManiSkillWrapper -- one sim
+object holding N envs, per-row scene restores through ``reset_to_env_states``, partial resets,
+the ``_step`` mask of a chunk that ends early -- only runs on a CUDA machine with the real sim.
+:class:`torchrl_oes.testing.FakeManiSkillEnv` has the same API (a point-mass task), so these
+tests run that path here; the CUDA tests in test_envs.py / test_oes_recipe.py check the real sim.
+"""
+from __future__ import annotations
+
+import torch
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs import ActionScaling, Compose, TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from torchrl_oes.data import SuccessRatioSampler
+from torchrl_oes.envs import ChunkedAction, ManiSkillWrapper
+from torchrl_oes.objectives import OnlineESLoss
+from torchrl_oes.testing import FakeManiSkillEnv, ToyChunkPolicy
+from torchrl_oes.transforms import TrajectoryPerturbation
+
+
+def _scene_obs(seed: int) -> torch.Tensor:
+    """The initial observation of the scene with this seed (the first row a seeded reset draws)."""
+    return FakeManiSkillEnv(1).reset(seed=seed)[0][0]
+
+
+def test_rows_start_from_their_scene_and_partial_resets_restore_only_their_rows():
+    sim = FakeManiSkillEnv(6)
+    env = ManiSkillWrapper(sim, scenes={"mode": "pool", "num_scenes": 3, "order": "cycle"})
+    assert env.batch_size == (6,) and env._scene_reset == "state"  # batched: restore states
+    check_env_specs(env)
+    td = env.reset()
+    seeds = td["scene_seed"].squeeze(-1)
+    assert len(set(seeds.tolist())) == 3  # the pool is spread over the rows
+    for row, seed in enumerate(seeds.tolist()):
+        torch.testing.assert_close(td["observation"][row], _scene_obs(seed))
+    for _ in range(3):
+        td["action"] = env.action_spec.rand()
+        td = env.step(td)["next"]
+    before = td["observation"].clone()
+    mask = torch.zeros(6, 1, dtype=torch.bool)
+    mask[[1, 4]] = True
+    td["_reset"] = mask
+    out = env.reset(td)
+    assert sim.reset_calls[-1] == {"rows": [1, 4], "seed": None, "restored": True}
+    for row in (1, 4):
+        torch.testing.assert_close(out["observation"][row], _scene_obs(int(out["scene_seed"][row])))
+    keep = [0, 2, 3, 5]
+    torch.testing.assert_close(out["observation"][keep], before[keep])
+
+
+def test_a_chunk_stops_the_rows_whose_episode_ends_mid_chunk():
+    sim = FakeManiSkillEnv(2, max_episode_steps=50, speed=0.1, radius=0.1)
+    env = TransformedEnv(ManiSkillWrapper(sim, scenes="fixed"), ChunkedAction(8))
+    td = env.reset()
+    start = sim.pos.clone()
+    to_goal = (sim.goal[0] - sim.pos[0]) / (sim.goal[0] - sim.pos[0]).abs().max()
+    chunk = torch.zeros(2, 8, 2)
+    chunk[0] = to_goal  # row 0 heads straight for the goal: it arrives within the chunk
+    td["action"] = chunk
+    out = env.step(td)["next"]
+    assert bool(out["success"][0]) and bool(out["done"][0]) and not bool(out["done"][1])
+    # row 0 stopped at its first success: replay the chunk one step at a time to find it
+    pos, steps = start[0].clone(), 0
+    while (pos - sim.goal[0]).norm() >= sim.radius:
+        pos, steps = pos + sim.speed * to_goal.clamp(-1, 1), steps + 1
+    assert steps < 8, "the chunk must end the episode before its last action for this test"
+    torch.testing.assert_close(sim.pos[0], pos)
+    torch.testing.assert_close(sim.pos[1], start[1])  # zero actions: row 1 did not move
+
+
+def test_online_es_fills_omega_from_one_batched_env_in_one_go():
+    torch.manual_seed(0)
+    sim = FakeManiSkillEnv(32, max_episode_steps=12, radius=0.15)
+    perturbation = TrajectoryPerturbation(sigma=0.3, seed=0)
+    env = TransformedEnv(ManiSkillWrapper(sim, scenes="fixed"),
+                         Compose(ChunkedAction(4), ActionScaling(loc=0.0, scale=1.0), perturbation))
+    check_env_specs(env)
+    policy = ToyChunkPolicy(4, 4, 2, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        policy.action_expert.weight.zero_()
+        policy.action_expert.bias.fill_(0.2)  # toward the goal: some rows arrive, some do not
+    # one batch = one whole episode (3 chunks) of each of the 32 rows
+    collector = Collector(env, policy, frames_per_batch=32 * 3, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    sampler = SuccessRatioSampler(num_trajectories=10, success_fraction=0.8)
+    rb = ReplayBuffer(storage=LazyTensorStorage(2000), sampler=sampler, batch_size=10)
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.shape == (32, 3)
+    traj = batch["collector", "traj_ids"]
+    assert len(set(traj[:, 0].tolist())) == 32  # one trajectory per row
+    done = batch["next", "done"].squeeze(-1)
+    successes = int(batch["next", "success"].squeeze(-1)[done].sum())
+    assert 8 <= successes and int(done.sum()) - successes >= 2, "needs both outcomes to fill Omega"
+    rb.extend(batch.reshape(-1))
+    assert rb.can_sample()  # Omega filled from the first batch of the parallel rows
+    omega = rb.sample()
+    out = OnlineESLoss(policy)(omega)
+    out["loss_oes"].backward()
+    assert (int(out["num_success"]), int(out["num_failure"])) == (8, 2)
+    assert float(out["drift"]) < 1e-5  # the regenerated chunks are the ones executed
+    assert policy.action_expert.weight.grad.abs().sum() > 0
+    # the perturbed chunk minus the policy's chunk is the recorded noise, row by row
+    torch.testing.assert_close(batch["next", "action_perturbed"] - batch["action"],
+                               batch["next", "action_noise"])
