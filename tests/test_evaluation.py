@@ -79,6 +79,32 @@ def test_eval_result_aggregation_roundtrip():
 
 
 # ----------------------------------------------------------------------------- ActionScaling
+def test_clip_actions_clips_the_normalized_chunk_before_scaling():
+    actor = _actor()
+    big = torch.full((1, H, 4), 3.0)
+    big[..., 0] = -3.0
+    env = make_policy_env(actor, ENV_ID, scenes="fixed", control_mode=CM, max_episode_steps=HORIZON,
+                          clip_actions=(-1.0, 1.0))
+    plain = make_policy_env(actor, ENV_ID, scenes="fixed", control_mode=CM, max_episode_steps=HORIZON)
+    try:
+        assert type(env.transform[-1]).__name__ == "ClipTransform"
+        # the inverse path, outermost first: clip in normalized units, then scale to env units
+        td = TensorDict(action=big.clone(), batch_size=[1])
+        for t in (env.transform[-1], env.transform[-2]):  # clip, then ActionScaling
+            td = t.inv(td)
+        torch.testing.assert_close(td["action"], actor.unnormalize_action(big.clamp(-1.0, 1.0)))
+        td = TensorDict(action=big.clone(), batch_size=[1])
+        td = plain.transform[-1].inv(td)  # ActionScaling only
+        torch.testing.assert_close(td["action"], actor.unnormalize_action(big))  # not clipped
+        with torch.no_grad():
+            assert env.rollout(2, actor).shape[-1] == 2  # and it runs
+    finally:
+        env.close()
+        plain.close()
+    with pytest.raises(ValueError, match="low < high"):
+        make_policy_env(actor, ENV_ID, scenes="fixed", control_mode=CM, clip_actions=(1.0, -1.0))
+
+
 def test_action_scaling_round_trip_and_spec():
     actor = _actor()
     env = make_policy_env(actor, ENV_ID, scenes="fixed", control_mode=CM,

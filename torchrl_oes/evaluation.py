@@ -410,12 +410,17 @@ def make_policy_env(
     chunk_size: int | None = None,
     sim_backend: str = "cpu",
     parallel: bool = True,
+    clip_actions: tuple[float, float] | None = None,
     **kwargs: Any,
 ) -> TransformedEnv:
     """A chunked ManiSkill env that executes ``actor``'s normalized chunks.
 
     ``make_maniskill_env(env_id, chunk_size=H, ignore_terminations=..., scenes=...)`` followed by
-    :func:`add_action_scaling`. ``H`` defaults to ``actor.chunk_size``.
+    :func:`add_action_scaling`. ``H`` defaults to ``actor.chunk_size``. With ``clip_actions=(low,
+    high)`` the normalized chunk is clipped to ``[low, high]`` before it is scaled (TorchRL's
+    ``ClipTransform`` on the action), as the Online-ES rollout env's
+    :class:`~torchrl_oes.transforms.TrajectoryPerturbation` does (``(-1, 1)``: the demos' range
+    with min-max normalization); without it only the simulator's own action bounds apply.
 
     Keyword Args:
         num_envs: envs in the batch (CPU sim: ``num_envs`` worker processes with
@@ -429,6 +434,8 @@ def make_policy_env(
     """
     from torchrl_oes.envs import make_maniskill_env
 
+    if clip_actions is not None and not float(clip_actions[0]) < float(clip_actions[1]):
+        raise ValueError(f"clip_actions=(low, high) needs low < high, got {clip_actions!r}.")
     if chunk_size is None:
         chunk_size = getattr(actor, "chunk_size", None)
         if chunk_size is None:
@@ -445,7 +452,14 @@ def make_policy_env(
         ignore_terminations=ignore_terminations,
         **kwargs,
     )
-    return add_action_scaling(env, actor)
+    env = add_action_scaling(env, actor)
+    if clip_actions is not None:
+        from torchrl.envs.transforms import ClipTransform
+
+        low, high = (float(v) for v in clip_actions)
+        # outermost: its inverse runs first, on the policy's normalized chunk
+        env.append_transform(ClipTransform(in_keys_inv=["action"], low=low, high=high))
+    return env
 
 
 # --------------------------------------------------------------------------------------------- #
@@ -710,6 +724,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--control-mode", default=None, help="override the checkpoint's control mode")
     p.add_argument("--max-episode-steps", type=int, default=None,
                    help="override the checkpoint's horizon")
+    p.add_argument("--clip-actions", action="store_true",
+                   help="clip the normalized chunk to [-1, 1] before it runs, as the Online-ES "
+                        "rollout env does (default: only the simulator's action bounds)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the result as json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -762,9 +779,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         obs_mode=extra.get("obs_mode", "state"),
         sim_backend=extra.get("sim_backend", "cpu"),
         parallel=args.parallel,
+        clip_actions=(-1.0, 1.0) if args.clip_actions else None,
     )
     print(f"checkpoint: {path}\nenv: {env_id} ({control_mode}), chunk {actor.chunk_size}, "
-          f"horizon {horizon}, scenes {scenes}")
+          f"horizon {horizon}, scenes {scenes}, clip_actions {args.clip_actions}")
     print(result.table())
     if args.json:
         Path(args.json).write_text(json.dumps(result.to_dict(), indent=2))
