@@ -77,6 +77,7 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
         ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
         ("oes.step_check.z=2 oes.max_staleness=null", "oes.step_check needs a bounded oes.max_staleness"),
+        ("oes.step_check.z=2 oes.step_check.final=sometimes", "oes.step_check.final must be true or false"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, override, match):
@@ -229,6 +230,41 @@ def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_pat
     assert "oes.step_check.z: None in the state, 2.0 now" in problems
     off = _cfg(tmp_path, "oes.step_check.z=null", *RESUME_RUN)
     assert not [p for p in online_es.resume_mismatches(saved, off) if "step_check" in p]
+
+
+def test_final_check_judges_the_last_step_and_reverts_a_rejected_one(tmp_path, sft_cache, monkeypatch):
+    from torchrl_oes import online_es
+
+    calls = []
+
+    def rejects(p0, n0, p, n, z):
+        calls.append((p0, n0, p, n))
+        return True  # every tested step is rejected
+
+    monkeypatch.setattr(online_es.SuccessStepCheck, "rejects", staticmethod(rejects))
+    run = tmp_path / "run"
+    cfg = _cfg(tmp_path, "oes.num_updates=1", "oes.step_check.z=2.0", "oes.step_check.max_retries=0",
+               "oes.step_check.final=true", *RESUME_RUN, cache=sft_cache)
+    summary = run_online_es(cfg, run_dir=run)
+    # the one update's step was judged (rejected: max_retries=0 -> back to the SFT weights), and the
+    # reverted point's rate accepted as it is: the run ends there
+    assert summary["updates"] == 1 and len(calls) == 1
+    assert [(r["after_update"], r["verdict"]) for r in summary["rejections"]] == [(1, "revert")]
+    assert summary["final_check"]["after_update"] == 1 and summary["final_check"]["step_scale"] == 0.0
+    adapted = torch.load(run / "oes_actor.pt", weights_only=True)["state_dict"]
+    sft = torch.load(summary["sft_checkpoint"], weights_only=True)["state_dict"]
+    assert all(torch.equal(adapted[k], sft[k]) for k in sft)  # the rejected last step is gone
+    # a finished, judged run resumed with the same length collects nothing more
+    again = run_online_es(_cfg(tmp_path, "oes.num_updates=1", "oes.step_check.z=2.0",
+                               "oes.step_check.max_retries=0", "oes.step_check.final=true",
+                               "oes.resume=true", *RESUME_RUN, cache=sft_cache), run_dir=run)
+    assert len(calls) == 1 and again["episodes"] == summary["episodes"]
+    assert again["final_check"] == summary["final_check"]
+    # without the final check the last step stands unjudged
+    calls.clear()
+    plain = run_online_es(_cfg(tmp_path, "oes.num_updates=1", "oes.step_check.z=2.0", *RESUME_RUN,
+                               cache=sft_cache), run_dir=tmp_path / "plain")
+    assert calls == [] and plain["final_check"] is None and plain["rejections"] == []
 
 
 def test_resume_refuses_a_changed_method_before_any_work(tmp_path, sft_cache):

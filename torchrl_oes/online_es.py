@@ -35,7 +35,7 @@ STATE_FORMAT = 1
 # and logged. Everything else (the method, the scenes, the eval seed, the SFT baseline) must match.
 _FREE_ON_RESUME = (
     "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume",
-    "oes.checkpoint_every", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
+    "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
 )
@@ -112,6 +112,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
         if oes.max_staleness is None:
             raise ValueError("oes.step_check needs a bounded oes.max_staleness: the episodes of a "
                              "rejected step are discarded as stale.")
+        final = oes.step_check.get("final", False)
+        if not isinstance(final, bool):
+            raise ValueError(f"oes.step_check.final must be true or false, got {final!r}.")
     every = oes.get("checkpoint_every", 1)
     if not (isinstance(every, int) and every >= 0):
         raise ValueError(f"oes.checkpoint_every must be an int >= 0 (0: never), got {every!r}.")
@@ -666,6 +669,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                          "judged_episodes": judged[0], "judged_successes": judged[1]},
             "sampler_version": sampler.policy_version,
             "step_check": None if step_check is None else step_check.state_dict(),
+            "final_verdict": final_verdict,
             "stats": stats, "curve": curve, "rejections": rejections,
             "baseline_results": {str(n): r.to_dict() for n, r in baseline_results.items()},
             "time": {"train_s": train_clock() if train_s is None else train_s,
@@ -680,10 +684,22 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                disable=not cfg.logger.progress)
     max_chunks = oes.get("max_chunks", None)
     control = oes.get("control", None)
+    # oes.step_check.final: the last step is judged like the others before the run ends (one
+    # more Omega of episodes; rejected -> shortened / reverted, then judged again)
+    final_check = step_check is not None and bool((oes.get("step_check", None) or {}).get("final", False))
+    final_verdict = state.get("final_verdict") if state is not None else None
+    if state is not None and int(state["updates"]) < int(oes.num_updates):
+        final_verdict = None  # more updates: the new last step is the one to judge
+
+    def collecting() -> bool:
+        """Whether the run still needs episodes: updates to make, or its last step to judge."""
+        return updates < int(oes.num_updates) or (final_check and final_verdict is None and updates > 0)
+
     t_train = t_postfix = time.perf_counter()
     try:
-        # a resumed run that already has its updates goes straight to the final evaluation
-        for batch in (collector if updates < int(oes.num_updates) else ()):
+        # a resumed run that already has its updates (and, with oes.step_check.final, whose last
+        # step was judged) goes straight to the final evaluation
+        for batch in (collector if collecting() else ()):
             flat = batch.reshape(-1)
             env_chunks += flat.numel()
             done = flat["next", "done"].reshape(-1)
@@ -698,12 +714,13 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 randomize_outcomes(flat, sampler.success_key, done, successes_run / max(1, episodes_run),
                                    generator=control_rng)
             rb.extend(flat)
-            while updates < int(oes.num_updates) and rb.can_sample():
+            while collecting() and rb.can_sample():
                 omega = rb.sample()
                 # the episodes finished since the last Omega: the current policy's online success
                 n_new, s_new = episodes_run - judged[0], successes_run - judged[1]
                 judged = (episodes_run, successes_run)
                 if step_check is not None:
+                    judged_scale = step_check.scale  # where the judged parameters sit on the step
                     verdict = step_check.judge(s_new, max(n_new, 1))
                     if verdict != "accept":
                         # the policy that filled this Omega is rejected: its episodes, and those
@@ -720,6 +737,12 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                         if every_save:
                             save_state()
                         continue
+                    if updates >= int(oes.num_updates):
+                        # the last step passed (or the reverted point was measured): done
+                        final_verdict = {"after_update": updates, "judged_episodes": n_new,
+                                         "judged_successes": s_new, "step_scale": judged_scale,
+                                         "rejected": step_check.num_rejected}
+                        break
                     step_check.before_step()
                 out = loss_fn(omega)
                 optim.zero_grad()
@@ -756,7 +779,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     eval_time += time.perf_counter() - t_eval
                 if every_save and (updates % every_save == 0 or updates == int(oes.num_updates)):
                     save_state()
-            if updates >= int(oes.num_updates):
+            if not collecting():
                 break
             if time.perf_counter() - t_postfix > 2.0:
                 # an update can take minutes of collection: show how far Omega has filled
@@ -823,7 +846,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "chunks": env_chunks,
         **({"pairs": pairs_run, "discordant_pairs": discordant_run} if oes.mirrored else {}),
         "final": finals,
-        "curve": curve, "train_stats": stats, "rejections": rejections, "table": table, "plot": plot,
+        "curve": curve, "train_stats": stats, "rejections": rejections,
+        "final_check": final_verdict, "table": table, "plot": plot,
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
         "time": {"train_s": train_time, "eval_s": offsets["eval_s"] + eval_time,
                  "total_s": offsets["total_s"] + time.perf_counter() - t_start},

@@ -76,6 +76,9 @@ oes:
                                # unless it fires (then one Omega's collection); seed 1 at 1e-4: 0.623 -> 0.938
     shrink: 0.5                # a rejected step is retried at this fraction of its length
     max_retries: 2             # shrunk retries before going back to the last accepted weights
+    final: false               # judge the last step too before the run ends (one more Omega of episodes;
+                               # rejected -> shortened / reverted like any step): without it the final
+                               # policy is the unjudged last step
     reference: last            # compare with the last accepted point (last) or the best rate so far (best;
                                # seed 4: rejected its drifting step, ended lower: 0.786 vs 0.819 fresh)
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
