@@ -74,6 +74,7 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.resume=maybe", "oes.resume must be"),
         ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
         ("oes.success=sometimes", "oes.success must be once"),
+        ("eval.clip_actions=maybe", "eval.clip_actions must be true or false"),
         ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
         ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
         ("oes.step_check.z=2 oes.max_staleness=null", "oes.step_check needs a bounded oes.max_staleness"),
@@ -424,6 +425,27 @@ def test_baseline_evaluation_can_be_skipped(tmp_path, sft_cache):
     assert summary["updates"] == 1
     assert set(summary["final"]) == {"adapted"}
     assert all("baseline" not in p and "adapted" in p for p in summary["curve"])
+
+
+def test_eval_clip_actions_reaches_every_evaluation_env(tmp_path, sft_cache, monkeypatch):
+    from torchrl_oes import evaluation
+
+    clips = []
+    make = evaluation.make_policy_env
+
+    def recording(*args, **kwargs):
+        clips.append(kwargs.get("clip_actions"))
+        return make(*args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "make_policy_env", recording)
+    cfg = _cfg(
+        tmp_path, "oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",
+        "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=0", "eval.episodes=1",
+        "eval.final_episodes=1", "eval.clip_actions=true", "logger.backend=none", cache=sft_cache,
+    )
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert summary["updates"] == 1 and set(summary["final"]) == {"baseline", "adapted"}
+    assert clips == [(-1.0, 1.0)] * 2  # the baseline and the adapted policy, both as trained
 
 
 def test_pool_run_reports_a_per_scene_breakdown(tmp_path, sft_cache):

@@ -41,7 +41,7 @@ _FREE_ON_RESUME = (
 )
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
-                   "oes.step_check.reference": "last", "oes.success": "once"}
+                   "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False}
 
 
 # The small-|Omega| setting of the ablations, the comparison and the first measurements (the
@@ -101,6 +101,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
             "oes.mirrored=true needs env.scenes.mode=fixed: a mirrored pair must share its scene, "
             "and the per-worker scene draws of pools / random scenes are not paired yet."
         )
+    if not isinstance(cfg.eval.get("clip_actions", False), bool):
+        raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
     resume = oes.get("resume", False)
@@ -526,6 +528,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             actor, env_id, num_envs=int(ev.num_envs), scenes=scenes, control_mode=control_mode,
             max_episode_steps=int(env_cfg.max_episode_steps), sim_backend=env_cfg.sim_backend,
             parallel=bool(env_cfg.parallel),
+            # as trained: TrajectoryPerturbation executes clip(tau + eps) to its default [-1, 1]
+            clip_actions=(-1.0, 1.0) if ev.get("clip_actions", False) else None,
         )
 
     def evaluate(policy, episodes: int, label: str):

@@ -100,6 +100,9 @@ eval:
   baseline: true               # also evaluate the SFT baseline (no-update control) at each point
   reuse_baseline: true         # the frozen baseline's result depends only on (episodes, seed): run each
                                # count once and reuse it (false: evaluate it again at every point)
+  clip_actions: false          # execute the evaluated chunks clipped to [-1, 1] (normalized: the demos'
+                               # range), as the rollout env executes clip(tau + eps); false: unclipped, as
+                               # every README number so far (README, "Evaluated as trained")
 
 logger:
   backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow or none
