@@ -10,7 +10,7 @@ interval at every update where all runs that got that far were evaluated on at l
 above ``--target``; ``--plot`` draws success vs updates, one line per run.
 
     python benchmarks/seed_summary.py s0=RUN0/summary.json s1=RUN1/summary.json \\
-        --fresh s0=FRESH0.json s1=FRESH1.json --target 0.95 --plot seeds.png
+        --fresh s0=FRESH0.json s1@8=FRESH1_AT8.json --target 0.95 --plot seeds.png
 """
 from __future__ import annotations
 
@@ -53,7 +53,9 @@ def _cell(k: int, n: int) -> str:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="NAME=PATH of a recipe summary.json")
-    parser.add_argument("--fresh", nargs="*", default=[], help="NAME=PATH of a fresh evaluation JSON of that run")
+    parser.add_argument("--fresh", nargs="*", default=[],
+                        help="NAME=PATH (or NAME@UPDATES=PATH) of a fresh evaluation JSON of that run's "
+                             "final checkpoint (of its checkpoint after UPDATES updates)")
     parser.add_argument("--fresh-baseline", default=None, help="the SFT baseline's fresh evaluation JSON")
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--min-episodes", type=int, default=200,
@@ -63,41 +65,44 @@ def main(argv=None) -> None:
     if not 0 < args.target <= 1:
         parser.error(f"--target must be in (0, 1], got {args.target}")
     runs = _pairs(args.runs, "runs", parser)
-    fresh_paths = _pairs(args.fresh, "--fresh", parser)
-    unknown = sorted(set(fresh_paths) - set(runs))
-    if unknown:
-        parser.error(f"--fresh names runs that are not given: {unknown}")
-    points, baseline = {}, None
+    points, baseline, last = {}, None, {}
     for name, path in runs.items():
         with open(path) as f:
             summary = json.load(f)
         points[name] = curve_points(summary, args.min_episodes)
+        last[name] = int(summary.get("updates", max(points[name], default=0)))
         base = summary.get("final", {}).get("baseline")
         if base is not None and baseline is None:
             baseline = (int(base["num_success_once"]), int(base["num_episodes"]))
-    fresh = {}
+    fresh: dict[str, dict[int | None, tuple[int, int]]] = {}  # run -> updates -> (k, n)
+    items = dict(_pairs(args.fresh, "--fresh", parser))
     if args.fresh_baseline:
-        fresh_paths = {"SFT baseline": args.fresh_baseline, **fresh_paths}
-    for name, path in fresh_paths.items():
+        items = {"SFT baseline": args.fresh_baseline, **items}
+    for key, path in items.items():
+        name, at, upd = key.partition("@")
+        if name != "SFT baseline" and name not in runs:
+            parser.error(f"--fresh names a run that is not given: {name!r}")
+        if at and not upd.isdigit():
+            parser.error(f"--fresh {key!r}: expected NAME@UPDATES with an integer")
         with open(path) as f:
             res = json.load(f)
-        fresh[name] = (int(res["num_success_once"]), int(res["num_episodes"]))
+        u = None if name == "SFT baseline" else (int(upd) if at else last[name])
+        fresh.setdefault(name, {})[u] = (int(res["num_success_once"]), int(res["num_episodes"]))
     updates = sorted({u for p in points.values() for u in p})
-    fresh_n = sorted({n for _, n in fresh.values()})
+    fresh_updates = sorted({u for name, d in fresh.items() for u in d if u is not None})
+    fresh_n = sorted({n for d in fresh.values() for _, n in d.values()})
     head = ["run"] + [f"after {u} (n = {sorted({p[u][1] for p in points.values() if u in p})[0]})"
                       for u in updates]
-    if fresh:
-        head.append(f"fresh eval (n = {'/'.join(map(str, fresh_n))})")
+    head += [f"fresh eval after {u} (n = {'/'.join(map(str, fresh_n))})" for u in fresh_updates]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     if baseline is not None:  # the frozen SFT policy, the same at every point (same eval seed)
         row = ["SFT baseline (no updates)"] + [_cell(*baseline) for _ in updates]
-        if fresh:
-            row.append(_cell(*fresh["SFT baseline"]) if "SFT baseline" in fresh else "–")
+        sft = fresh.get("SFT baseline", {}).get(None)
+        row += [_cell(*sft) if sft else "–" for _ in fresh_updates]
         lines.append("| " + " | ".join(row) + " |")
     for name in runs:
         row = [name] + [_cell(*points[name][u]) if u in points[name] else "–" for u in updates]
-        if fresh:
-            row.append(_cell(*fresh[name]) if name in fresh else "–")
+        row += [_cell(*fresh[name][u]) if u in fresh.get(name, {}) else "–" for u in fresh_updates]
         lines.append("| " + " | ".join(row) + " |")
     print("\n".join(lines))
     print()
@@ -105,10 +110,11 @@ def main(argv=None) -> None:
         got = [name for name in runs if u in points[name]]
         hit = [name for name in got if points[name][u][0] / points[name][u][1] >= args.target]
         print(f"after {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} ({', '.join(hit) or 'none'})")
-    fresh_runs = {name: v for name, v in fresh.items() if name in runs}
-    if fresh_runs:
-        hit = [name for name, (k, n) in fresh_runs.items() if k / n >= args.target]
-        print(f"fresh evaluation: {len(hit)} of {len(fresh_runs)} runs at or above {args.target} ({', '.join(hit) or 'none'})")
+    for u in fresh_updates:
+        got = [name for name in runs if u in fresh.get(name, {})]
+        hit = [name for name in got if fresh[name][u][0] / fresh[name][u][1] >= args.target]
+        print(f"fresh evaluation after {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} "
+              f"({', '.join(hit) or 'none'})")
     if args.plot:
         import matplotlib
 

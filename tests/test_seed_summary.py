@@ -33,14 +33,17 @@ def test_table_counts_runs_at_the_target_and_skips_small_points(tmp_path, capsys
     b = _summary(tmp_path / "b.json", {4: (300, 400)})  # stopped after 4
     fresh = tmp_path / "fa.json"
     fresh.write_text(json.dumps(_res(940, 1000)))
-    mod.main([f"a={a}", f"b={b}", "--fresh", f"a={fresh}", "--target", "0.95",
+    early = tmp_path / "fa4.json"
+    early.write_text(json.dumps(_res(900, 1000)))
+    mod.main([f"a={a}", f"b={b}", "--fresh", f"a={fresh}", f"a@4={early}", "--target", "0.95",
               "--plot", str(tmp_path / "p.png")])
     out = capsys.readouterr().out
     assert "after 2" not in out  # n = 50 < --min-episodes
     assert "| a | 0.950 [" in out and "| b | 0.750 [" in out
     assert "after 4 updates: 1 of 2 runs at or above 0.95 (a)" in out
     assert "after 8 updates: 1 of 1 runs" in out  # b was not evaluated there
-    assert "fresh evaluation: 0 of 1 runs" in out  # 0.940 < 0.95
+    assert "fresh evaluation after 8 updates: 0 of 1 runs" in out  # a's last update; 0.940 < 0.95
+    assert "| a | 0.950 [" in out and "0.900 [" in out  # a@4 in its own column
     assert (tmp_path / "p.png").stat().st_size > 0
 
 
@@ -51,6 +54,8 @@ def test_bad_arguments_are_named(tmp_path):
         mod.main([a])  # no NAME=
     with pytest.raises(SystemExit):
         mod.main([f"a={a}", "--fresh", f"z={a}"])  # fresh for a run that is not given
+    with pytest.raises(SystemExit):
+        mod.main([f"a={a}", "--fresh", f"a@x={a}"])  # not an update count
     (tmp_path / "x.json").write_text(json.dumps({"num_episodes": 3}))
     with pytest.raises(ValueError, match="not an Online-ES recipe summary"):
         mod.main([f"x={tmp_path / 'x.json'}"])
