@@ -37,8 +37,8 @@ def curve_points(summary: dict, min_episodes: int) -> dict[int, tuple[int, int]]
     points = {}
     for point in summary.get("curve", []):
         res = point.get("adapted")
-        if res is None or int(res["num_episodes"]) < min_episodes:
-            continue
+        if res is None or int(point["update"]) == 0 or int(res["num_episodes"]) < min_episodes:
+            continue  # update 0 is the SFT policy (the baseline row)
         points[int(point["update"])] = (int(res["num_success_once"]), int(res["num_episodes"]))
     if not points and "curve" not in summary:
         raise ValueError("not an Online-ES recipe summary (no 'curve'): pass RUN/summary.json")
