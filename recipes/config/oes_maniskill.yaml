@@ -1,8 +1,8 @@
 # Online-ES on ManiSkill: the project's main job.
 #
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
-#   python recipes/oes_maniskill.py run_dir=R oes.resume=true oes.num_updates=8  # 4 more updates on run R: the
-#                                                       # fresh-seed >= 0.95 of 3 of 5 training seeds (README)
+#   python recipes/oes_maniskill.py run_dir=R oes.resume=true oes.num_updates=12  # 8 more updates on run R:
+#                                                       # fresh-seed >= 0.95 for 6 of 8 training seeds (README)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
 #       eval.every=0 env.parallel=false oes.step_check.z=null  # the pool at Adam 1e-4 (0.614 -> 0.863, 54 min)
@@ -65,8 +65,9 @@ oes:
                                # gradient's), so with 4-8 updates the lr sets how far the policy moves:
                                # 1e-5 (the default until 2026-12-14) gains 0.632 -> 0.760 in 4 updates,
                                # 1e-4 0.632 -> 0.870, 3e-4 overshoots (0.782). Without step_check, 1e-4
-                               # is seed-fragile (oes.seed=1: 0.623 after 4); with it, 0.81-0.94 over
-                               # seeds 0-3. Its outcome-blind control collapses (0.307; 0.41 with the
+                               # is seed-fragile (oes.seed=1: 0.623 after 4); with it, 0.70-0.94 after 4
+                               # over seeds 0-4, 7, and 6 of 8 seeds >= 0.95 (fresh eval) within 12
+                               # updates. Its outcome-blind control collapses (0.307; 0.41 with the
                                # check). At |Omega| = 10 use ~1e-6 (SMALL_OMEGA_OVERRIDES)
   lr_schedule: constant        # constant or cosine (decays oes.lr to 0 over oes.num_updates)
   grad_clip: null              # max gradient norm; null disables
