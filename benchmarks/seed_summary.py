@@ -75,7 +75,7 @@ def main(argv=None) -> None:
         if base is not None and baseline is None:
             baseline = (int(base["num_success_once"]), int(base["num_episodes"]))
     fresh: dict[str, dict[int | None, tuple[int, int]]] = {}  # run -> updates -> (k, n)
-    items = dict(_pairs(args.fresh, "--fresh", parser))
+    items = _pairs(args.fresh, "--fresh", parser)
     if args.fresh_baseline:
         items = {"SFT baseline": args.fresh_baseline, **items}
     for key, path in items.items():

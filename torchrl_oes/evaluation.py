@@ -434,8 +434,10 @@ def make_policy_env(
     """
     from torchrl_oes.envs import make_maniskill_env
 
-    if clip_actions is not None and not float(clip_actions[0]) < float(clip_actions[1]):
-        raise ValueError(f"clip_actions=(low, high) needs low < high, got {clip_actions!r}.")
+    if clip_actions is not None:
+        low, high = (float(v) for v in clip_actions)
+        if not low < high:
+            raise ValueError(f"clip_actions=(low, high) needs low < high, got {clip_actions!r}.")
     if chunk_size is None:
         chunk_size = getattr(actor, "chunk_size", None)
         if chunk_size is None:
@@ -456,7 +458,6 @@ def make_policy_env(
     if clip_actions is not None:
         from torchrl.envs.transforms import ClipTransform
 
-        low, high = (float(v) for v in clip_actions)
         # outermost: its inverse runs first, on the policy's normalized chunk
         env.append_transform(ClipTransform(in_keys_inv=["action"], low=low, high=high))
     return env

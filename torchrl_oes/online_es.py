@@ -528,8 +528,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             actor, env_id, num_envs=int(ev.num_envs), scenes=scenes, control_mode=control_mode,
             max_episode_steps=int(env_cfg.max_episode_steps), sim_backend=env_cfg.sim_backend,
             parallel=bool(env_cfg.parallel),
-            # as trained: TrajectoryPerturbation executes clip(tau + eps) to its default [-1, 1]
-            clip_actions=(-1.0, 1.0) if ev.get("clip_actions", False) else None,
+            # as trained: the rollout env executes clip(tau + eps) to the perturbation's bounds
+            clip_actions=((float(perturbation.low), float(perturbation.high))
+                          if ev.get("clip_actions", False) else None),
         )
 
     def evaluate(policy, episodes: int, label: str):
