@@ -283,7 +283,11 @@ def test_cli_runs_on_checkpoint(tmp_path, capsys):
 
     data = json.loads(out.read_text())
     assert data["num_episodes"] == 2 and not math.isnan(data["success_once"])
+    assert data["clip_actions"] is True  # the default: executed as the Online-ES rollout env does
     assert "success_at_end" in capsys.readouterr().out
+    assert main(["--checkpoint", str(ckpt), "--episodes", "1", "--scenes", "fixed", "--no-clip-actions",
+                 "--no-progress", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["clip_actions"] is False
 
 
 def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path):

@@ -43,7 +43,7 @@ def test_default_config_composes_with_the_sft_section():
         cfg = compose(config_name="oes_maniskill")
     assert cfg.sft.env.env_id == "PushCube-v1" and cfg.oes.omega_size == 400
     assert cfg.oes.target == "perturbed" and cfg.oes.feedback == "failure_aware"
-    assert cfg.oes.lr == 1e-4 and cfg.oes.step_check.z == 2.0
+    assert cfg.oes.lr == 1e-4 and cfg.oes.step_check.z == 2.0 and cfg.eval.clip_actions is True
     assert cfg.env.max_episode_steps == cfg.sft.env.max_episode_steps
     validate_oes_config(cfg)
     # the benchmarks' small-Omega reference setting composes on top of it
@@ -60,6 +60,7 @@ def test_default_config_composes_with_the_sft_section():
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         old = compose(config_name="oes_maniskill", overrides=list(ADAM_1E5_OVERRIDES))
     assert (old.oes.lr, old.oes.step_check.z, old.oes.omega_size) == (1e-5, None, 400)
+    assert old.eval.clip_actions is False and small.eval.clip_actions is False  # measured unclipped
 
 
 @pytest.mark.parametrize(
@@ -441,11 +442,49 @@ def test_eval_clip_actions_reaches_every_evaluation_env(tmp_path, sft_cache, mon
     cfg = _cfg(
         tmp_path, "oes.num_updates=1", "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=0", "eval.episodes=1",
-        "eval.final_episodes=1", "eval.clip_actions=true", "logger.backend=none", cache=sft_cache,
+        "eval.final_episodes=1", "logger.backend=none", cache=sft_cache,
     )
+    assert cfg.eval.clip_actions is True  # the default: evaluated as the rollout env executes
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
     assert summary["updates"] == 1 and set(summary["final"]) == {"baseline", "adapted"}
     assert clips == [(-1.0, 1.0)] * 2  # the baseline and the adapted policy, both as trained
+    clips.clear()
+    cfg.eval.clip_actions = False
+    run_online_es(cfg, run_dir=tmp_path / "unclipped")
+    assert clips == [None] * 2  # only the simulator's bounds
+
+
+def test_failure_rate_lr_scales_with_the_failures_left():
+    from torchrl_oes.online_es import failure_rate_lr
+
+    assert failure_rate_lr(1e-4, 60, 100, 0.4) == pytest.approx(1e-4)  # as many failures as at first
+    assert failure_rate_lr(1e-4, 90, 100, 0.4) == pytest.approx(2.5e-5)  # a quarter of them
+    assert failure_rate_lr(1e-4, 0, 100, 0.4) == pytest.approx(1e-4)  # capped at lr
+    assert failure_rate_lr(1e-4, 100, 100, 0.4) == 0.0
+    assert failure_rate_lr(1e-4, 5, 5, 0.0) == pytest.approx(1e-4)  # no failures at first: lr
+    with pytest.raises(ValueError, match="successes <= episodes"):
+        failure_rate_lr(1e-4, 6, 5, 0.4)
+
+
+def test_failure_rate_schedule_is_applied_and_survives_resume(tmp_path, sft_cache):
+    from torchrl_oes.online_es import failure_rate_lr
+
+    args = ("oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
+            "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
+            "oes.lr_schedule=failure_rate", "oes.step_check.z=null")
+    run = tmp_path / "run"
+    first = run_online_es(_cfg(tmp_path, "oes.num_updates=2", *args, cache=sft_cache), run_dir=run)
+    resumed = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", *args, cache=sft_cache),
+                            run_dir=run)
+    rows = resumed["train_stats"]
+    assert first["updates"] == 2 and [r["update"] for r in rows] == [1, 2, 3]
+    lr = 1e-4
+    reference = 1 - rows[0]["judged_successes"] / rows[0]["judged_episodes"]
+    assert rows[0]["lr"] == pytest.approx(lr)
+    for row in rows[1:]:  # the reference is the first Omega's, also after the resume
+        assert row["lr"] == pytest.approx(failure_rate_lr(lr, row["judged_successes"], row["judged_episodes"],
+                                                          reference))
+    assert torch.load(run / "oes_state.pt", weights_only=True)["failure_reference"] == pytest.approx(reference)
 
 
 def test_pool_run_reports_a_per_scene_breakdown(tmp_path, sft_cache):

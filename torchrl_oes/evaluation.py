@@ -725,9 +725,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--control-mode", default=None, help="override the checkpoint's control mode")
     p.add_argument("--max-episode-steps", type=int, default=None,
                    help="override the checkpoint's horizon")
-    p.add_argument("--clip-actions", action="store_true",
-                   help="clip the normalized chunk to [-1, 1] before it runs, as the Online-ES "
-                        "rollout env does (default: only the simulator's action bounds)")
+    p.add_argument("--clip-actions", action=argparse.BooleanOptionalAction, default=True,
+                   help="clip the normalized chunk to [-1, 1] (the demos' range) before it runs, as "
+                        "the Online-ES rollout env executes it and the recipe evaluates it (default; "
+                        "--no-clip-actions: only the simulator's action bounds, ~ +-4.6 normalized, "
+                        "how the README's numbers before 2026-12-16 were measured)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the result as json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
@@ -786,7 +788,7 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"horizon {horizon}, scenes {scenes}, clip_actions {args.clip_actions}")
     print(result.table())
     if args.json:
-        Path(args.json).write_text(json.dumps(result.to_dict(), indent=2))
+        Path(args.json).write_text(json.dumps({**result.to_dict(), "clip_actions": args.clip_actions}, indent=2))
         print(f"wrote {args.json}")
     return 0
 

@@ -44,6 +44,10 @@ _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.
                    "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False}
 
 
+# Every result measured before 2026-12-16 evaluated the chunks unclipped (only the simulator's
+# bounds); the recipe now evaluates them as the rollout env executes them (eval.clip_actions=true).
+# The pinned settings below were measured unclipped and carry this override.
+UNCLIPPED_EVAL_OVERRIDES = ("eval.clip_actions=false",)
 # The small-|Omega| setting of the ablations, the comparison and the first measurements (the
 # recipe's default before 2026-12-13): |Omega| = 10, sigma = 0.05, Adam 1e-6, 60 updates,
 # regression onto the executed chunk, no step check. Benchmarks that reproduce those tables pin
@@ -51,11 +55,11 @@ _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.
 SMALL_OMEGA_OVERRIDES = (
     "oes.omega_size=10", "oes.num_updates=60", "oes.sigma=0.05", "oes.lr=1e-6",
     "oes.target=executed", "oes.max_episodes_without_fill=500", "eval.every=20",
-    "oes.step_check.z=null",
+    "oes.step_check.z=null", *UNCLIPPED_EVAL_OVERRIDES,
 )
 # The recipe's default from 2026-12-13 to 2026-12-14 (|Omega| = 400, Adam 1e-5, no step check):
 # the README's results measured with it name these overrides on top of today's default.
-ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null")
+ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null", *UNCLIPPED_EVAL_OVERRIDES)
 
 
 def validate_oes_config(cfg: DictConfig) -> None:
@@ -86,8 +90,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.optimizer must be adam or sgd, got {oes.optimizer!r}.")
     if oes.get("target", "executed") not in ("executed", "perturbed"):
         raise ValueError(f"oes.target must be executed or perturbed, got {oes.target!r}.")
-    if oes.get("lr_schedule", "constant") not in ("constant", "cosine"):
-        raise ValueError(f"oes.lr_schedule must be constant or cosine, got {oes.lr_schedule!r}.")
+    if oes.get("lr_schedule", "constant") not in LR_SCHEDULES:
+        raise ValueError(f"oes.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {oes.lr_schedule!r}.")
     if not float(oes.lr) > 0:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
     if cfg.env.scenes.mode not in ("fixed", "pool", "random"):
@@ -101,7 +105,7 @@ def validate_oes_config(cfg: DictConfig) -> None:
             "oes.mirrored=true needs env.scenes.mode=fixed: a mirrored pair must share its scene, "
             "and the per-worker scene draws of pools / random scenes are not paired yet."
         )
-    if not isinstance(cfg.eval.get("clip_actions", False), bool):
+    if not isinstance(cfg.eval.get("clip_actions", True), bool):
         raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
@@ -338,6 +342,26 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+LR_SCHEDULES = ("constant", "cosine", "failure_rate")
+
+
+def failure_rate_lr(lr: float, successes: int, episodes: int, reference: float) -> float:
+    """``oes.lr_schedule=failure_rate``: ``lr`` scaled by the online failure rate, capped at ``lr``.
+
+    ``lr * min(1, f / f_ref)`` with ``f = 1 - successes / episodes`` the failure rate of the
+    episodes the step is computed from and ``f_ref`` the first Omega's. Adam's step has about the
+    same length whatever the gradient's size, and Omega's fixed S:F mix keeps the loss's scale
+    from shrinking as the policy improves, so a constant lr keeps moving a policy that has
+    converged; here the step shrinks with the failures that are left (the expected ES gradient
+    vanishes as success -> 1). ``f_ref = 0`` (a first Omega without failures) gives ``lr``.
+    """
+    if episodes < 1 or not 0 <= successes <= episodes:
+        raise ValueError(f"failure_rate_lr needs 0 <= successes <= episodes >= 1, got {successes} / {episodes}.")
+    if reference <= 0:
+        return lr
+    return lr * min(1.0, (1.0 - successes / episodes) / reference)
+
+
 def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None = None) -> list[str]:
     """What keeps ``state`` (a saved :data:`STATE_FILE`) from resuming under ``cfg``; empty: nothing.
 
@@ -530,7 +554,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             parallel=bool(env_cfg.parallel),
             # as trained: the rollout env executes clip(tau + eps) to the perturbation's bounds
             clip_actions=((float(perturbation.low), float(perturbation.high))
-                          if ev.get("clip_actions", False) else None),
+                          if ev.get("clip_actions", True) else None),
         )
 
     def evaluate(policy, episodes: int, label: str):
@@ -572,6 +596,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     # cosine: lr decays from oes.lr to 0 over oes.num_updates (stepped once per update)
     scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
                  if oes.get("lr_schedule", "constant") == "cosine" else None)
+    # failure_rate: each step's lr is oes.lr scaled by its Omega's online failure rate relative to
+    # the first Omega's (failure_rate_lr); the reference is saved with the state
+    failure_scaled = oes.get("lr_schedule", "constant") == "failure_rate"
+    failure_reference = None
     control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
     check_settings = _step_check_settings(oes)
     step_check = None if check_settings is None else SuccessStepCheck(params, **check_settings)
@@ -581,6 +609,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             step_check.load_state_dict(state["step_check"])
         if scheduler is not None:
             scheduler.load_state_dict(state["scheduler"])
+        failure_reference = state.get("failure_reference")
         perturbation.load_state_dict(state["perturbation"])  # sigma and the schedule's position
         sampler.update_policy_version(int(state.get("sampler_version", state["updates"])))
         rng = state["rng"]
@@ -664,6 +693,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             "sft_cache_key": saved_key, "sft_fingerprint": sft_fingerprint,
             "updates": updates, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
             "scheduler": None if scheduler is None else scheduler.state_dict(),
+            "failure_reference": failure_reference,
             "perturbation": perturbation.state_dict(),
             "rng": {"torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
@@ -749,6 +779,12 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                                          "rejected": step_check.num_rejected}
                         break
                     step_check.before_step()
+                if failure_scaled:
+                    if failure_reference is None:
+                        failure_reference = 1.0 - s_new / max(n_new, 1)
+                    lr_now = failure_rate_lr(float(oes.lr), s_new, n_new, failure_reference)
+                    for group in optim.param_groups:
+                        group["lr"] = lr_now
                 out = loss_fn(omega)
                 optim.zero_grad()
                 out["loss_oes"].backward()

@@ -69,7 +69,10 @@ oes:
                                # over seeds 0-4, 7, and 6 of 8 seeds >= 0.95 (fresh eval) within 12
                                # updates. Its outcome-blind control collapses (0.307; 0.41 with the
                                # check). At |Omega| = 10 use ~1e-6 (SMALL_OMEGA_OVERRIDES)
-  lr_schedule: constant        # constant or cosine (decays oes.lr to 0 over oes.num_updates)
+  lr_schedule: constant        # constant, cosine (decays oes.lr to 0 over oes.num_updates) or failure_rate
+                               # (each step's lr = oes.lr * min(1, f / f_first): f the online failure rate of
+                               # the episodes it is computed from, f_first the first Omega's; the step
+                               # shrinks as the policy converges; README, "A step that shrinks")
   grad_clip: null              # max gradient norm; null disables
   step_check:                  # backtracking on the online success (torchrl_oes.online_es.SuccessStepCheck):
     z: 2.0                     # reject a step when the next Omega's online success is more than z standard
@@ -101,9 +104,10 @@ eval:
   baseline: true               # also evaluate the SFT baseline (no-update control) at each point
   reuse_baseline: true         # the frozen baseline's result depends only on (episodes, seed): run each
                                # count once and reuse it (false: evaluate it again at every point)
-  clip_actions: false          # execute the evaluated chunks clipped to [-1, 1] (normalized: the demos'
-                               # range), as the rollout env executes clip(tau + eps); false: unclipped, as
-                               # every README number so far (README, "Evaluated as trained")
+  clip_actions: true           # execute the evaluated chunks clipped to the perturbation's bounds ([-1, 1]
+                               # normalized: the demos' range), as the rollout env executes clip(tau + eps);
+                               # false: only the simulator's bounds, how the README's numbers before
+                               # 2026-12-16 were measured (README, "Evaluated as trained")
 
 logger:
   backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow or none
