@@ -445,13 +445,17 @@ def test_eval_clip_actions_reaches_every_evaluation_env(tmp_path, sft_cache, mon
         "eval.final_episodes=1", "logger.backend=none", cache=sft_cache,
     )
     assert cfg.eval.clip_actions is True  # the default: evaluated as the rollout env executes
+    cfg.eval.clip_actions = False
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
     assert summary["updates"] == 1 and set(summary["final"]) == {"baseline", "adapted"}
-    assert clips == [(-1.0, 1.0)] * 2  # the baseline and the adapted policy, both as trained
+    assert clips == [None] * 2 and summary["eval_clip_actions"] is False  # only the simulator's bounds
     clips.clear()
-    cfg.eval.clip_actions = False
-    run_online_es(cfg, run_dir=tmp_path / "unclipped")
-    assert clips == [None] * 2  # only the simulator's bounds
+    # resumed with the default: the saved (unclipped) baseline result is not reused for the
+    # clipped evaluation; both policies run as trained
+    cfg.eval.clip_actions, cfg.oes.resume, cfg.oes.num_updates = True, True, 2
+    summary = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert summary["updates"] == 2 and summary["eval_clip_actions"] is True
+    assert clips == [(-1.0, 1.0)] * 2  # the baseline and the adapted policy, both as trained
 
 
 def test_failure_rate_lr_scales_with_the_failures_left():

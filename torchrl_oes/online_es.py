@@ -36,7 +36,7 @@ STATE_FORMAT = 1
 _FREE_ON_RESUME = (
     "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume",
     "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
-    "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "logger",
+    "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "eval.clip_actions", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
 )
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
@@ -547,14 +547,15 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         # partly filled Omega of the interrupted run are not saved)
         env.set_seed(int(oes.seed) + 104_729 * int(state["updates"]))
 
+    eval_clip = bool(ev.get("clip_actions", True))
+
     def make_eval_env():
         return make_policy_env(
             actor, env_id, num_envs=int(ev.num_envs), scenes=scenes, control_mode=control_mode,
             max_episode_steps=int(env_cfg.max_episode_steps), sim_backend=env_cfg.sim_backend,
             parallel=bool(env_cfg.parallel),
             # as trained: the rollout env executes clip(tau + eps) to the perturbation's bounds
-            clip_actions=((float(perturbation.low), float(perturbation.high))
-                          if ev.get("clip_actions", True) else None),
+            clip_actions=(float(perturbation.low), float(perturbation.high)) if eval_clip else None,
         )
 
     def evaluate(policy, episodes: int, label: str):
@@ -642,7 +643,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     def eval_point(update: int, episodes: int) -> dict:
         point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
-                 "train_s": train_clock()}  # read before this point's evaluations run
+                 "clip_actions": eval_clip, "train_s": train_clock()}  # read before this point's evaluations run
         if update == 0 and reuse_baseline:  # no update yet: the adapted policy is the baseline
             adapted = evaluate_baseline(episodes, f"{base_name}@{update}")
         else:
@@ -673,7 +674,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         stats, curve, offsets = list(state["stats"]), list(state["curve"]), dict(state["time"])
         rejections = list(state.get("rejections", []))
         resumed = [*state["resumed"], updates]
-        if ev.get("reuse_baseline", True):
+        # reused only when they ran the same execution (a resume may change eval.clip_actions;
+        # states saved before that setting evaluated unclipped)
+        same_clip = bool(state["config"].get("eval", {}).get("clip_actions", False)) == eval_clip
+        if ev.get("reuse_baseline", True) and same_clip:
             baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
         print(f"Online-ES: resumed from {state_path} after {updates} updates "
               f"({episodes_run} episodes, {env_chunks} chunks).")
@@ -886,7 +890,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "updates": updates, "episodes": episodes_run, "online_successes": successes_run,
         "chunks": env_chunks,
         **({"pairs": pairs_run, "discordant_pairs": discordant_run} if oes.mirrored else {}),
-        "final": finals,
+        "final": finals, "eval_clip_actions": eval_clip,
         "curve": curve, "train_stats": stats, "rejections": rejections,
         "final_check": final_verdict, "table": table, "plot": plot,
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
