@@ -2,10 +2,12 @@
 #
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
 #   python recipes/oes_maniskill.py run_dir=R oes.resume=true oes.num_updates=12  # 8 more updates on run R:
-#                                                       # fresh-seed >= 0.95 for 6 of 8 training seeds (README)
+#                                                       # fresh-seed >= 0.95: 3 of 8 training seeds as trained,
+#                                                       # 6 of 8 unclipped (README)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
-#       eval.every=0 env.parallel=false oes.step_check.z=null  # the pool at Adam 1e-4 (0.614 -> 0.863, 54 min)
+#       eval.every=0 env.parallel=false oes.step_check.z=null eval.clip_actions=false  # the pool at Adam 1e-4
+#       (0.614 -> 0.863 unclipped, 54 min)
 #
 # Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
 # -> Online-ES (perturbed rollouts, Omega with |S| > 2|F|, OnlineESLoss, one optimizer step per
@@ -39,8 +41,8 @@ oes:
   # (3,000-trajectory measurement; the 50-scene pool's signal is ~6x weaker).
   # The paper's small-|Omega| setting: oes.omega_size=10 oes.num_updates=60 oes.sigma=0.05
   # oes.lr=1e-6 oes.target=executed (torchrl_oes.online_es.SMALL_OMEGA_OVERRIDES, the ablations').
-  num_updates: 4               # optimizer updates (one per Omega): 0.632 -> 0.870 after 4 (n = 400),
-                               # 0.928 after 8 (0.953 on a fresh eval seed; README, "Backtracking")
+  num_updates: 4               # optimizer updates (one per Omega): 0.620 -> 0.845 after 4 (n = 400,
+                               # evaluated as trained; unclipped 0.632 -> 0.870, and 0.928 after 8)
   max_chunks: null             # optional budget of collected chunks (env steps of the chunked env); null = none
   omega_size: 400              # |Omega|, trajectories per update (the paper: 10)
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
@@ -62,7 +64,8 @@ oes:
                                # adds a clipping pull that does not depend on the outcome)
   optimizer: adam              # adam or sgd
   lr: 1.0e-4                   # learning rate. Adam's steps are sign-like (their size does not follow the
-                               # gradient's), so with 4-8 updates the lr sets how far the policy moves:
+                               # gradient's), so with 4-8 updates the lr sets how far the policy moves
+                               # (numbers below: unclipped evaluation, eval.clip_actions=false):
                                # 1e-5 (the default until 2026-12-14) gains 0.632 -> 0.760 in 4 updates,
                                # 1e-4 0.632 -> 0.870, 3e-4 overshoots (0.782). Without step_check, 1e-4
                                # is seed-fragile (oes.seed=1: 0.623 after 4); with it, 0.70-0.94 after 4
