@@ -60,6 +60,7 @@ SMALL_OMEGA_OVERRIDES = (
 # The recipe's default from 2026-12-13 to 2026-12-14 (|Omega| = 400, Adam 1e-5, no step check):
 # the README's results measured with it name these overrides on top of today's default.
 ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null", *UNCLIPPED_EVAL_OVERRIDES)
+LR_SCHEDULES = ("constant", "cosine", "failure_rate")  # oes.lr_schedule
 
 
 def validate_oes_config(cfg: DictConfig) -> None:
@@ -340,9 +341,6 @@ def _flat(d: dict, prefix: str = "") -> dict:
         else:
             out[f"{prefix}{key}"] = value
     return out
-
-
-LR_SCHEDULES = ("constant", "cosine", "failure_rate")
 
 
 def failure_rate_lr(lr: float, successes: int, episodes: int, reference: float) -> float:
@@ -786,7 +784,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 if failure_scaled:
                     if failure_reference is None:
                         failure_reference = 1.0 - s_new / max(n_new, 1)
-                    lr_now = failure_rate_lr(float(oes.lr), s_new, n_new, failure_reference)
+                    lr_now = failure_rate_lr(float(oes.lr), s_new, max(n_new, 1), failure_reference)
                     for group in optim.param_groups:
                         group["lr"] = lr_now
                 out = loss_fn(omega)
