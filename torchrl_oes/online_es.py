@@ -593,11 +593,12 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     else:
         optim = torch.optim.SGD(params, lr=float(oes.lr))
     # cosine: lr decays from oes.lr to 0 over oes.num_updates (stepped once per update)
+    lr_schedule = oes.get("lr_schedule", "constant")
     scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
-                 if oes.get("lr_schedule", "constant") == "cosine" else None)
+                 if lr_schedule == "cosine" else None)
     # failure_rate: each step's lr is oes.lr scaled by its Omega's online failure rate relative to
     # the first Omega's (failure_rate_lr); the reference is saved with the state
-    failure_scaled = oes.get("lr_schedule", "constant") == "failure_rate"
+    failure_scaled = lr_schedule == "failure_rate"
     failure_reference = None
     control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
     check_settings = _step_check_settings(oes)
@@ -673,8 +674,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         rejections = list(state.get("rejections", []))
         resumed = [*state["resumed"], updates]
         # reused only when they ran the same execution (a resume may change eval.clip_actions;
-        # states saved before that setting evaluated unclipped)
-        same_clip = bool(state["config"].get("eval", {}).get("clip_actions", False)) == eval_clip
+        # a state saved before that setting existed evaluated as _ADDED_DEFAULTS says)
+        saved_clip = state["config"].get("eval", {}).get("clip_actions", _ADDED_DEFAULTS["eval.clip_actions"])
+        same_clip = bool(saved_clip) == eval_clip
         if ev.get("reuse_baseline", True) and same_clip:
             baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
         print(f"Online-ES: resumed from {state_path} after {updates} updates "
