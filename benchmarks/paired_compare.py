@@ -39,7 +39,9 @@ def main(argv=None) -> None:
     for a, b in itertools.combinations(runs, 2):
         c = paired_comparison(runs[a], runs[b], key=args.key)
         scenes = f"{c['scenes_up']} / {c['scenes_down']} / {c['scenes_equal']}"
-        print(f"{a + ' vs ' + b:24s}{c['only_a']:8d}{c['only_b']:8d}{c['p_value']:12.2g}{scenes:>24s}")
+        # the exact p-value underflows float64 for the widest splits: say so instead of printing 0
+        p = f"{c['p_value']:.2g}" if c["p_value"] >= 1e-300 else "<1e-300"
+        print(f"{a + ' vs ' + b:24s}{c['only_a']:8d}{c['only_b']:8d}{p:>12s}{scenes:>24s}")
     if args.plot:
         import matplotlib
 

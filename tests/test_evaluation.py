@@ -290,7 +290,7 @@ def test_cli_runs_on_checkpoint(tmp_path, capsys):
     assert json.loads(out.read_text())["clip_actions"] is False
 
 
-def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path):
+def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path, monkeypatch):
     from torchrl_oes.evaluation import per_scene_comparison, plot_per_scene
 
     def res(scenes):
@@ -309,8 +309,17 @@ def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path):
                           tmp_path / "s.png", "t")
     assert Path(path).stat().st_size > 0
 
+    # the legend names the bars as asked (a control run's "adapted" policy is not the method)
+    import matplotlib.pyplot as plt
+    closed = []
+    monkeypatch.setattr(plt, "close", closed.append)
+    plot_per_scene({"baseline": res({0: (4, 1)}), "adapted": res({0: (4, 3)})}, tmp_path / "c.png", "t",
+                   labels={"adapted": "outcome-blind control"})
+    legend = [t.get_text() for t in closed[0].axes[0].get_legend().get_texts()]
+    assert legend == ["baseline (0.250 overall)", "outcome-blind control (0.750 overall)"]
 
-def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes():
+
+def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_path, capsys):
     from torchrl_oes.evaluation import paired_comparison
 
     def ev(outcomes):  # what the CLI's --json holds: EvalResult.to_dict() with its episodes
@@ -332,3 +341,20 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes():
         paired_comparison(ev(a), ev(b[:-1]))
     with pytest.raises(ValueError, match="no per-episode records"):
         paired_comparison({"episodes": []}, ev(b))
+
+    # the benchmark's table: a split too wide for float64 reads "<1e-300", never a p of 0
+    import importlib.util
+    import json
+
+    spec = importlib.util.spec_from_file_location(
+        "paired_compare", Path(__file__).resolve().parents[1] / "benchmarks" / "paired_compare.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    for name, outcomes in (("wide_a", [1] * 1100), ("wide_b", [0] * 1100), ("a", a), ("b", b)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(ev(outcomes)))
+    assert paired_comparison(ev([1] * 1100), ev([0] * 1100))["p_value"] < 1e-300
+    tool.main([f"a={tmp_path / 'wide_a.json'}", f"b={tmp_path / 'wide_b.json'}"])
+    row = capsys.readouterr().out.splitlines()[-1].split()
+    assert row[:6] == ["a", "vs", "b", "1100", "0", "<1e-300"]
+    tool.main([f"a={tmp_path / 'a.json'}", f"b={tmp_path / 'b.json'}"])
+    assert capsys.readouterr().out.splitlines()[-1].split()[3:6] == ["8", "2", "0.11"]

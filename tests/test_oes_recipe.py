@@ -365,6 +365,9 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_ca
     assert list(runs) == ["omega1", "success_only", "sigma_anneal", "random_outcome"]
     assert runs["random_outcome"]["oes_config"]["control"] == "random_outcome"
     assert runs["omega1"]["oes_config"]["control"] is None
+    # the control's table row and plots name it as the control, not as the method
+    assert runs["random_outcome"]["final"]["adapted"]["label"] == "outcome-blind control (2 updates)"
+    assert runs["omega1"]["final"]["adapted"]["label"] == "Online-ES (2 updates)"
     # the no-update control is evaluated once (first variant), the adapted policy every time
     assert set(runs["omega1"]["final"]) == {"baseline", "adapted"}
     assert set(runs["success_only"]["final"]) == {"adapted"}

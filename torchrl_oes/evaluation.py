@@ -844,8 +844,11 @@ def per_scene_comparison(results: dict[str, dict], key: str = "success_once") ->
     return [rows[k] for k in sorted(rows)]
 
 
-def plot_per_scene(results: dict[str, dict], path, title: str):
-    """Per-scene ``success_once`` of several evaluations side by side (bars), as a PNG."""
+def plot_per_scene(results: dict[str, dict], path, title: str, labels: dict[str, str] | None = None):
+    """Per-scene ``success_once`` of several evaluations side by side (bars), as a PNG.
+
+    ``labels`` names the bars of ``results``' keys in the legend (default: the keys).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -859,7 +862,7 @@ def plot_per_scene(results: dict[str, dict], path, title: str):
     for i, name in enumerate(names):
         xs = [j + (i - (len(names) - 1) / 2) * width for j in range(len(rows))]
         ax.bar(xs, [r[f"{name}_rate"] for r in rows], width=width, color=colors.get(name),
-               label=f"{name} ({results[name]['success_once']:.3f} overall)")
+               label=f"{(labels or {}).get(name, name)} ({results[name]['success_once']:.3f} overall)")
     ax.set_xticks(range(len(rows)), [str(r["scene_id"]) for r in rows], fontsize=6)
     ax.set_xlabel("scene_id")
     ax.set_ylabel("success_once per scene")

@@ -723,6 +723,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                disable=not cfg.logger.progress)
     max_chunks = oes.get("max_chunks", None)
     control = oes.get("control", None)
+    # what the adapted policy is called in the table and plots: a control run is not the method
+    method = "Online-ES" if control is None else "outcome-blind control"
     # oes.step_check.final: the last step is judged like the others before the run ends (one
     # more Omega of episodes; rejected -> shortened / reverted, then judged again)
     final_check = step_check is not None and bool((oes.get("step_check", None) or {}).get("final", False))
@@ -845,7 +847,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     if int(ev.final_episodes):
         if with_baseline:
             final["baseline"] = evaluate_baseline(int(ev.final_episodes), f"baseline ({base_name}, no updates)")
-        final["adapted"] = evaluate(actor, int(ev.final_episodes), f"Online-ES ({updates} updates)")
+        final["adapted"] = evaluate(actor, int(ev.final_episodes), f"{method} ({updates} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
     if ev.every and final and (not curve or curve[-1]["update"] != updates):
         curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
@@ -874,7 +876,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         per_scene = per_scene_comparison(finals)
         per_scene_plot = str(plot_per_scene(
             finals, run_dir / "per_scene.png",
-            f"Online-ES, {env_id}, {scenes['mode']} scenes: final success per scene"))
+            f"{method}, {env_id}, {scenes['mode']} scenes: final success per scene",
+            labels={"adapted": method}))
         if len(finals) == 2:
             up = sum(r["adapted_rate"] > r["baseline_rate"] for r in per_scene)
             down = sum(r["adapted_rate"] < r["baseline_rate"] for r in per_scene)
@@ -884,7 +887,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     plot = None
     if curve:
         plot = str(plot_success_curve(curve, run_dir / "success_curve.png",
-                                      f"Online-ES, {env_id}, {scenes['mode']} scene", "Online-ES"))
+                                      f"{method}, {env_id}, {scenes['mode']} scene", method))
     summary = {
         "env_id": env_id, "control_mode": control_mode, "scenes": scenes,
         "updates": updates, "episodes": episodes_run, "online_successes": successes_run,
