@@ -1,22 +1,17 @@
 """benchmarks/es_signal.py: its statistics on gradients with a known signal, and a tiny real run."""
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
 
 import pytest
 import torch
-
-ROOT = Path(__file__).resolve().parents[1]
+from _scripts import load_script
 
 
 @pytest.fixture(scope="module")
 def es_signal():
-    spec = importlib.util.spec_from_file_location("es_signal", ROOT / "benchmarks" / "es_signal.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("benchmarks/es_signal.py")
 
 
 def _outcomes(n, rate, gen):

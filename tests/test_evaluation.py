@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from _scripts import load_script
 from tensordict import TensorDict
 
 from torchrl_oes.evaluation import (
@@ -343,13 +344,9 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
         paired_comparison({"episodes": []}, ev(b))
 
     # the benchmark's table: a split too wide for float64 reads "<1e-300", never a p of 0
-    import importlib.util
     import json
 
-    spec = importlib.util.spec_from_file_location(
-        "paired_compare", Path(__file__).resolve().parents[1] / "benchmarks" / "paired_compare.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = load_script("benchmarks/paired_compare.py")
     for name, outcomes in (("wide_a", [1] * 1100), ("wide_b", [0] * 1100), ("a", a), ("b", b)):
         (tmp_path / f"{name}.json").write_text(json.dumps(ev(outcomes)))
     assert paired_comparison(ev([1] * 1100), ev([0] * 1100))["p_value"] < 1e-300

@@ -6,12 +6,13 @@ from pathlib import Path
 
 import pytest
 import torch
+from _scripts import ROOT, load_script
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from torchrl_oes.online_es import run_online_es, validate_oes_config
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "recipes" / "config")
+CONFIG_DIR = str(ROOT / "recipes" / "config")
 
 
 # The runs below need a policy that succeeds now and then (Omega needs |S| > 2|F|), so they share
@@ -344,12 +345,7 @@ def test_recipe_on_the_gpu_sim_fills_omega_from_one_batched_env(tmp_path, sft_ca
 
 
 def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_cache, monkeypatch):
-    import importlib.util
-
-    root = Path(__file__).resolve().parents[1]
-    spec = importlib.util.spec_from_file_location("oes_ablations", root / "benchmarks" / "oes_ablations.py")
-    ablations = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ablations)
+    ablations = load_script("benchmarks/oes_ablations.py")
     argv = [
         "--variants", "omega1", "success_only", "sigma_anneal", "random_outcome", "--updates", "2",
         "--final-episodes", "2", "--num-envs", "1", "--eval-num-envs", "1", "--window", "2",

@@ -1,13 +1,13 @@
 """The RL baselines: FlowSDEActor's chain log-prob, PPO / GRPO pieces, and both recipes end to end."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
 
 import pytest
 import torch
+from _scripts import ROOT, load_script
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -31,15 +31,11 @@ from torchrl_oes.rl import (
     valid_steps,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = str(ROOT / "recipes" / "config")
 
 
 def _recipe(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "recipes" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"recipes/{name}.py")
 
 
 def _actor(integrator="euler", num_steps=5, **kwargs):
@@ -396,9 +392,7 @@ def test_training_env_truncates_at_the_time_limit_and_gae_bootstraps_there():
 
 
 def test_compare_benchmark_smoke(caches, tmp_path):
-    spec = importlib.util.spec_from_file_location("compare", ROOT / "benchmarks" / "compare.py")
-    compare = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(compare)
+    compare = load_script("benchmarks/compare.py")
     result = compare.main([
         "--seeds", "0", "--scenes", "fixed", "--budget-chunks", "20", "--evals", "1",
         "--eval-episodes", "1", "--final-episodes", "1", "--num-envs", "1", "--out", str(tmp_path),
