@@ -2,6 +2,7 @@
 the env-side ActionScaling (both directions), and the CLI's argument errors."""
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -280,8 +281,6 @@ def test_cli_runs_on_checkpoint(tmp_path, capsys):
     out = tmp_path / "res.json"
     assert main(["--checkpoint", str(ckpt), "--episodes", "2", "--scenes", "fixed",
                  "--no-progress", "--json", str(out)]) == 0
-    import json
-
     data = json.loads(out.read_text())
     assert data["num_episodes"] == 2 and not math.isnan(data["success_once"])
     assert data["clip_actions"] is True  # the default: executed as the Online-ES rollout env does
@@ -344,8 +343,6 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
         paired_comparison({"episodes": []}, ev(b))
 
     # the benchmark's table: a split too wide for float64 reads "<1e-300", never a p of 0
-    import json
-
     tool = load_script("benchmarks/paired_compare.py")
     for name, outcomes in (("wide_a", [1] * 1100), ("wide_b", [0] * 1100), ("a", a), ("b", b)):
         (tmp_path / f"{name}.json").write_text(json.dumps(ev(outcomes)))
