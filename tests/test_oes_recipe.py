@@ -74,6 +74,7 @@ def test_default_config_composes_with_the_sft_section():
         ("env.scenes.mode=sometimes", "env.scenes.mode must be"),
         ("oes.lr_schedule=step", "oes.lr_schedule must be"),
         ("oes.resume=maybe", "oes.resume must be"),
+        ("oes.resume_optimizer=maybe", "oes.resume_optimizer must be true or false"),
         ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
         ("oes.success=sometimes", "oes.success must be once"),
         ("eval.clip_actions=maybe", "eval.clip_actions must be true or false"),
@@ -195,6 +196,35 @@ def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache)
     with pytest.raises(ValueError, match="the state has 3 updates, oes.num_updates=2"):
         run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.resume=true", *RESUME_RUN,
                            cache=sft_cache), run_dir=run)
+
+
+def test_resume_can_restart_the_optimizer_moments_and_nothing_else(tmp_path, sft_cache):
+    from torchrl_oes.online_es import STATE_FILE
+
+    args = ("oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
+            "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
+            "oes.step_check.z=null")
+    kept, reset = tmp_path / "kept", tmp_path / "reset"
+    run_online_es(_cfg(tmp_path, "oes.num_updates=2", *args, cache=sft_cache), run_dir=kept)
+    reset.mkdir()
+    (reset / STATE_FILE).write_bytes((kept / STATE_FILE).read_bytes())
+    at_two = torch.load(kept / STATE_FILE, weights_only=True)
+    a = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", *args, cache=sft_cache), run_dir=kept)
+    b = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", "oes.resume_optimizer=false", *args,
+                           cache=sft_cache), run_dir=reset)
+    assert a["optimizer_resets"] == [] and b["optimizer_resets"] == [2]
+    sa, sb = (torch.load(r / STATE_FILE, weights_only=True) for r in (kept, reset))
+    assert {int(s["step"]) for s in sa["optimizer"]["state"].values()} == {3}
+    assert {int(s["step"]) for s in sb["optimizer"]["state"].values()} == {1}  # counted from the reset
+    assert sb["optimizer_resets"] == [2]
+    # the same episodes (RNGs and sampler went on alike), one different step
+    assert a["train_stats"][2]["episodes"] == b["train_stats"][2]["episodes"]
+    assert a["train_stats"][2]["loss_oes"] == pytest.approx(b["train_stats"][2]["loss_oes"])
+    moved = {k: (sa["actor"][k] - at_two["actor"][k]).abs().max().item() for k in at_two["actor"]}
+    moved_reset = {k: (sb["actor"][k] - at_two["actor"][k]).abs().max().item() for k in at_two["actor"]}
+    assert any(abs(moved[k] - moved_reset[k]) > 1e-9 for k in moved)
+    # a fresh Adam's first step moves each stepped weight by lr (1e-4) exactly: m / sqrt(v) = sign(g)
+    assert max(moved_reset.values()) == pytest.approx(1e-4, rel=1e-3)
 
 
 def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_path, sft_cache, monkeypatch):

@@ -34,7 +34,7 @@ STATE_FORMAT = 1
 # what a resumed run may change: how long it runs, how many envs collect, how it is evaluated
 # and logged. Everything else (the method, the scenes, the eval seed, the SFT baseline) must match.
 _FREE_ON_RESUME = (
-    "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume",
+    "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer",
     "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "eval.clip_actions", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
@@ -113,6 +113,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
     resume = oes.get("resume", False)
     if resume not in (False, True, "auto"):
         raise ValueError(f"oes.resume must be false, true or auto, got {resume!r}.")
+    if oes.get("resume_optimizer", True) not in (False, True):
+        raise ValueError(f"oes.resume_optimizer must be true or false, got {oes.resume_optimizer!r}.")
     check = _step_check_settings(oes)
     if check is not None:
         SuccessStepCheck.check_settings(**check, prefix="oes.step_check.")
@@ -603,8 +605,15 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
     check_settings = _step_check_settings(oes)
     step_check = None if check_settings is None else SuccessStepCheck(params, **check_settings)
+    optimizer_resets = [] if state is None else list(state.get("optimizer_resets", []))
     if state is not None:
-        optim.load_state_dict(state["optimizer"])
+        optim.load_state_dict(state["optimizer"])  # the lr (and a schedule's position) go on either way
+        if not oes.get("resume_optimizer", True):
+            # oes.resume_optimizer=false: Adam's moments and step count start from zero, as in a
+            # new run from this checkpoint; everything else (RNGs, sampler, check) goes on
+            optim.state.clear()
+            if optimizer_resets[-1:] != [int(state["updates"])]:
+                optimizer_resets.append(int(state["updates"]))
         if step_check is not None and state.get("step_check") is not None:
             step_check.load_state_dict(state["step_check"])
         if scheduler is not None:
@@ -680,7 +689,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         if ev.get("reuse_baseline", True) and same_clip:
             baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
         print(f"Online-ES: resumed from {state_path} after {updates} updates "
-              f"({episodes_run} episodes, {env_chunks} chunks).")
+              f"({episodes_run} episodes, {env_chunks} chunks)"
+              + ("; the optimizer's moments start from zero." if optimizer_resets[-1:] == [updates] else "."))
 
     def train_clock() -> float:
         """Seconds spent collecting and updating so far (evaluations excluded)."""
@@ -714,7 +724,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             "time": {"train_s": train_clock() if train_s is None else train_s,
                      "eval_s": offsets["eval_s"] + eval_time,
                      "total_s": offsets["total_s"] + time.perf_counter() - t_start},
-            "resumed": resumed,
+            "resumed": resumed, "optimizer_resets": optimizer_resets,
         }, state_path)
 
     if ev.every and state is None:
@@ -901,6 +911,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                  "total_s": offsets["total_s"] + time.perf_counter() - t_start},
         "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
         "state": str(state_path) if state_path.is_file() else None, "resumed": resumed,
+        "optimizer_resets": optimizer_resets,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary
