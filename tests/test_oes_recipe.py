@@ -198,7 +198,8 @@ def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache)
                            cache=sft_cache), run_dir=run)
 
 
-def test_resume_can_restart_the_optimizer_moments_and_nothing_else(tmp_path, sft_cache):
+def test_resume_can_restart_the_optimizer_moments_and_change_the_lr(tmp_path, sft_cache):
+    from torchrl_oes import online_es
     from torchrl_oes.online_es import STATE_FILE
 
     args = ("oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
@@ -225,6 +226,20 @@ def test_resume_can_restart_the_optimizer_moments_and_nothing_else(tmp_path, sft
     assert any(abs(moved[k] - moved_reset[k]) > 1e-9 for k in moved)
     # a fresh Adam's first step moves each stepped weight by lr (1e-4) exactly: m / sqrt(v) = sign(g)
     assert max(moved_reset.values()) == pytest.approx(1e-4, rel=1e-3)
+
+    # the lr may change on resume (not under the cosine schedule): the resumed steps use the new one
+    relr = tmp_path / "relr"
+    relr.mkdir()
+    (relr / STATE_FILE).write_bytes((reset / STATE_FILE).read_bytes())  # the state after 3 updates
+    c = run_online_es(_cfg(tmp_path, "oes.num_updates=4", "oes.resume=true", "oes.lr=3e-5",
+                           "oes.resume_optimizer=false", *args, cache=sft_cache), run_dir=relr)
+    assert c["lr_changes"] == [{"after_update": 3, "from": 1e-4, "to": 3e-5}] and c["optimizer_resets"] == [2, 3]
+    assert [r["lr"] for r in c["train_stats"]] == pytest.approx([1e-4, 1e-4, 1e-4, 3e-5])
+    sc = torch.load(relr / STATE_FILE, weights_only=True)
+    assert max((sc["actor"][k] - sb["actor"][k]).abs().max().item() for k in sb["actor"]) == pytest.approx(3e-5, rel=1e-3)
+    cosine = _cfg(tmp_path, "oes.lr=3e-5", "oes.lr_schedule=cosine", *args)
+    saved = {**sb, "config": {**sb["config"], "oes": {**sb["config"]["oes"], "lr_schedule": "cosine"}}}
+    assert [p for p in online_es.resume_mismatches(saved, cosine) if p.startswith("oes.lr:")]
 
 
 def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_path, sft_cache, monkeypatch):

@@ -370,7 +370,9 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     logger, ...); everything else must be what the state was trained with, and the SFT baseline
     must be the same one (``sft`` cache key, and weights fingerprint ``sft_fingerprint`` when
     given: the weights are known only once the baseline is loaded).
-    With ``oes.lr_schedule=cosine`` the schedule's length is ``oes.num_updates``, so it is fixed too.
+    ``oes.lr`` may change too (the resumed steps use the new one; Adam's moments are kept unless
+    ``oes.resume_optimizer=false``), except with ``oes.lr_schedule=cosine``, whose schedule was laid
+    out from it; with cosine the schedule's length is ``oes.num_updates``, so that is fixed too.
     """
     from torchrl_oes.sft import cache_key
 
@@ -381,6 +383,9 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     missing = object()
 
     def free(key: str) -> bool:
+        # the lr may change on resume except under the cosine schedule, which was laid out from it
+        if key == "oes.lr":
+            return now.get("oes.lr_schedule") != "cosine"
         return any(key == k or key.startswith(k + ".") for k in _FREE_ON_RESUME)
 
     problems = [
@@ -606,8 +611,14 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     check_settings = _step_check_settings(oes)
     step_check = None if check_settings is None else SuccessStepCheck(params, **check_settings)
     optimizer_resets = [] if state is None else list(state.get("optimizer_resets", []))
+    lr_changes = [] if state is None else list(state.get("lr_changes", []))
     if state is not None:
         optim.load_state_dict(state["optimizer"])  # the lr (and a schedule's position) go on either way
+        saved_lr = float(state["config"]["oes"]["lr"])
+        if float(oes.lr) != saved_lr:  # a new lr for the resumed steps (constant / failure_rate schedules)
+            for group in optim.param_groups:
+                group["lr"] = float(oes.lr)
+            lr_changes.append({"after_update": int(state["updates"]), "from": saved_lr, "to": float(oes.lr)})
         if not oes.get("resume_optimizer", True):
             # oes.resume_optimizer=false: Adam's moments and step count start from zero, as in a
             # new run from this checkpoint; everything else (RNGs, sampler, check) goes on
@@ -724,7 +735,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             "time": {"train_s": train_clock() if train_s is None else train_s,
                      "eval_s": offsets["eval_s"] + eval_time,
                      "total_s": offsets["total_s"] + time.perf_counter() - t_start},
-            "resumed": resumed, "optimizer_resets": optimizer_resets,
+            "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes,
         }, state_path)
 
     if ev.every and state is None:
@@ -911,7 +922,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                  "total_s": offsets["total_s"] + time.perf_counter() - t_start},
         "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
         "state": str(state_path) if state_path.is_file() else None, "resumed": resumed,
-        "optimizer_resets": optimizer_resets,
+        "optimizer_resets": optimizer_resets, "lr_changes": lr_changes,
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary

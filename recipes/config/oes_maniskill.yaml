@@ -95,7 +95,8 @@ oes:
                                # to run_dir/oes_state.pt every this many updates; 0 = never
   resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
                                # auto: resume if it is there, else start fresh. It may raise num_updates,
-                               # change env.num_envs / eval.* / logger; the rest must match (checked first)
+                               # change env.num_envs / eval.* / logger and oes.lr (not with the cosine schedule);
+                               # the rest must match (checked first)
   resume_optimizer: true       # false: a resumed run starts Adam's moments and step count from zero (as a new run
                                # from the checkpoint would) while the lr, sigma, RNGs, sampler and check go on
 
