@@ -26,8 +26,13 @@ def main(argv=None) -> None:
         name, sep, path = item.partition("=")
         if not sep:
             parser.error(f"expected NAME=PATH, got {item!r}")
-        with open(path) as f:
-            runs[name] = json.load(f)
+        try:
+            with open(path) as f:
+                runs[name] = json.load(f)
+        except FileNotFoundError:
+            parser.error(f"{name}: no evaluation JSON at {path}")
+        except json.JSONDecodeError as err:
+            parser.error(f"{name}: {path} is not an evaluation JSON ({err})")
     print(f"{'policy':12s}{'n':>6s}{'rate':>8s}{'95% CI':>18s}")
     rows = []
     for name, res in runs.items():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -352,3 +353,11 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
     assert row[:6] == ["a", "vs", "b", "1100", "0", "<1e-300"]
     tool.main([f"a={tmp_path / 'a.json'}", f"b={tmp_path / 'b.json'}"])
     assert capsys.readouterr().out.splitlines()[-1].split()[3:6] == ["8", "2", "0.11"]
+    # a missing or unreadable file: one error naming it, before any table is printed
+    (tmp_path / "bad.json").write_text("{")
+    for arg, match in ((f"c={tmp_path / 'missing.json'}", "c: no evaluation JSON at"),
+                       (f"c={tmp_path / 'bad.json'}", "c: .*bad.json is not an evaluation JSON")):
+        with pytest.raises(SystemExit):
+            tool.main([f"a={tmp_path / 'a.json'}", arg])
+        captured = capsys.readouterr()
+        assert captured.out == "" and re.search(match, captured.err)
