@@ -701,7 +701,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
         print(f"Online-ES: resumed from {state_path} after {updates} updates "
               f"({episodes_run} episodes, {env_chunks} chunks)"
-              + ("; the optimizer's moments start from zero." if optimizer_resets[-1:] == [updates] else "."))
+              + ("; the optimizer's moments start from zero" if not oes.get("resume_optimizer", True) else "")
+              + (f"; lr {lr_changes[-1]['from']:g} -> {float(oes.lr):g}"
+                 if lr_changes and lr_changes[-1]["after_update"] == updates else "") + ".")
 
     def train_clock() -> float:
         """Seconds spent collecting and updating so far (evaluations excluded)."""
