@@ -32,9 +32,10 @@ STATE_FILE = "oes_state.pt"
 STATE_FORMAT = 1
 
 # what a resumed run may change: how long it runs, how many envs collect, how it is evaluated
-# and logged. Everything else (the method, the scenes, the eval seed, the SFT baseline) must match.
+# and logged, the lr (not under the cosine schedule: resume_mismatches). Everything else (the
+# method, the scenes, the eval seed, the SFT baseline) must match.
 _FREE_ON_RESUME = (
-    "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer",
+    "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer", "oes.lr",
     "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "eval.clip_actions", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
@@ -383,9 +384,6 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     missing = object()
 
     def free(key: str) -> bool:
-        # the lr may change on resume except under the cosine schedule, which was laid out from it
-        if key == "oes.lr":
-            return now.get("oes.lr_schedule") != "cosine"
         return any(key == k or key.startswith(k + ".") for k in _FREE_ON_RESUME)
 
     problems = [
@@ -396,6 +394,9 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     if now.get("oes.lr_schedule") == "cosine" and old.get("oes.num_updates") != now.get("oes.num_updates"):
         problems.append(f"oes.num_updates: {old.get('oes.num_updates')} in the state, "
                         f"{now.get('oes.num_updates')} now (the cosine lr schedule spans oes.num_updates)")
+    if now.get("oes.lr_schedule") == "cosine" and old.get("oes.lr") != now.get("oes.lr"):
+        problems.append(f"oes.lr: {old.get('oes.lr')} in the state, {now.get('oes.lr')} now "
+                        "(the cosine lr schedule was laid out from oes.lr)")
     if cfg.get("base_checkpoint", None) is None and state["sft_cache_key"] != cache_key(cfg.sft):
         problems.append(f"SFT baseline: cache key {state['sft_cache_key']} in the state, {cache_key(cfg.sft)} now")
     elif sft_fingerprint is not None and state["sft_fingerprint"] != sft_fingerprint:
