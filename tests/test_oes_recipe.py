@@ -72,7 +72,10 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.optimizer=lbfgs", "oes.optimizer must be"),
         ("oes.num_updates=0", "oes.num_updates must be"),
         ("env.scenes.mode=sometimes", "env.scenes.mode must be"),
-        ("oes.lr_schedule=step", "oes.lr_schedule must be"),
+        ("oes.lr_schedule=exponential", "oes.lr_schedule must be"),
+        ("oes.lr_schedule=step", "oes.lr_schedule=step needs oes.lr_milestones"),
+        ("oes.lr_schedule=step oes.lr_milestones=[12,4]", "oes.lr_schedule=step needs oes.lr_milestones"),
+        ("oes.lr_schedule=step oes.lr_milestones=[12] oes.lr_gamma=0", "oes.lr_gamma must be in"),
         ("oes.resume=maybe", "oes.resume must be"),
         ("oes.resume_optimizer=maybe", "oes.resume_optimizer must be true or false"),
         ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
@@ -240,6 +243,41 @@ def test_resume_can_restart_the_optimizer_moments_and_change_the_lr(tmp_path, sf
     cosine = _cfg(tmp_path, "oes.lr=3e-5", "oes.lr_schedule=cosine", *args)
     saved = {**sb, "config": {**sb["config"], "oes": {**sb["config"]["oes"], "lr_schedule": "cosine"}}}
     assert [p for p in online_es.resume_mismatches(saved, cosine) if p.startswith("oes.lr:")]
+
+
+def test_step_lr_schedule_is_the_constant_run_resumed_at_the_lower_lr(tmp_path, sft_cache):
+    """oes.lr_schedule=step == a constant-lr run resumed at its milestone with oes.lr = lr * gamma."""
+    from torchrl_oes import online_es
+    from torchrl_oes.online_es import STATE_FILE
+
+    args = ("oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
+            "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
+            "oes.step_check.z=null")
+    step_args = ("oes.lr_schedule=step", "oes.lr_milestones=[2]", "oes.lr_gamma=0.3", *args)
+    step, chained = tmp_path / "step", tmp_path / "chained"
+    a2 = run_online_es(_cfg(tmp_path, "oes.num_updates=2", *step_args, cache=sft_cache), run_dir=step)
+    b2 = run_online_es(_cfg(tmp_path, "oes.num_updates=2", *args, cache=sft_cache), run_dir=chained)
+    # up to its milestone the schedule is the constant lr: the same updates, bit for bit
+    assert a2["train_stats"] == b2["train_stats"]
+    sa, sb = (torch.load(r / STATE_FILE, weights_only=True) for r in (step, chained))
+    assert all(torch.equal(sa["actor"][k], sb["actor"][k]) for k in sa["actor"])
+    # past it, the schedule (resumed: it goes on from the state) steps at lr * gamma, as the
+    # constant run resumed with that lr does; the same resumed collection, so the same weights
+    a3 = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", *step_args, cache=sft_cache),
+                       run_dir=step)
+    b3 = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", f"oes.lr={1e-4 * 0.3!r}", *args,
+                            cache=sft_cache), run_dir=chained)
+    assert [r["lr"] for r in a3["train_stats"]] == pytest.approx([1e-4, 1e-4, 3e-5])
+    assert a3["train_stats"] == b3["train_stats"] and a3["lr_changes"] == [] and len(b3["lr_changes"]) == 1
+    sa, sb = (torch.load(r / STATE_FILE, weights_only=True) for r in (step, chained))
+    assert all(torch.equal(sa["actor"][k], sb["actor"][k]) for k in sa["actor"])
+    # a changed lr or milestone is refused on resume (the schedule was laid out from them)
+    for override, key in (("oes.lr=3e-5", "oes.lr:"), ("oes.lr_milestones=[3]", "oes.lr_milestones:")):
+        assert [p for p in online_es.resume_mismatches(sa, _cfg(tmp_path, *step_args, override)) if p.startswith(key)]
+    # in one run, several milestones: 1e-4, 1e-4, 3e-5, 9e-6
+    one = run_online_es(_cfg(tmp_path, "oes.num_updates=4", *step_args, "oes.lr_milestones=[2,3]", cache=sft_cache),
+                        run_dir=tmp_path / "one")
+    assert [r["lr"] for r in one["train_stats"]] == pytest.approx([1e-4, 1e-4, 3e-5, 9e-6])
 
 
 def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_path, sft_cache, monkeypatch):

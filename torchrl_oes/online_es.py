@@ -42,7 +42,8 @@ _FREE_ON_RESUME = (
 )
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
-                   "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False}
+                   "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
+                   "oes.lr_milestones": [], "oes.lr_gamma": 0.3}
 
 
 # Every result measured before 2026-12-16 evaluated the chunks unclipped (only the simulator's
@@ -61,7 +62,7 @@ SMALL_OMEGA_OVERRIDES = (
 # The recipe's default from 2026-12-13 to 2026-12-14 (|Omega| = 400, Adam 1e-5, no step check):
 # the README's results measured with it name these overrides on top of today's default.
 ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null", *UNCLIPPED_EVAL_OVERRIDES)
-LR_SCHEDULES = ("constant", "cosine", "failure_rate")  # oes.lr_schedule
+LR_SCHEDULES = ("constant", "cosine", "failure_rate", "step")  # oes.lr_schedule
 
 
 def validate_oes_config(cfg: DictConfig) -> None:
@@ -96,6 +97,14 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {oes.lr_schedule!r}.")
     if not float(oes.lr) > 0:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
+    if oes.get("lr_schedule", "constant") == "step":
+        milestones = list(oes.get("lr_milestones") or [])
+        if not milestones or not all(isinstance(m, int) and not isinstance(m, bool) and m >= 1 for m in milestones) \
+                or milestones != sorted(set(milestones)):
+            raise ValueError("oes.lr_schedule=step needs oes.lr_milestones, increasing update counts >= 1 "
+                             f"after which the lr is multiplied by oes.lr_gamma, got {oes.get('lr_milestones')!r}.")
+        if not 0 < float(oes.get("lr_gamma", 0.3)) <= 1:
+            raise ValueError(f"oes.lr_gamma must be in (0, 1], got {oes.get('lr_gamma')!r}.")
     if cfg.env.scenes.mode not in ("fixed", "pool", "random"):
         raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {cfg.env.scenes.mode!r}.")
     if int(cfg.env.num_envs) < 1 or (oes.mirrored and int(cfg.env.num_envs) % 2):
@@ -372,8 +381,9 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     must be the same one (``sft`` cache key, and weights fingerprint ``sft_fingerprint`` when
     given: the weights are known only once the baseline is loaded).
     ``oes.lr`` may change too (the resumed steps use the new one; Adam's moments are kept unless
-    ``oes.resume_optimizer=false``), except with ``oes.lr_schedule=cosine``, whose schedule was laid
-    out from it; with cosine the schedule's length is ``oes.num_updates``, so that is fixed too.
+    ``oes.resume_optimizer=false``), except with ``oes.lr_schedule=cosine`` or ``step``, whose schedule
+    was laid out from it; with cosine the schedule's length is ``oes.num_updates``, so that is fixed
+    too (a step schedule's milestones are update counts: it may run longer).
     """
     from torchrl_oes.sft import cache_key
 
@@ -394,9 +404,9 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     if now.get("oes.lr_schedule") == "cosine" and old.get("oes.num_updates") != now.get("oes.num_updates"):
         problems.append(f"oes.num_updates: {old.get('oes.num_updates')} in the state, "
                         f"{now.get('oes.num_updates')} now (the cosine lr schedule spans oes.num_updates)")
-    if now.get("oes.lr_schedule") == "cosine" and old.get("oes.lr") != now.get("oes.lr"):
+    if now.get("oes.lr_schedule") in ("cosine", "step") and old.get("oes.lr") != now.get("oes.lr"):
         problems.append(f"oes.lr: {old.get('oes.lr')} in the state, {now.get('oes.lr')} now "
-                        "(the cosine lr schedule was laid out from oes.lr)")
+                        f"(the {now.get('oes.lr_schedule')} lr schedule was laid out from oes.lr)")
     if cfg.get("base_checkpoint", None) is None and state["sft_cache_key"] != cache_key(cfg.sft):
         problems.append(f"SFT baseline: cache key {state['sft_cache_key']} in the state, {cache_key(cfg.sft)} now")
     elif sft_fingerprint is not None and state["sft_fingerprint"] != sft_fingerprint:
@@ -600,10 +610,15 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         optim = torch.optim.Adam(params, lr=float(oes.lr))
     else:
         optim = torch.optim.SGD(params, lr=float(oes.lr))
-    # cosine: lr decays from oes.lr to 0 over oes.num_updates (stepped once per update)
+    # cosine: lr decays from oes.lr to 0 over oes.num_updates; step: oes.lr times oes.lr_gamma after
+    # each of oes.lr_milestones updates (both stepped once per accepted update)
     lr_schedule = oes.get("lr_schedule", "constant")
-    scheduler = (torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
-                 if lr_schedule == "cosine" else None)
+    scheduler = None
+    if lr_schedule == "cosine":
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
+    elif lr_schedule == "step":
+        scheduler = torch.optim.lr_scheduler.MultiStepLR(optim, milestones=list(oes.lr_milestones),
+                                                         gamma=float(oes.lr_gamma))
     # failure_rate: each step's lr is oes.lr scaled by its Omega's online failure rate relative to
     # the first Omega's (failure_rate_lr); the reference is saved with the state
     failure_scaled = lr_schedule == "failure_rate"
@@ -616,7 +631,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     if state is not None:
         optim.load_state_dict(state["optimizer"])  # the lr (and a schedule's position) go on either way
         saved_lr = float(state["config"]["oes"]["lr"])
-        if float(oes.lr) != saved_lr:  # a new lr for the resumed steps (constant / failure_rate schedules)
+        if float(oes.lr) != saved_lr:  # a new lr for the resumed steps (constant / failure_rate schedules only)
             for group in optim.param_groups:
                 group["lr"] = float(oes.lr)
             lr_changes.append({"after_update": int(state["updates"]), "from": saved_lr, "to": float(oes.lr)})

@@ -72,10 +72,14 @@ oes:
                                # over seeds 0-4, 7, and 6 of 8 seeds >= 0.95 (fresh eval) within 12
                                # updates. Its outcome-blind control collapses (0.307; 0.41 with the
                                # check). At |Omega| = 10 use ~1e-6 (SMALL_OMEGA_OVERRIDES)
-  lr_schedule: constant        # constant, cosine (decays oes.lr to 0 over oes.num_updates) or failure_rate
+  lr_schedule: constant        # constant, cosine (decays oes.lr to 0 over oes.num_updates), failure_rate
                                # (each step's lr = oes.lr * min(1, f / f_first): f the online failure rate of
                                # the episodes it is computed from, f_first the first Omega's; the step
-                               # shrinks as the policy converges; README, "A step that shrinks")
+                               # shrinks as the policy converges; README, "A step that shrinks") or step
+                               # (torch's MultiStepLR: oes.lr times oes.lr_gamma after each of oes.lr_milestones
+                               # updates; e.g. oes.lr_milestones=[12]: 1e-4 for 12 updates, then 3e-5)
+  lr_milestones: []            # oes.lr_schedule=step: update counts after which the lr is multiplied by lr_gamma
+  lr_gamma: 0.3                # oes.lr_schedule=step: the factor (1e-4 * 0.3 = 3e-5)
   grad_clip: null              # max gradient norm; null disables
   step_check:                  # backtracking on the online success (torchrl_oes.online_es.SuccessStepCheck):
     z: 2.0                     # reject a step when the next Omega's online success is more than z standard
@@ -95,7 +99,7 @@ oes:
                                # to run_dir/oes_state.pt every this many updates; 0 = never
   resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
                                # auto: resume if it is there, else start fresh. It may raise num_updates,
-                               # change env.num_envs / eval.* / logger and oes.lr (not with the cosine schedule);
+                               # change env.num_envs / eval.* / logger and oes.lr (not with the cosine / step schedules);
                                # the rest must match (checked first)
   resume_optimizer: true       # false: a resumed run starts Adam's moments and step count from zero (as a new run
                                # from the checkpoint would) while the lr, sigma, RNGs, sampler and check go on
