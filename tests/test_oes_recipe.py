@@ -76,6 +76,8 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.lr_schedule=step", "oes.lr_schedule=step needs oes.lr_milestones"),
         ("oes.lr_schedule=step oes.lr_milestones=[12,4]", "oes.lr_schedule=step needs oes.lr_milestones"),
         ("oes.lr_schedule=step oes.lr_milestones=[12] oes.lr_gamma=0", "oes.lr_gamma must be in"),
+        ("oes.actor_checkpoints=4", "oes.actor_checkpoints must be a list of update counts"),
+        ("oes.actor_checkpoints=[0]", "oes.actor_checkpoints must be a list of update counts"),
         ("oes.resume=maybe", "oes.resume must be"),
         ("oes.resume_optimizer=maybe", "oes.resume_optimizer must be true or false"),
         ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
@@ -261,6 +263,7 @@ def test_step_lr_schedule_is_the_constant_run_resumed_at_the_lower_lr(tmp_path, 
     assert a2["train_stats"] == b2["train_stats"]
     sa, sb = (torch.load(r / STATE_FILE, weights_only=True) for r in (step, chained))
     assert all(torch.equal(sa["actor"][k], sb["actor"][k]) for k in sa["actor"])
+    a2_actor = sa["actor"]
     # past it, the schedule (resumed: it goes on from the state) steps at lr * gamma, as the
     # constant run resumed with that lr does; the same resumed collection, so the same weights
     a3 = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", *step_args, cache=sft_cache),
@@ -274,10 +277,19 @@ def test_step_lr_schedule_is_the_constant_run_resumed_at_the_lower_lr(tmp_path, 
     # a changed lr or milestone is refused on resume (the schedule was laid out from them)
     for override, key in (("oes.lr=3e-5", "oes.lr:"), ("oes.lr_milestones=[3]", "oes.lr_milestones:")):
         assert [p for p in online_es.resume_mismatches(sa, _cfg(tmp_path, *step_args, override)) if p.startswith(key)]
-    # in one run, several milestones: 1e-4, 1e-4, 3e-5, 9e-6
-    one = run_online_es(_cfg(tmp_path, "oes.num_updates=4", *step_args, "oes.lr_milestones=[2,3]", cache=sft_cache),
-                        run_dir=tmp_path / "one")
+    # in one run, several milestones: 1e-4, 1e-4, 3e-5, 9e-6; oes.actor_checkpoints keeps the
+    # policy after update 2 beside the final one
+    one = run_online_es(_cfg(tmp_path, "oes.num_updates=4", *step_args, "oes.lr_milestones=[2,3]",
+                             "oes.actor_checkpoints=[2]", cache=sft_cache), run_dir=tmp_path / "one")
     assert [r["lr"] for r in one["train_stats"]] == pytest.approx([1e-4, 1e-4, 3e-5, 9e-6])
+    from torchrl_oes.modules import FlowMatchingActor
+
+    at_two = FlowMatchingActor.load_checkpoint(tmp_path / "one" / "oes_actor_2.pt")
+    assert at_two.checkpoint_extra["oes_updates"] == 2 and not (tmp_path / "one" / "oes_actor_3.pt").exists()
+    # the first two updates are the step run's above (same seed, same lr), bit for bit
+    assert all(torch.equal(v, a2_actor[k]) for k, v in at_two.state_dict().items())
+    final = FlowMatchingActor.load_checkpoint(tmp_path / "one" / "oes_actor.pt")
+    assert not all(torch.equal(v, final.state_dict()[k]) for k, v in at_two.state_dict().items())
 
 
 def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_path, sft_cache, monkeypatch):

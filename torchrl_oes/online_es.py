@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
 __all__ = ["STATE_FILE", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
@@ -36,6 +36,7 @@ STATE_FORMAT = 1
 # method, the scenes, the eval seed, the SFT baseline) must match.
 _FREE_ON_RESUME = (
     "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer", "oes.lr",
+    "oes.actor_checkpoints",
     "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "eval.clip_actions", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
@@ -97,6 +98,10 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {oes.lr_schedule!r}.")
     if not float(oes.lr) > 0:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
+    saves = oes.get("actor_checkpoints") or []
+    if not (isinstance(saves, (list, ListConfig))
+            and all(isinstance(u, int) and not isinstance(u, bool) and u >= 1 for u in saves)):
+        raise ValueError(f"oes.actor_checkpoints must be a list of update counts >= 1, got {oes.get('actor_checkpoints')!r}.")
     if oes.get("lr_schedule", "constant") == "step":
         milestones = list(oes.get("lr_milestones") or [])
         if not milestones or not all(isinstance(m, int) and not isinstance(m, bool) and m >= 1 for m in milestones) \
@@ -728,6 +733,18 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     every_save = int(oes.get("checkpoint_every", 1))
     saved_config, saved_key = OmegaConf.to_container(cfg, resolve=True), cache_key(cfg.sft)
 
+    def save_actor(path: Path) -> None:
+        """The adapted policy as a loadable checkpoint (``oes_actor.pt``; ``oes.actor_checkpoints``)."""
+        actor.save_checkpoint(path, extra={
+            **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
+            "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
+            "sft_checkpoint": str(sft_path),
+        })
+
+    # oes.actor_checkpoints: update counts after which the policy is also saved on its own
+    # (run_dir/oes_actor_{N}.pt), to evaluate points of the run afterwards
+    actor_checkpoints = {int(u) for u in (oes.get("actor_checkpoints") or [])}
+
     def save_state(train_s: float | None = None) -> None:
         """The training state after ``updates`` updates, for ``oes.resume`` (atomic write)."""
         gen = perturbation.generator
@@ -865,6 +882,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     eval_time += time.perf_counter() - t_eval
                 if every_save and (updates % every_save == 0 or updates == int(oes.num_updates)):
                     save_state()
+                if updates in actor_checkpoints:
+                    save_actor(run_dir / f"oes_actor_{updates}.pt")
             if not collecting():
                 break
             if time.perf_counter() - t_postfix > 2.0:
@@ -897,11 +916,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         save_state(train_time)
 
     ckpt = run_dir / "oes_actor.pt"
-    actor.save_checkpoint(ckpt, extra={
-        **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
-        "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
-        "sft_checkpoint": str(sft_path),
-    })
+    save_actor(ckpt)
     lines = [f"Online-ES on {env_id} ({control_mode}), scenes={scenes}, {updates} updates, "
              f"{episodes_run} training episodes, {env_chunks} chunks",
              f"{'policy':34s}{'n':>6s}{'success_once':>14s}{'95% CI':>18s}{'success_at_end':>16s}"]

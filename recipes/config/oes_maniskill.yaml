@@ -95,6 +95,8 @@ oes:
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
   control: null                # random_outcome: a control run, not a method: outcomes replaced by
                                # coin flips at the running success rate (same S:F mix, no signal)
+  actor_checkpoints: []        # update counts after which the policy is also saved as run_dir/oes_actor_{N}.pt
+                               # (the oes_actor.pt format: torchrl_oes.evaluation --checkpoint reads it), e.g. [4,8]
   checkpoint_every: 1          # save the training state (policy, optimizer, sigma schedule, RNGs, curve)
                                # to run_dir/oes_state.pt every this many updates; 0 = never
   resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
