@@ -32,8 +32,9 @@ STATE_FILE = "oes_state.pt"
 STATE_FORMAT = 1
 
 # what a resumed run may change: how long it runs, how many envs collect, how it is evaluated
-# and logged, the lr (not under the cosine or step schedules: resume_mismatches), the saved actor checkpoints. Everything else (the
-# method, the scenes, the eval seed, the SFT baseline) must match.
+# and logged, which actor checkpoints it keeps, the lr (not under the cosine or step schedules:
+# resume_mismatches). Everything else (the method, the scenes, the eval seed, the SFT baseline)
+# must match.
 _FREE_ON_RESUME = (
     "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer", "oes.lr",
     "oes.actor_checkpoints",
