@@ -77,6 +77,7 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.lr_schedule=step oes.lr_milestones=[12,4]", "oes.lr_schedule=step needs oes.lr_milestones"),
         ("oes.lr_schedule=step oes.lr_milestones=[12] oes.lr_gamma=0", "oes.lr_gamma must be in"),
         ("oes.actor_checkpoints=4", "oes.actor_checkpoints must be a list of update counts"),
+        ("oes.keep_best=maybe", "oes.keep_best must be true or false"),
         ("oes.actor_checkpoints=[0]", "oes.actor_checkpoints must be a list of update counts"),
         ("oes.resume=maybe", "oes.resume must be"),
         ("oes.resume_optimizer=maybe", "oes.resume_optimizer must be true or false"),
@@ -290,6 +291,29 @@ def test_step_lr_schedule_is_the_constant_run_resumed_at_the_lower_lr(tmp_path, 
     assert all(torch.equal(v, a2_actor[k]) for k, v in at_two.state_dict().items())
     final = FlowMatchingActor.load_checkpoint(tmp_path / "one" / "oes_actor.pt")
     assert not all(torch.equal(v, final.state_dict()[k]) for k, v in at_two.state_dict().items())
+
+
+def test_keep_best_saves_the_policy_with_the_highest_online_success(tmp_path, sft_cache):
+    from torchrl_oes.modules import FlowMatchingActor
+    from torchrl_oes.online_es import BEST_ACTOR_FILE
+
+    run = tmp_path / "run"
+    summary = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.keep_best=true", "oes.actor_checkpoints=[1,2]",
+                                 "oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
+                                 "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
+                                 "oes.step_check.z=null", cache=sft_cache), run_dir=run)
+    # row u of train_stats was computed from the Omega the policy after u - 1 updates filled
+    rates = [r["judged_successes"] / r["judged_episodes"] for r in summary["train_stats"]]
+    best = summary["best"]
+    assert best["online_success"] == pytest.approx(max(rates)) and best["update"] == rates.index(max(rates))
+    assert best["checkpoint"] == str(run / BEST_ACTOR_FILE)
+    saved = FlowMatchingActor.load_checkpoint(run / BEST_ACTOR_FILE)
+    assert saved.checkpoint_extra["oes_updates"] == best["update"]
+    assert saved.checkpoint_extra["best"]["judged_episodes"] == best["judged_episodes"]
+    same = run / f"oes_actor_{best['update']}.pt" if best["update"] else Path(summary["sft_checkpoint"])
+    expected = torch.load(same, weights_only=False)["state_dict"]
+    assert all(torch.equal(v, expected[k]) for k, v in saved.state_dict().items())
+    assert "best online success" in summary["table"]
 
 
 def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_path, sft_cache, monkeypatch):

@@ -24,11 +24,14 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
-__all__ = ["STATE_FILE", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
+__all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
 #: the training state :func:`run_online_es` writes to its run dir after every
 #: ``oes.checkpoint_every`` updates, and reads back with ``oes.resume``
 STATE_FILE = "oes_state.pt"
+#: ``oes.keep_best``: the policy with the highest online success of the run (the SFT baseline
+#: included), judged on the Omega it filled
+BEST_ACTOR_FILE = "oes_actor_best.pt"
 STATE_FORMAT = 1
 
 # what a resumed run may change: how long it runs, how many envs collect, how it is evaluated
@@ -37,7 +40,7 @@ STATE_FORMAT = 1
 # must match.
 _FREE_ON_RESUME = (
     "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer", "oes.lr",
-    "oes.actor_checkpoints",
+    "oes.actor_checkpoints", "oes.keep_best",
     "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "eval.clip_actions", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
@@ -99,6 +102,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {oes.lr_schedule!r}.")
     if not float(oes.lr) > 0:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
+    if not isinstance(oes.get("keep_best", False), bool):
+        raise ValueError(f"oes.keep_best must be true or false, got {oes.get('keep_best')!r}.")
     saves = oes.get("actor_checkpoints") or []
     if not (isinstance(saves, (list, ListConfig))
             and all(isinstance(u, int) and not isinstance(u, bool) and u >= 1 for u in saves)):
@@ -707,7 +712,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     offsets, resumed = {"train_s": 0.0, "eval_s": 0.0, "total_s": 0.0}, []
     stats: list[dict] = []
     rejections: list[dict] = []  # oes.step_check: the steps it rejected (not in stats: no update)
+    best = None  # oes.keep_best: the judged point with the highest online success so far
     if state is not None:
+        best = state.get("best")
         c = state["counters"]
         updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
         env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
@@ -734,17 +741,19 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     every_save = int(oes.get("checkpoint_every", 1))
     saved_config, saved_key = OmegaConf.to_container(cfg, resolve=True), cache_key(cfg.sft)
 
-    def save_actor(path: Path) -> None:
-        """The adapted policy as a loadable checkpoint (``oes_actor.pt``; ``oes.actor_checkpoints``)."""
+    def save_actor(path: Path, **extra) -> None:
+        """The adapted policy as a loadable checkpoint (``oes_actor.pt``; ``oes.actor_checkpoints``,
+        ``oes.keep_best``)."""
         actor.save_checkpoint(path, extra={
             **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
             "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
-            "sft_checkpoint": str(sft_path),
+            "sft_checkpoint": str(sft_path), **extra,
         })
 
     # oes.actor_checkpoints: update counts after which the policy is also saved on its own
     # (run_dir/oes_actor_{N}.pt), to evaluate points of the run afterwards
     actor_checkpoints = {int(u) for u in (oes.get("actor_checkpoints") or [])}
+    keep_best = bool(oes.get("keep_best", False))
 
     def save_state(train_s: float | None = None) -> None:
         """The training state after ``updates`` updates, for ``oes.resume`` (atomic write)."""
@@ -771,7 +780,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             "time": {"train_s": train_clock() if train_s is None else train_s,
                      "eval_s": offsets["eval_s"] + eval_time,
                      "total_s": offsets["total_s"] + time.perf_counter() - t_start},
-            "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes,
+            "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes, "best": best,
         }, state_path)
 
     if ev.every and state is None:
@@ -817,6 +826,11 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 # the episodes finished since the last Omega: the current policy's online success
                 n_new, s_new = episodes_run - judged[0], successes_run - judged[1]
                 judged = (episodes_run, successes_run)
+                if keep_best and n_new > 0 and (best is None or s_new / n_new > best["online_success"]):
+                    # the policy that filled this Omega (before any step or backtrack) is the best so far
+                    best = {"update": updates, "online_success": s_new / n_new, "judged_episodes": n_new,
+                            "judged_successes": s_new, "step_scale": None if step_check is None else step_check.scale}
+                    save_actor(run_dir / BEST_ACTOR_FILE, best=best)
                 if step_check is not None:
                     judged_scale = step_check.scale  # where the judged parameters sit on the step
                     verdict = step_check.judge(s_new, max(n_new, 1))
@@ -938,6 +952,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             down = sum(r["adapted_rate"] < r["baseline_rate"] for r in per_scene)
             lines.append(f"per scene ({len(per_scene)} scenes, see per_scene.png): adapted above "
                          f"the baseline on {up}, below on {down}, equal on {len(per_scene) - up - down}")
+    if best is not None:
+        lines.append(f"best online success {best['online_success']:.3f} ({best['judged_successes']} / "
+                     f"{best['judged_episodes']} perturbed episodes) after {best['update']} updates: "
+                     f"{run_dir / BEST_ACTOR_FILE}")
     table = "\n".join(lines)
     plot = None
     if curve:
@@ -957,6 +975,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
         "state": str(state_path) if state_path.is_file() else None, "resumed": resumed,
         "optimizer_resets": optimizer_resets, "lr_changes": lr_changes,
+        "best": None if best is None else {**best, "checkpoint": str(run_dir / BEST_ACTOR_FILE)},
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
     return summary

@@ -97,6 +97,10 @@ oes:
                                # coin flips at the running success rate (same S:F mix, no signal)
   actor_checkpoints: []        # update counts after which the policy is also saved as run_dir/oes_actor_{N}.pt
                                # (the oes_actor.pt format: torchrl_oes.evaluation --checkpoint reads it), e.g. [4,8]
+  keep_best: false             # also keep the policy with the highest online success (its Omega's perturbed
+                               # episodes; the SFT policy included) as run_dir/oes_actor_best.pt; the last
+                               # policy is judged only with oes.step_check.final=true. Selected on the same
+                               # episodes that rank it: evaluate it afresh
   checkpoint_every: 1          # save the training state (policy, optimizer, sigma schedule, RNGs, curve)
                                # to run_dir/oes_state.pt every this many updates; 0 = never
   resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
