@@ -154,6 +154,14 @@ RESUME_RUN = (
 )
 
 
+# one-trajectory Omegas, no evaluation, logging or step check: the quickest run that updates
+QUIET_RUN = (
+    "oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
+    "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
+    "oes.step_check.z=null",
+)
+
+
 def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache):
     from torchrl_oes.online_es import STATE_FILE
     from torchrl_oes.transforms import LinearSigma
@@ -208,9 +216,7 @@ def test_resume_can_restart_the_optimizer_moments_and_change_the_lr(tmp_path, sf
     from torchrl_oes import online_es
     from torchrl_oes.online_es import STATE_FILE
 
-    args = ("oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
-            "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
-            "oes.step_check.z=null")
+    args = QUIET_RUN
     kept, reset = tmp_path / "kept", tmp_path / "reset"
     run_online_es(_cfg(tmp_path, "oes.num_updates=2", *args, cache=sft_cache), run_dir=kept)
     reset.mkdir()
@@ -253,9 +259,7 @@ def test_step_lr_schedule_is_the_constant_run_resumed_at_the_lower_lr(tmp_path, 
     from torchrl_oes import online_es
     from torchrl_oes.online_es import STATE_FILE
 
-    args = ("oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
-            "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
-            "oes.step_check.z=null")
+    args = QUIET_RUN
     step_args = ("oes.lr_schedule=step", "oes.lr_milestones=[2]", "oes.lr_gamma=0.3", *args)
     step, chained = tmp_path / "step", tmp_path / "chained"
     a2 = run_online_es(_cfg(tmp_path, "oes.num_updates=2", *step_args, cache=sft_cache), run_dir=step)
@@ -299,9 +303,7 @@ def test_keep_best_saves_the_policy_with_the_highest_online_success(tmp_path, sf
 
     run = tmp_path / "run"
     summary = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.keep_best=true", "oes.actor_checkpoints=[1,2]",
-                                 "oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
-                                 "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
-                                 "oes.step_check.z=null", cache=sft_cache), run_dir=run)
+                                 *QUIET_RUN, cache=sft_cache), run_dir=run)
     # row u of train_stats was computed from the Omega the policy after u - 1 updates filled
     rates = [r["judged_successes"] / r["judged_episodes"] for r in summary["train_stats"]]
     best = summary["best"]
@@ -591,9 +593,7 @@ def test_failure_rate_lr_scales_with_the_failures_left():
 def test_failure_rate_schedule_is_applied_and_survives_resume(tmp_path, sft_cache):
     from torchrl_oes.online_es import failure_rate_lr
 
-    args = ("oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
-            "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
-            "oes.lr_schedule=failure_rate", "oes.step_check.z=null")
+    args = (*QUIET_RUN, "oes.lr_schedule=failure_rate")
     run = tmp_path / "run"
     first = run_online_es(_cfg(tmp_path, "oes.num_updates=2", *args, cache=sft_cache), run_dir=run)
     resumed = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", *args, cache=sft_cache),

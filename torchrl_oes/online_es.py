@@ -70,6 +70,12 @@ ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null", *UNCLIPPED_EVAL_OV
 LR_SCHEDULES = ("constant", "cosine", "failure_rate", "step")  # oes.lr_schedule
 
 
+def _update_counts(value) -> bool:
+    """Whether ``value`` is a list of update counts (ints >= 1): oes.actor_checkpoints, oes.lr_milestones."""
+    return isinstance(value, (list, ListConfig)) and all(
+        isinstance(u, int) and not isinstance(u, bool) and u >= 1 for u in value)
+
+
 def validate_oes_config(cfg: DictConfig) -> None:
     """Checks the `oes` / `env` / `eval` sections; one clear error before any work starts."""
     oes = cfg.oes
@@ -104,14 +110,11 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
     if not isinstance(oes.get("keep_best", False), bool):
         raise ValueError(f"oes.keep_best must be true or false, got {oes.get('keep_best')!r}.")
-    saves = oes.get("actor_checkpoints") or []
-    if not (isinstance(saves, (list, ListConfig))
-            and all(isinstance(u, int) and not isinstance(u, bool) and u >= 1 for u in saves)):
+    if not _update_counts(oes.get("actor_checkpoints") or []):
         raise ValueError(f"oes.actor_checkpoints must be a list of update counts >= 1, got {oes.get('actor_checkpoints')!r}.")
     if oes.get("lr_schedule", "constant") == "step":
-        milestones = list(oes.get("lr_milestones") or [])
-        if not milestones or not all(isinstance(m, int) and not isinstance(m, bool) and m >= 1 for m in milestones) \
-                or milestones != sorted(set(milestones)):
+        milestones = oes.get("lr_milestones") or []
+        if not milestones or not _update_counts(milestones) or list(milestones) != sorted(set(milestones)):
             raise ValueError("oes.lr_schedule=step needs oes.lr_milestones, increasing update counts >= 1 "
                              f"after which the lr is multiplied by oes.lr_gamma, got {oes.get('lr_milestones')!r}.")
         if not 0 < float(oes.get("lr_gamma", 0.3)) <= 1:
