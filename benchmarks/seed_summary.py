@@ -7,7 +7,14 @@ optionally, a fresh evaluation of each run's final checkpoint (``python -m
 torchrl_oes.evaluation ... --json``). Prints a markdown table (success_once with its 95% Wilson
 interval at every update where all runs that got that far were evaluated on at least
 ``--min-episodes`` episodes, the fresh evaluation last), then per update how many runs were at or
-above ``--target``; ``--plot`` draws success vs updates, one line per run.
+above ``--target``; ``--plot`` draws success vs updates, one line per run, the fresh evaluations as
+open squares.
+
+``--online`` reads the training's own outcomes instead of the curve: the online (perturbed)
+success of the Omega each accepted policy filled (``train_stats`` row u + 1 is the Omega of the
+policy after u updates; the last policy's is ``final_check``, with ``oes.step_check.final=true``),
+and names each run's ``oes.keep_best`` policy — how well the free online rate ranks checkpoints
+against their fresh evaluation.
 
     python benchmarks/seed_summary.py s0=RUN0/summary.json s1=RUN1/summary.json \\
         --fresh s0=FRESH0.json s1@8=FRESH1_AT8.json --target 0.95 --plot seeds.png
@@ -45,6 +52,21 @@ def curve_points(summary: dict, min_episodes: int) -> dict[int, tuple[int, int]]
     return points
 
 
+def online_points(summary: dict, min_episodes: int) -> dict[int, tuple[int, int]]:
+    """update -> (successes, episodes) online: the perturbed episodes of the Omega that the
+    accepted policy after that many updates filled (update 0: the SFT policy)."""
+    if "train_stats" not in summary:
+        raise ValueError("not an Online-ES recipe summary (no 'train_stats'): pass RUN/summary.json")
+    points = {}
+    for row in summary["train_stats"]:
+        if "judged_episodes" in row and int(row["judged_episodes"]) >= min_episodes:
+            points[int(row["update"]) - 1] = (int(row["judged_successes"]), int(row["judged_episodes"]))
+    last = summary.get("final_check")
+    if last and int(last["judged_episodes"]) >= min_episodes:
+        points[int(last["after_update"])] = (int(last["judged_successes"]), int(last["judged_episodes"]))
+    return points
+
+
 def _cell(k: int, n: int) -> str:
     lo, hi = wilson_interval(k, n)
     return f"{k / n:.3f} [{lo:.3f}, {hi:.3f}]"
@@ -61,18 +83,26 @@ def main(argv=None) -> None:
     parser.add_argument("--min-episodes", type=int, default=200,
                         help="curve points evaluated on fewer episodes are left out")
     parser.add_argument("--plot", default=None, help="write success vs updates as a PNG")
+    parser.add_argument("--online", action="store_true",
+                        help="the online (perturbed) success of each accepted policy's Omega instead of "
+                             "the evaluation curve, and each run's oes.keep_best policy")
     args = parser.parse_args(argv)
     if not 0 < args.target <= 1:
         parser.error(f"--target must be in (0, 1], got {args.target}")
     runs = _pairs(args.runs, "runs", parser)
-    points, baseline, last = {}, None, {}
+    points, baseline, last, best = {}, None, {}, {}
     for name, path in runs.items():
         with open(path) as f:
             summary = json.load(f)
-        points[name] = curve_points(summary, args.min_episodes)
+        if args.online:
+            points[name] = online_points(summary, args.min_episodes)
+            if summary.get("best"):
+                best[name] = int(summary["best"]["update"])
+        else:
+            points[name] = curve_points(summary, args.min_episodes)
         last[name] = int(summary.get("updates", max(points[name], default=0)))
         base = summary.get("final", {}).get("baseline")
-        if base is not None and baseline is None:
+        if base is not None and baseline is None and not args.online:
             baseline = (int(base["num_success_once"]), int(base["num_episodes"]))
     fresh: dict[str, dict[int | None, tuple[int, int]]] = {}  # run -> updates -> (k, n)
     items = _pairs(args.fresh, "--fresh", parser)
@@ -91,8 +121,12 @@ def main(argv=None) -> None:
     updates = sorted({u for p in points.values() for u in p})
     fresh_updates = sorted({u for name, d in fresh.items() for u in d if u is not None})
     fresh_n = sorted({n for d in fresh.values() for _, n in d.values()})
-    head = ["run"] + [f"after {u} (n = {sorted({p[u][1] for p in points.values() if u in p})[0]})"
-                      for u in updates]
+    def n_range(u):
+        ns = sorted({p[u][1] for p in points.values() if u in p})
+        return str(ns[0]) if len(ns) == 1 else f"{ns[0]}–{ns[-1]}"
+
+    kind = "online after" if args.online else "after"
+    head = ["run"] + [f"{kind} {u} (n = {n_range(u)})" for u in updates]
     head += [f"fresh eval after {u} (n = {'/'.join(map(str, fresh_n))})" for u in fresh_updates]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     if baseline is not None:  # the frozen SFT policy, the same at every point (same eval seed)
@@ -109,12 +143,18 @@ def main(argv=None) -> None:
     for u in updates:
         got = [name for name in runs if u in points[name]]
         hit = [name for name in got if points[name][u][0] / points[name][u][1] >= args.target]
-        print(f"after {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} ({', '.join(hit) or 'none'})")
+        print(f"{kind} {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} ({', '.join(hit) or 'none'})")
     for u in fresh_updates:
         got = [name for name in runs if u in fresh.get(name, {})]
         hit = [name for name in got if fresh[name][u][0] / fresh[name][u][1] >= args.target]
         print(f"fresh evaluation after {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} "
               f"({', '.join(hit) or 'none'})")
+    for name, u in best.items():
+        k, n = points[name].get(u, (None, None))
+        online = f"online {_cell(k, n)}" if k is not None else "online rate below --min-episodes"
+        got = fresh.get(name, {}).get(u)
+        print(f"{name}: oes.keep_best kept the policy after {u} updates ({online}"
+              + (f"; fresh {_cell(*got)})" if got else ")"))
     if args.plot:
         import matplotlib
 
@@ -130,15 +170,24 @@ def main(argv=None) -> None:
             ks = [line[u] for u in us]
             rate = [k / n for k, n in ks]
             ci = [wilson_interval(k, n) for k, n in ks]
-            ax.errorbar(us, rate, yerr=[[r - lo for r, (lo, _) in zip(rate, ci)],
-                                        [hi - r for r, (_, hi) in zip(rate, ci)]],
-                        marker="o", capsize=3, label=name)
+            bars = ax.errorbar(us, rate, yerr=[[r - lo for r, (lo, _) in zip(rate, ci)],
+                                               [hi - r for r, (_, hi) in zip(rate, ci)]],
+                               marker="o", capsize=3, label=name)
+            color = bars.lines[0].get_color()
+            got = {u: kn for u, kn in fresh.get(name, {}).items() if u is not None}
+            if got:
+                fu = sorted(got)
+                ax.plot(fu, [got[u][0] / got[u][1] for u in fu], "s", mfc="none", ms=9, color=color)
+            if name in best and best[name] in line:
+                k, n = line[best[name]]
+                ax.plot([best[name]], [k / n], "*", ms=14, color=color)
         if baseline is not None:
             ax.axhline(baseline[0] / baseline[1], color="gray", ls=":", label="SFT baseline")
         ax.axhline(args.target, color="k", ls="--", lw=0.8, label=f"target {args.target}")
         ax.set_xlabel("Online-ES updates")
-        ax.set_ylabel("success_once (95% Wilson CI)")
-        ax.set_title(f"training seeds (points with n >= {args.min_episodes})")
+        ax.set_ylabel(("online (perturbed) success" if args.online else "success_once") + " (95% Wilson CI)")
+        ax.set_title(f"training seeds (points with n >= {args.min_episodes}; squares: fresh evaluation"
+                     + ("; stars: oes.keep_best)" if best else ")"), fontsize=9)
         ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)

@@ -53,3 +53,29 @@ def test_bad_arguments_are_named(tmp_path):
     (tmp_path / "x.json").write_text(json.dumps({"num_episodes": 3}))
     with pytest.raises(ValueError, match="not an Online-ES recipe summary"):
         mod.main([f"x={tmp_path / 'x.json'}"])
+
+
+def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(tmp_path, capsys):
+    mod = _module()
+    # train_stats row u + 1 judged the policy after u updates; the last one is final_check's
+    stats = [{"update": 1, "judged_episodes": 500, "judged_successes": 300},
+             {"update": 2, "judged_episodes": 420, "judged_successes": 399},
+             {"update": 3, "judged_episodes": 100, "judged_successes": 99}]  # below --min-episodes
+    summary = {"train_stats": stats, "updates": 3, "best": {"update": 1},
+               "final_check": {"after_update": 3, "judged_episodes": 410, "judged_successes": 380}}
+    (tmp_path / "a.json").write_text(json.dumps(summary))
+    fresh = tmp_path / "f1.json"
+    fresh.write_text(json.dumps(_res(960, 1000)))
+    mod.main([f"a={tmp_path / 'a.json'}", "--online", "--fresh", f"a@1={fresh}",
+              "--plot", str(tmp_path / "p.png")])
+    out = capsys.readouterr().out
+    assert "online after 0 (n = 500)" in out and "online after 1 (n = 420)" in out
+    assert "online after 2" not in out  # its Omega's 100 episodes are below --min-episodes
+    assert "| a | 0.600 [" in out and "0.950 [" in out and "0.927 [" in out  # 300/500, 399/420, 380/410
+    assert "online after 1 updates: 1 of 1 runs at or above 0.95 (a)" in out
+    assert "a: oes.keep_best kept the policy after 1 updates (online 0.950 [" in out
+    assert "fresh 0.960 [" in out
+    assert (tmp_path / "p.png").stat().st_size > 0
+    (tmp_path / "c.json").write_text(json.dumps({"curve": []}))
+    with pytest.raises(ValueError, match="no 'train_stats'"):
+        mod.main([f"c={tmp_path / 'c.json'}", "--online"])
