@@ -76,8 +76,9 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="NAME=PATH of a recipe summary.json")
     parser.add_argument("--fresh", nargs="*", default=[],
-                        help="NAME=PATH (or NAME@UPDATES=PATH) of a fresh evaluation JSON of that run's "
-                             "final checkpoint (of its checkpoint after UPDATES updates)")
+                        help="NAME=PATH (or NAME@UPDATES=PATH, NAME@best=PATH) of a fresh evaluation JSON of "
+                             "that run's final checkpoint (of its checkpoint after UPDATES updates, of the "
+                             "policy its oes.keep_best kept)")
     parser.add_argument("--fresh-baseline", default=None, help="the SFT baseline's fresh evaluation JSON")
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--min-episodes", type=int, default=200,
@@ -94,10 +95,10 @@ def main(argv=None) -> None:
     for name, path in runs.items():
         with open(path) as f:
             summary = json.load(f)
+        if summary.get("best"):
+            best[name] = int(summary["best"]["update"])
         if args.online:
             points[name] = online_points(summary, args.min_episodes)
-            if summary.get("best"):
-                best[name] = int(summary["best"]["update"])
         else:
             points[name] = curve_points(summary, args.min_episodes)
         last[name] = int(summary.get("updates", max(points[name], default=0)))
@@ -112,8 +113,12 @@ def main(argv=None) -> None:
         name, at, upd = key.partition("@")
         if name != "SFT baseline" and name not in runs:
             parser.error(f"--fresh names a run that is not given: {name!r}")
+        if at and upd == "best":
+            if name not in best:
+                parser.error(f"--fresh {key!r}: run {name!r} kept no best policy (no 'best' in its summary)")
+            upd = str(best[name])
         if at and not upd.isdigit():
-            parser.error(f"--fresh {key!r}: expected NAME@UPDATES with an integer")
+            parser.error(f"--fresh {key!r}: expected NAME@UPDATES with an integer, or NAME@best")
         with open(path) as f:
             res = json.load(f)
         u = None if name == "SFT baseline" else (int(upd) if at else last[name])
@@ -149,12 +154,19 @@ def main(argv=None) -> None:
         hit = [name for name in got if fresh[name][u][0] / fresh[name][u][1] >= args.target]
         print(f"fresh evaluation after {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} "
               f"({', '.join(hit) or 'none'})")
+    judged = {}
     for name, u in best.items():
         k, n = points[name].get(u, (None, None))
-        online = f"online {_cell(k, n)}" if k is not None else "online rate below --min-episodes"
+        here = ("online " if args.online else "") + (_cell(k, n) if k is not None else "no point")
         got = fresh.get(name, {}).get(u)
-        print(f"{name}: oes.keep_best kept the policy after {u} updates ({online}"
+        if got:
+            judged[name] = got[0] / got[1] >= args.target
+        print(f"{name}: oes.keep_best kept the policy after {u} updates ({here}"
               + (f"; fresh {_cell(*got)})" if got else ")"))
+    if judged:
+        hit = [name for name, ok in judged.items() if ok]
+        print(f"fresh evaluation of the oes.keep_best policy: {len(hit)} of {len(judged)} runs at or above "
+              f"{args.target} ({', '.join(hit) or 'none'})")
     if args.plot:
         import matplotlib
 

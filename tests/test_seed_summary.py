@@ -50,6 +50,8 @@ def test_bad_arguments_are_named(tmp_path):
         mod.main([f"a={a}", "--fresh", f"z={a}"])  # fresh for a run that is not given
     with pytest.raises(SystemExit):
         mod.main([f"a={a}", "--fresh", f"a@x={a}"])  # not an update count
+    with pytest.raises(SystemExit):
+        mod.main([f"a={a}", "--fresh", f"a@best={a}"])  # a kept no best policy
     (tmp_path / "x.json").write_text(json.dumps({"num_episodes": 3}))
     with pytest.raises(ValueError, match="not an Online-ES recipe summary"):
         mod.main([f"x={tmp_path / 'x.json'}"])
@@ -66,7 +68,7 @@ def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(t
     (tmp_path / "a.json").write_text(json.dumps(summary))
     fresh = tmp_path / "f1.json"
     fresh.write_text(json.dumps(_res(960, 1000)))
-    mod.main([f"a={tmp_path / 'a.json'}", "--online", "--fresh", f"a@1={fresh}",
+    mod.main([f"a={tmp_path / 'a.json'}", "--online", "--fresh", f"a@best={fresh}",
               "--plot", str(tmp_path / "p.png")])
     out = capsys.readouterr().out
     assert "online after 0 (n = 500)" in out and "online after 1 (n = 420)" in out
@@ -74,7 +76,8 @@ def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(t
     assert "| a | 0.600 [" in out and "0.950 [" in out and "0.927 [" in out  # 300/500, 399/420, 380/410
     assert "online after 1 updates: 1 of 1 runs at or above 0.95 (a)" in out
     assert "a: oes.keep_best kept the policy after 1 updates (online 0.950 [" in out
-    assert "fresh 0.960 [" in out
+    assert "fresh 0.960 [" in out and "fresh eval after 1 (n = 1000)" in out  # a@best is a@1
+    assert "fresh evaluation of the oes.keep_best policy: 1 of 1 runs at or above 0.95 (a)" in out
     assert (tmp_path / "p.png").stat().st_size > 0
     (tmp_path / "c.json").write_text(json.dumps({"curve": []}))
     with pytest.raises(ValueError, match="no 'train_stats'"):
