@@ -122,7 +122,11 @@ def main(argv=None) -> None:
         with open(path) as f:
             res = json.load(f)
         u = None if name == "SFT baseline" else (int(upd) if at else last[name])
-        fresh.setdefault(name, {})[u] = (int(res["num_success_once"]), int(res["num_episodes"]))
+        got = (int(res["num_success_once"]), int(res["num_episodes"]))
+        if fresh.get(name, {}).get(u, got) != got:  # e.g. NAME@best and NAME@12 naming one update
+            parser.error(f"--fresh {key!r}: run {name!r} after {u} updates already has a different "
+                         f"evaluation ({fresh[name][u][0]} / {fresh[name][u][1]}, this one {got[0]} / {got[1]})")
+        fresh.setdefault(name, {})[u] = got
     updates = sorted({u for p in points.values() for u in p})
     fresh_updates = sorted({u for name, d in fresh.items() for u in d if u is not None})
     fresh_n = sorted({n for d in fresh.values() for _, n in d.values()})

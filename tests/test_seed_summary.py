@@ -80,5 +80,10 @@ def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(t
     assert "fresh evaluation of the oes.keep_best policy: 1 of 1 runs at or above 0.95 (a)" in out
     assert (tmp_path / "p.png").stat().st_size > 0
     (tmp_path / "c.json").write_text(json.dumps({"curve": []}))
+    other = tmp_path / "f2.json"
+    other.write_text(json.dumps(_res(900, 1000)))
+    mod.main([f"a={tmp_path / 'a.json'}", "--online", "--fresh", f"a@best={fresh}", f"a@1={fresh}"])  # the same
+    with pytest.raises(SystemExit):  # a@best is update 1: two different evaluations of one policy
+        mod.main([f"a={tmp_path / 'a.json'}", "--online", "--fresh", f"a@best={fresh}", f"a@1={other}"])
     with pytest.raises(ValueError, match="no 'train_stats'"):
         mod.main([f"c={tmp_path / 'c.json'}", "--online"])
