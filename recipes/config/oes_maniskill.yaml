@@ -4,6 +4,11 @@
 #   python recipes/oes_maniskill.py run_dir=R oes.resume=true oes.num_updates=12  # 8 more updates on run R:
 #                                                       # fresh-seed >= 0.95: 3 of 8 training seeds as trained,
 #                                                       # 6 of 8 unclipped (README)
+#   python recipes/oes_maniskill.py oes.num_updates=20 oes.lr_schedule=step 'oes.lr_milestones=[12]' \
+#       oes.keep_best=true oes.step_check.final=true     # 20 updates, 1e-4 then 3e-5, the best policy kept:
+#                                                       # R/oes_actor_best.pt >= 0.95 afresh on 5 of 6 seeds
+#                                                       # (35-46 min a run on one core, its evaluations off:
+#                                                       # docs/results/keep_best/command.txt)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
 #       eval.every=0 env.parallel=false oes.step_check.z=null eval.clip_actions=false  # the pool at Adam 1e-4
@@ -100,7 +105,9 @@ oes:
   keep_best: false             # also keep the policy with the highest online success (its Omega's perturbed
                                # episodes; the SFT policy included) as run_dir/oes_actor_best.pt; the last
                                # policy is judged only with oes.step_check.final=true. Selected on the same
-                               # episodes that rank it: evaluate it afresh
+                               # episodes that rank it: evaluate it afresh. 20 updates, 1e-4 then 3e-5
+                               # (oes.lr_schedule=step): kept policies >= 0.95 afresh on 5 of 6 seeds,
+                               # last checkpoints on 4 of the same 6 (README, "oes.keep_best on four more seeds")
   checkpoint_every: 1          # save the training state (policy, optimizer, sigma schedule, RNGs, curve)
                                # to run_dir/oes_state.pt every this many updates; 0 = never
   resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
