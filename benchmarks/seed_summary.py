@@ -18,6 +18,8 @@ against their fresh evaluation.
 
     python benchmarks/seed_summary.py s0=RUN0/summary.json s1=RUN1/summary.json \\
         --fresh s0=FRESH0.json s1@8=FRESH1_AT8.json --target 0.95 --plot seeds.png
+    python benchmarks/seed_summary.py --online s0=RUN0/summary.json --fresh s0@best=FRESH0_BEST.json \
+        s0=FRESH0.json --plot online.png
 """
 from __future__ import annotations
 
@@ -130,6 +132,7 @@ def main(argv=None) -> None:
     updates = sorted({u for p in points.values() for u in p})
     fresh_updates = sorted({u for name, d in fresh.items() for u in d if u is not None})
     fresh_n = sorted({n for d in fresh.values() for _, n in d.values()})
+
     def n_range(u):
         ns = sorted({p[u][1] for p in points.values() if u in p})
         return str(ns[0]) if len(ns) == 1 else f"{ns[0]}–{ns[-1]}"
