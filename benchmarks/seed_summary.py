@@ -18,7 +18,7 @@ against their fresh evaluation.
 
     python benchmarks/seed_summary.py s0=RUN0/summary.json s1=RUN1/summary.json \\
         --fresh s0=FRESH0.json s1@8=FRESH1_AT8.json --target 0.95 --plot seeds.png
-    python benchmarks/seed_summary.py --online s0=RUN0/summary.json --fresh s0@best=FRESH0_BEST.json \
+    python benchmarks/seed_summary.py --online s0=RUN0/summary.json --fresh s0@best=FRESH0_BEST.json \\
         s0=FRESH0.json --plot online.png
 """
 from __future__ import annotations
