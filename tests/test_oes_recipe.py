@@ -76,6 +76,9 @@ def test_default_config_composes_with_the_sft_section():
         ("oes.lr_schedule=step", "oes.lr_schedule=step needs oes.lr_milestones"),
         ("oes.lr_schedule=step oes.lr_milestones=[12,4]", "oes.lr_schedule=step needs oes.lr_milestones"),
         ("oes.lr_schedule=step oes.lr_milestones=[12] oes.lr_gamma=0", "oes.lr_gamma must be in"),
+        ("oes.lr_schedule=plateau oes.lr_gamma=1.5", "oes.lr_gamma must be in"),
+        ("oes.lr_schedule=plateau oes.lr_patience=0", "oes.lr_patience must be an int >= 1"),
+        ("oes.lr_schedule=plateau oes.lr_restore_best=maybe", "oes.lr_restore_best must be true or false"),
         ("oes.actor_checkpoints=4", "oes.actor_checkpoints must be a list of update counts"),
         ("oes.keep_best=maybe", "oes.keep_best must be true or false"),
         ("oes.actor_checkpoints=[0]", "oes.actor_checkpoints must be a list of update counts"),
@@ -316,6 +319,46 @@ def test_keep_best_saves_the_policy_with_the_highest_online_success(tmp_path, sf
     expected = torch.load(same, weights_only=False)["state_dict"]
     assert all(torch.equal(v, expected[k]) for k, v in saved.state_dict().items())
     assert "best online success" in summary["table"]
+
+
+def test_plateau_restarts_from_the_best_policy_at_a_lower_lr(tmp_path, sft_cache, monkeypatch):
+    from torchrl_oes import online_es
+    from torchrl_oes.modules import FlowMatchingActor
+
+    observed = []  # the real (successes, episodes) of every judged policy
+    observe = online_es.PlateauRestart.observe
+
+    def scripted(self, successes, episodes, update=None):
+        # the SFT policy scores best (a perfect Omega), every policy after it worse: with
+        # patience 2 the second stalled one (after 2 updates) triggers the restart
+        observed.append((successes, episodes))
+        return observe(self, *((episodes, episodes) if len(observed) == 1 else (0, episodes)), update=update)
+
+    monkeypatch.setattr(online_es.PlateauRestart, "observe", scripted)
+    run = tmp_path / "run"
+    summary = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.lr_schedule=plateau", "oes.lr_patience=2",
+                                 "oes.lr=1e-5", "oes.lr_gamma=0.5", "oes.actor_checkpoints=[2]", "oes.checkpoint_every=1",
+                                 *QUIET_RUN, cache=sft_cache), run_dir=run)
+    assert summary["updates"] == 3 and len(observed) == 4  # 3 updates + the restart's Omega
+    assert [r["lr"] for r in summary["train_stats"]] == pytest.approx([1e-5, 1e-5, 5e-6])
+    restart = summary["lr_restarts"]
+    assert [(r["after_update"], r["best_update"], r["restored"]) for r in restart] == [(2, 0, True)]
+    assert "lr 1e-05 -> 5e-06, back to the policy after 0" in summary["table"]
+    # the third update was taken from the SFT weights, not from the policy after 2 updates: one
+    # Adam step moves a weight by at most ~lr (1.01 lr at Adam's third step), here 5e-6
+    sft = torch.load(summary["sft_checkpoint"], weights_only=False)["state_dict"]
+    after2 = FlowMatchingActor.load_checkpoint(run / "oes_actor_2.pt").state_dict()
+    final = FlowMatchingActor.load_checkpoint(run / "oes_actor.pt").state_dict()
+
+    def moved(weights):
+        return max(float((v.float() - sft[k].float()).abs().max()) for k, v in weights.items())
+
+    assert moved(final) <= 5.1e-6 < moved(after2)
+    # each finished episode is judged at most once: the stalled policy's Omega was not used
+    judged = [r["judged_episodes"] for r in summary["train_stats"]]
+    assert sum(judged) + observed[2][1] <= summary["episodes"]
+    saved = torch.load(run / online_es.STATE_FILE, weights_only=False)
+    assert saved["plateau"]["best"] == (observed[0][1], observed[0][1]) and len(saved["plateau"]["restarts"]) == 1
 
 
 def test_step_check_backtracks_a_rejected_step_and_discards_its_episodes(tmp_path, sft_cache, monkeypatch):

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
-__all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
+__all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "PlateauRestart", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
 #: the training state :func:`run_online_es` writes to its run dir after every
 #: ``oes.checkpoint_every`` updates, and reads back with ``oes.resume``
@@ -48,7 +48,7 @@ _FREE_ON_RESUME = (
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
                    "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
-                   "oes.lr_milestones": [], "oes.lr_gamma": 0.3}
+                   "oes.lr_milestones": [], "oes.lr_gamma": 0.3, "oes.lr_patience": 3, "oes.lr_restore_best": True}
 
 
 # Every result measured before 2026-12-16 evaluated the chunks unclipped (only the simulator's
@@ -67,7 +67,7 @@ SMALL_OMEGA_OVERRIDES = (
 # The recipe's default from 2026-12-13 to 2026-12-14 (|Omega| = 400, Adam 1e-5, no step check):
 # the README's results measured with it name these overrides on top of today's default.
 ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null", *UNCLIPPED_EVAL_OVERRIDES)
-LR_SCHEDULES = ("constant", "cosine", "failure_rate", "step")  # oes.lr_schedule
+LR_SCHEDULES = ("constant", "cosine", "failure_rate", "step", "plateau")  # oes.lr_schedule
 
 
 def _update_counts(value) -> bool:
@@ -117,8 +117,16 @@ def validate_oes_config(cfg: DictConfig) -> None:
         if not milestones or not _update_counts(milestones) or list(milestones) != sorted(set(milestones)):
             raise ValueError("oes.lr_schedule=step needs oes.lr_milestones, increasing update counts >= 1 "
                              f"after which the lr is multiplied by oes.lr_gamma, got {oes.get('lr_milestones')!r}.")
+    if oes.get("lr_schedule", "constant") in ("step", "plateau"):
         if not 0 < float(oes.get("lr_gamma", 0.3)) <= 1:
             raise ValueError(f"oes.lr_gamma must be in (0, 1], got {oes.get('lr_gamma')!r}.")
+    if oes.get("lr_schedule", "constant") == "plateau":
+        patience, restore = oes.get("lr_patience", 3), oes.get("lr_restore_best", True)
+        if not (isinstance(patience, int) and not isinstance(patience, bool) and patience >= 1):
+            raise ValueError(f"oes.lr_patience must be an int >= 1 (judged policies without a new best "
+                             f"online success before oes.lr_schedule=plateau lowers the lr), got {patience!r}.")
+        if not isinstance(restore, bool):
+            raise ValueError(f"oes.lr_restore_best must be true or false, got {restore!r}.")
     if cfg.env.scenes.mode not in ("fixed", "pool", "random"):
         raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {cfg.env.scenes.mode!r}.")
     if int(cfg.env.num_envs) < 1 or (oes.mirrored and int(cfg.env.num_envs) % 2):
@@ -299,6 +307,15 @@ class SuccessStepCheck:
         for p, o, d in zip(self.params, self._origin, self._delta):
             p.copy_(o + self.scale * d)
 
+    @torch.no_grad()
+    def restart_at(self, successes: int, episodes: int) -> None:
+        """The parameters were moved elsewhere (e.g. :class:`PlateauRestart` restoring the best
+        policy): they are the new accepted point ``θ0``, measured at ``successes`` of ``episodes``;
+        no step is pending, so the next :meth:`judge` accepts (and re-measures) them."""
+        self._origin, self._delta = None, None
+        self._reference = (int(successes), int(episodes))
+        self.scale, self.retries = 1.0, 0
+
     def state_dict(self) -> dict:
         return {"origin": self._origin, "delta": self._delta, "reference": self._reference,
                 "scale": self.scale, "retries": self.retries, "num_rejected": self.num_rejected,
@@ -309,6 +326,99 @@ class SuccessStepCheck:
         self._reference = None if state["reference"] is None else tuple(int(v) for v in state["reference"])
         self.scale, self.retries = float(state["scale"]), int(state["retries"])
         self.num_rejected = int(state["num_rejected"])
+
+
+class PlateauRestart:
+    """``oes.lr_schedule=plateau``: a lower lr, from the best policy, once the online success stalls.
+
+    Every judged policy's online success (the perturbed episodes of the Omega it filled) is
+    compared with the best so far. After ``patience`` judged policies in a row that do not beat
+    it, the lr is multiplied by ``gamma`` and, with ``restore`` (default), the parameters are put
+    back at the best policy's weights: the run goes on from its best point with shorter steps
+    instead of drifting further from it. That is :class:`torch.optim.lr_scheduler.ReduceLROnPlateau`
+    (mode ``max``) plus the restore; the metric is the online success rate, and a step the
+    :class:`SuccessStepCheck` rejected counts as a judged policy too.
+
+    The step from a stalled run's best is the one a decaying schedule would take only later:
+    training seed 10 on 1e-4 then 3e-5 (``oes.lr_schedule=step``) peaked at 0.925 online after 4
+    updates and drifted to 0.80-0.88 over the next 16 (README, ``oes.keep_best`` on four more seeds).
+
+    Args:
+        params (iterable of tensors): the parameters the optimizer steps.
+        optim (torch.optim.Optimizer): its ``lr`` is lowered in place.
+        patience (int): judged policies without a new best before a restart, >= 1.
+        gamma (float): the lr factor of a restart, in (0, 1].
+        restore (bool): also move the parameters back to the best policy's.
+
+    Examples:
+        >>> plateau = PlateauRestart(actor.parameters(), optim, patience=3, gamma=0.3)
+        >>> if plateau.observe(successes, episodes):   # the parameters moved to the best policy
+        ...     sampler.discard_stored()                 # the Omega just filled is not theirs
+    """
+
+    def __init__(self, params, optim, *, patience: int = 3, gamma: float = 0.3, restore: bool = True) -> None:
+        self.params = [p for p in params]
+        if not self.params:
+            raise ValueError("PlateauRestart: no parameters.")
+        self.check_settings(patience=patience, gamma=gamma, restore=restore)
+        self.optim, self.patience, self.gamma, self.restore = optim, int(patience), float(gamma), bool(restore)
+        self.best: tuple[int, int] | None = None  # (successes, episodes) of the best judged policy
+        self._best_params: list[torch.Tensor] | None = None
+        self.best_update: int | None = None
+        self.wait = 0  # judged policies since the best one
+        self.restarts: list[dict] = []
+
+    @staticmethod
+    def check_settings(*, patience, gamma, restore, prefix: str = "PlateauRestart: ") -> None:
+        """One clear error for a bad setting (``prefix`` names where it came from)."""
+        if not (isinstance(patience, int) and not isinstance(patience, bool) and patience >= 1):
+            raise ValueError(f"{prefix}patience must be an int >= 1, got {patience!r}.")
+        if not 0 < float(gamma) <= 1:
+            raise ValueError(f"{prefix}gamma must be in (0, 1], got {gamma!r}.")
+        if not isinstance(restore, bool):
+            raise ValueError(f"{prefix}restore must be true or false, got {restore!r}.")
+
+    @torch.no_grad()
+    def observe(self, successes: int, episodes: int, update: int | None = None) -> bool:
+        """Records the current parameters' online success (``successes`` of ``episodes``).
+
+        Returns ``True`` when this was a restart that moved the parameters (``restore``): the
+        episodes just counted belong to a policy that is gone, so the caller must discard them
+        and measure the restored one. ``update``: the number of updates the policy has had, kept
+        to name the best one.
+        """
+        successes, episodes = int(successes), int(episodes)
+        if episodes < 1 or not 0 <= successes <= episodes:
+            raise ValueError(f"PlateauRestart.observe: {successes} successes of {episodes} episodes.")
+        if self.best is None or successes / episodes > self.best[0] / self.best[1]:
+            self.best, self.best_update, self.wait = (successes, episodes), update, 0
+            self._best_params = [p.detach().clone() for p in self.params]
+            return False
+        self.wait += 1
+        if self.wait < self.patience:
+            return False
+        self.wait = 0
+        lrs = [group["lr"] for group in self.optim.param_groups]
+        for group in self.optim.param_groups:
+            group["lr"] = group["lr"] * self.gamma
+        self.restarts.append({"after_update": update, "rate": successes / episodes,
+                              "best_update": self.best_update, "best_rate": self.best[0] / self.best[1],
+                              "lr_from": lrs[0], "lr_to": lrs[0] * self.gamma, "restored": self.restore})
+        if not self.restore:
+            return False
+        for p, b in zip(self.params, self._best_params):
+            p.copy_(b)
+        return True
+
+    def state_dict(self) -> dict:
+        return {"best": self.best, "best_params": self._best_params, "best_update": self.best_update,
+                "wait": self.wait, "restarts": list(self.restarts)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.best = None if state["best"] is None else tuple(int(v) for v in state["best"])
+        self._best_params = state["best_params"]
+        self.best_update, self.wait = state["best_update"], int(state["wait"])
+        self.restarts = list(state["restarts"])
 
 
 def _step_check_settings(oes: DictConfig) -> dict | None:
@@ -418,7 +528,7 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     if now.get("oes.lr_schedule") == "cosine" and old.get("oes.num_updates") != now.get("oes.num_updates"):
         problems.append(f"oes.num_updates: {old.get('oes.num_updates')} in the state, "
                         f"{now.get('oes.num_updates')} now (the cosine lr schedule spans oes.num_updates)")
-    if now.get("oes.lr_schedule") in ("cosine", "step") and old.get("oes.lr") != now.get("oes.lr"):
+    if now.get("oes.lr_schedule") in ("cosine", "step", "plateau") and old.get("oes.lr") != now.get("oes.lr"):
         problems.append(f"oes.lr: {old.get('oes.lr')} in the state, {now.get('oes.lr')} now "
                         f"(the {now.get('oes.lr_schedule')} lr schedule was laid out from oes.lr)")
     if cfg.get("base_checkpoint", None) is None and state["sft_cache_key"] != cache_key(cfg.sft):
@@ -640,6 +750,11 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
     check_settings = _step_check_settings(oes)
     step_check = None if check_settings is None else SuccessStepCheck(params, **check_settings)
+    # plateau: the lr times oes.lr_gamma, from the best policy's weights, after oes.lr_patience
+    # judged policies without a new best online success
+    plateau = None if lr_schedule != "plateau" else PlateauRestart(
+        params, optim, patience=int(oes.get("lr_patience", 3)), gamma=float(oes.get("lr_gamma", 0.3)),
+        restore=bool(oes.get("lr_restore_best", True)))
     optimizer_resets = [] if state is None else list(state.get("optimizer_resets", []))
     lr_changes = [] if state is None else list(state.get("lr_changes", []))
     if state is not None:
@@ -657,6 +772,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 optimizer_resets.append(int(state["updates"]))
         if step_check is not None and state.get("step_check") is not None:
             step_check.load_state_dict(state["step_check"])
+        if plateau is not None and state.get("plateau") is not None:
+            plateau.load_state_dict(state["plateau"])
         if scheduler is not None:
             scheduler.load_state_dict(state["scheduler"])
         failure_reference = state.get("failure_reference")
@@ -777,6 +894,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                          "judged_episodes": judged[0], "judged_successes": judged[1]},
             "sampler_version": sampler.policy_version,
             "step_check": None if step_check is None else step_check.state_dict(),
+            "plateau": None if plateau is None else plateau.state_dict(),
             "final_verdict": final_verdict,
             "stats": stats, "curve": curve, "rejections": rejections,
             "baseline_results": {str(n): r.to_dict() for n, r in baseline_results.items()},
@@ -834,6 +952,24 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     best = {"update": updates, "online_success": s_new / n_new, "judged_episodes": n_new,
                             "judged_successes": s_new, "step_scale": None if step_check is None else step_check.scale}
                     save_actor(run_dir / BEST_ACTOR_FILE, best=best)
+                if plateau is not None and n_new > 0:
+                    restarts_before = len(plateau.restarts)
+                    moved = plateau.observe(s_new, n_new, update=updates)
+                    if len(plateau.restarts) > restarts_before:
+                        restart = plateau.restarts[-1]
+                        log({"train/lr_restarts": len(plateau.restarts), "train/lr_now": restart["lr_to"]}, updates)
+                        bar.set_postfix({"lr": f"{restart['lr_to']:.2g}", "from_best": restart["best_update"]})
+                    if moved:
+                        # the online success stalled: the parameters are back at the best policy's
+                        # (lower lr); this Omega's episodes, and those still running, are not
+                        # theirs. The step check takes the best point as its accepted one.
+                        if step_check is not None:
+                            step_check.restart_at(*plateau.best)
+                        sampler.discard_stored()
+                        collector.update_policy_weights_()
+                        if every_save:
+                            save_state()
+                        continue
                 if step_check is not None:
                     judged_scale = step_check.scale  # where the judged parameters sit on the step
                     verdict = step_check.judge(s_new, max(n_new, 1))
@@ -959,6 +1095,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         lines.append(f"best online success {best['online_success']:.3f} ({best['judged_successes']} / "
                      f"{best['judged_episodes']} perturbed episodes) after {best['update']} updates: "
                      f"{run_dir / BEST_ACTOR_FILE}")
+    for r in [] if plateau is None else plateau.restarts:
+        lines.append(f"lr_schedule=plateau: online {r['rate']:.3f} after {r['after_update']} updates, best "
+                     f"{r['best_rate']:.3f} after {r['best_update']}: lr {r['lr_from']:.3g} -> {r['lr_to']:.3g}"
+                     + (f", back to the policy after {r['best_update']}" if r["restored"] else ""))
     table = "\n".join(lines)
     plot = None
     if curve:
@@ -978,6 +1118,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
         "state": str(state_path) if state_path.is_file() else None, "resumed": resumed,
         "optimizer_resets": optimizer_resets, "lr_changes": lr_changes,
+        "lr_restarts": None if plateau is None else plateau.restarts,
         "best": None if best is None else {**best, "checkpoint": str(run_dir / BEST_ACTOR_FILE)},
     }
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))

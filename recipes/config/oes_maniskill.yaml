@@ -82,9 +82,16 @@ oes:
                                # the episodes it is computed from, f_first the first Omega's; the step
                                # shrinks as the policy converges; README, "A step that shrinks") or step
                                # (torch's MultiStepLR: oes.lr times oes.lr_gamma after each of oes.lr_milestones
-                               # updates; e.g. oes.lr_milestones=[12]: 1e-4 for 12 updates, then 3e-5)
+                               # updates; e.g. oes.lr_milestones=[12]: 1e-4 for 12 updates, then 3e-5) or
+                               # plateau (torchrl_oes.online_es.PlateauRestart: after oes.lr_patience judged
+                               # policies without a new best online success, the lr times oes.lr_gamma,
+                               # from the best policy's weights)
   lr_milestones: []            # oes.lr_schedule=step: update counts after which the lr is multiplied by lr_gamma
-  lr_gamma: 0.3                # oes.lr_schedule=step: the factor (1e-4 * 0.3 = 3e-5)
+  lr_gamma: 0.3                # oes.lr_schedule=step / plateau: the factor (1e-4 * 0.3 = 3e-5)
+  lr_patience: 3               # oes.lr_schedule=plateau: judged policies (rejected steps included) in a row
+                               # that do not beat the best online success, before the lr is lowered
+  lr_restore_best: true        # oes.lr_schedule=plateau: go back to the best policy's weights when it is
+                               # (its Omega's episodes are discarded: one more Omega of collection)
   grad_clip: null              # max gradient norm; null disables
   step_check:                  # backtracking on the online success (torchrl_oes.online_es.SuccessStepCheck):
     z: 2.0                     # reject a step when the next Omega's online success is more than z standard
