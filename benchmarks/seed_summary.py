@@ -14,7 +14,7 @@ open squares.
 success of the Omega each accepted policy filled (``train_stats`` row u + 1 is the Omega of the
 policy after u updates; the last policy's is ``final_check``, with ``oes.step_check.final=true``),
 and names each run's ``oes.keep_best`` policy — how well the free online rate ranks checkpoints
-against their fresh evaluation.
+against their fresh evaluation — and each ``oes.lr_schedule=plateau`` restart (dotted in the plot).
 
     python benchmarks/seed_summary.py s0=RUN0/summary.json s1=RUN1/summary.json \\
         --fresh s0=FRESH0.json s1@8=FRESH1_AT8.json --target 0.95 --plot seeds.png
@@ -93,12 +93,14 @@ def main(argv=None) -> None:
     if not 0 < args.target <= 1:
         parser.error(f"--target must be in (0, 1], got {args.target}")
     runs = _pairs(args.runs, "runs", parser)
-    points, baseline, last, best = {}, None, {}, {}
+    points, baseline, last, best, restarts = {}, None, {}, {}, {}
     for name, path in runs.items():
         with open(path) as f:
             summary = json.load(f)
         if summary.get("best"):
             best[name] = int(summary["best"]["update"])
+        if summary.get("lr_restarts"):  # oes.lr_schedule=plateau
+            restarts[name] = summary["lr_restarts"]
         if args.online:
             points[name] = online_points(summary, args.min_episodes)
         else:
@@ -170,6 +172,11 @@ def main(argv=None) -> None:
             judged[name] = got[0] / got[1] >= args.target
         print(f"{name}: oes.keep_best kept the policy after {u} updates ({here}"
               + (f"; fresh {_cell(*got)})" if got else ")"))
+    for name, rs in restarts.items():
+        for r in rs:
+            print(f"{name}: oes.lr_schedule=plateau restarted after {r['after_update']} updates (online "
+                  f"{r['rate']:.3f}; best {r['best_rate']:.3f} after {r['best_update']}): lr {r['lr_from']:.3g} -> "
+                  f"{r['lr_to']:.3g}" + (f", from the policy after {r['best_update']}" if r["restored"] else ""))
     if judged:
         hit = [name for name, ok in judged.items() if ok]
         print(f"fresh evaluation of the oes.keep_best policy: {len(hit)} of {len(judged)} runs at or above "
@@ -197,6 +204,8 @@ def main(argv=None) -> None:
             if got:
                 fu = sorted(got)
                 ax.plot(fu, [got[u][0] / got[u][1] for u in fu], "s", mfc="none", ms=9, color=color)
+            for r in restarts.get(name, []):  # the updates after it start from the best policy
+                ax.axvline(r["after_update"] + 0.5, color=color, ls=":", lw=1)
             if name in best and best[name] in line:
                 k, n = line[best[name]]
                 ax.plot([best[name]], [k / n], "*", ms=14, color=color)
@@ -206,7 +215,8 @@ def main(argv=None) -> None:
         ax.set_xlabel("Online-ES updates")
         ax.set_ylabel(("online (perturbed) success" if args.online else "success_once") + " (95% Wilson CI)")
         ax.set_title(f"training seeds (points with n >= {args.min_episodes}; squares: fresh evaluation"
-                     + ("; stars: oes.keep_best)" if best else ")"), fontsize=9)
+                     + ("; stars: oes.keep_best" if best else "")
+                     + ("; dotted: plateau restarts" if restarts else "") + ")", fontsize=9)
         ax.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)

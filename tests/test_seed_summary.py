@@ -64,6 +64,8 @@ def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(t
              {"update": 2, "judged_episodes": 420, "judged_successes": 399},
              {"update": 3, "judged_episodes": 100, "judged_successes": 99}]  # below --min-episodes
     summary = {"train_stats": stats, "updates": 3, "best": {"update": 1},
+               "lr_restarts": [{"after_update": 2, "rate": 0.9, "best_update": 1, "best_rate": 0.95,
+                                "lr_from": 1e-4, "lr_to": 3e-5, "restored": True}],
                "final_check": {"after_update": 3, "judged_episodes": 410, "judged_successes": 380}}
     (tmp_path / "a.json").write_text(json.dumps(summary))
     fresh = tmp_path / "f1.json"
@@ -78,6 +80,8 @@ def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(t
     assert "a: oes.keep_best kept the policy after 1 updates (online 0.950 [" in out
     assert "fresh 0.960 [" in out and "fresh eval after 1 (n = 1000)" in out  # a@best is a@1
     assert "fresh evaluation of the oes.keep_best policy: 1 of 1 runs at or above 0.95 (a)" in out
+    assert ("a: oes.lr_schedule=plateau restarted after 2 updates (online 0.900; best 0.950 after 1): "
+            "lr 0.0001 -> 3e-05, from the policy after 1") in out
     assert (tmp_path / "p.png").stat().st_size > 0
     (tmp_path / "c.json").write_text(json.dumps({"curve": []}))
     other = tmp_path / "f2.json"
