@@ -35,10 +35,22 @@ def test_a_stall_of_patience_policies_lowers_the_lr_and_restores_the_best_weight
                                  "lr_from": 1e-4, "lr_to": pytest.approx(3e-5), "restored": True}]
     # the count starts again; a new best found from there resets it
     assert plateau.wait == 0
-    assert not plateau.observe(69, 100, update=3)
+    assert not plateau.observe(69, 100, update=3)  # the restored best measured again: not a stall
+    assert plateau.wait == 0
     _move(param, -0.5)
     assert not plateau.observe(80, 100, update=4)
     assert plateau.best == (80, 100) and plateau.best_update == 4 and plateau.wait == 0
+
+
+def test_with_patience_one_the_restored_policy_is_measured_then_stepped_not_restarted_again():
+    param, optim, plateau = _setup(patience=1, gamma=0.5)
+    plateau.observe(80, 100)
+    _move(param, 1.0)
+    assert plateau.observe(70, 100)  # restart
+    assert not plateau.observe(75, 100)  # its re-measurement, below its lucky first one: no restart
+    assert len(plateau.restarts) == 1 and optim.param_groups[0]["lr"] == pytest.approx(5e-5)
+    _move(param, 1.0)
+    assert plateau.observe(70, 100)  # a step from there that does not beat it: the next restart
 
 
 def test_without_restore_only_the_lr_drops():
@@ -53,7 +65,7 @@ def test_without_restore_only_the_lr_drops():
 
 
 def test_state_dict_round_trip_continues_the_same_way():
-    script = [(50, 100), (60, 100), (55, 100), (58, 100), (40, 100), (61, 100)]
+    script = [(50, 100), (60, 100), (55, 100), (58, 100), (40, 100), (39, 100), (61, 100)]
 
     def run(resume_after):
         param, optim, plateau = _setup(patience=2)
@@ -70,8 +82,8 @@ def test_state_dict_round_trip_continues_the_same_way():
                 param, optim, plateau = param2, optim2, plateau2
         return out, optim.param_groups[0]["lr"], plateau.restarts
 
-    assert run(None) == run(1) == run(2)
-    assert [moved for moved, _ in run(None)[0]] == [False, False, False, True, False, False]
+    assert run(None) == run(1) == run(2) == run(3)  # run(3): saved right after the restart
+    assert [moved for moved, _ in run(None)[0]] == [False, False, False, True, False, False, False]
 
 
 def test_step_check_restarted_at_the_best_point_accepts_it_and_compares_with_its_rate():

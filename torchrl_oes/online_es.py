@@ -367,6 +367,9 @@ class PlateauRestart:
         self.best_update: int | None = None
         self.wait = 0  # judged policies since the best one
         self.restarts: list[dict] = []
+        # the next judged policy is the restored best, measured again: not a stall (with
+        # patience 1 it would restart at once, again and again, and never take a step)
+        self._remeasure = False
 
     @staticmethod
     def check_settings(*, patience, gamma, restore, prefix: str = "PlateauRestart: ") -> None:
@@ -384,15 +387,18 @@ class PlateauRestart:
 
         Returns ``True`` when this was a restart that moved the parameters (``restore``): the
         episodes just counted belong to a policy that is gone, so the caller must discard them
-        and measure the restored one. ``update``: the number of updates the policy has had, kept
+        and measure the restored one (that measurement is not counted as a stall). ``update``: the number of updates the policy has had, kept
         to name the best one.
         """
         successes, episodes = int(successes), int(episodes)
         if episodes < 1 or not 0 <= successes <= episodes:
             raise ValueError(f"PlateauRestart.observe: {successes} successes of {episodes} episodes.")
+        remeasure, self._remeasure = self._remeasure, False
         if self.best is None or successes / episodes > self.best[0] / self.best[1]:
             self.best, self.best_update, self.wait = (successes, episodes), update, 0
             self._best_params = [p.detach().clone() for p in self.params]
+            return False
+        if remeasure:
             return False
         self.wait += 1
         if self.wait < self.patience:
@@ -408,17 +414,19 @@ class PlateauRestart:
             return False
         for p, b in zip(self.params, self._best_params):
             p.copy_(b)
+        self._remeasure = True
         return True
 
     def state_dict(self) -> dict:
         return {"best": self.best, "best_params": self._best_params, "best_update": self.best_update,
-                "wait": self.wait, "restarts": list(self.restarts)}
+                "wait": self.wait, "restarts": list(self.restarts), "remeasure": self._remeasure}
 
     def load_state_dict(self, state: dict) -> None:
         self.best = None if state["best"] is None else tuple(int(v) for v in state["best"])
         self._best_params = state["best_params"]
         self.best_update, self.wait = state["best_update"], int(state["wait"])
         self.restarts = list(state["restarts"])
+        self._remeasure = bool(state.get("remeasure", False))
 
 
 def _step_check_settings(oes: DictConfig) -> dict | None:
