@@ -214,7 +214,7 @@ def main(argv=None) -> None:
         ax.axhline(args.target, color="k", ls="--", lw=0.8, label=f"target {args.target}")
         ax.set_xlabel("Online-ES updates")
         ax.set_ylabel(("online (perturbed) success" if args.online else "success_once") + " (95% Wilson CI)")
-        ax.set_title(f"training seeds (points with n >= {args.min_episodes}; squares: fresh evaluation"
+        ax.set_title(f"training seeds\n(points with n >= {args.min_episodes}; squares: fresh evaluation"
                      + ("; stars: oes.keep_best" if best else "")
                      + ("; dotted: plateau restarts" if restarts else "") + ")", fontsize=9)
         ax.legend(fontsize=8)
