@@ -104,7 +104,8 @@ oes:
                                # policy is the unjudged last step
     reference: last            # compare with the last accepted point (last) or the best rate so far (best;
                                # seed 4: rejected its drifting step, ended lower: 0.786 vs 0.819 fresh;
-                               # seed 10 with keep_best, 20 updates: 0.956 kept / 0.969 last vs 0.936 / 0.923,
+                               # with keep_best, 20 updates: seed 10 0.956 kept / 0.969 last vs 0.936 / 0.923,
+                               # seed 8 0.962 / 0.980 vs 0.961 / 0.923 (one run each),
                                # README "The step check against the best rate")
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
   control: null                # random_outcome: a control run, not a method: outcomes replaced by
