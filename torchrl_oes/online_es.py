@@ -342,6 +342,10 @@ class PlateauRestart:
     The step from a stalled run's best is the one a decaying schedule would take only later:
     training seed 10 on 1e-4 then 3e-5 (``oes.lr_schedule=step``) peaked at 0.925 online after 4
     updates and drifted to 0.80-0.88 over the next 16 (README, ``oes.keep_best`` on four more seeds).
+    Measured there (one run, patience 4, Adam 1e-4): it held the run at its best (online 0.88-0.93,
+    four restarts down to lr 8e-7) but did not lift it (kept 0.936, last 0.946 afresh), while the
+    step check's ``reference="best"`` did (0.956 / 0.969; README, "The step check against the best
+    rate, and a plateau restart").
 
     Args:
         params (iterable of tensors): the parameters the optimizer steps.

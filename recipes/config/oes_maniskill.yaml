@@ -85,7 +85,7 @@ oes:
                                # updates; e.g. oes.lr_milestones=[12]: 1e-4 for 12 updates, then 3e-5) or
                                # plateau (torchrl_oes.online_es.PlateauRestart: after oes.lr_patience judged
                                # policies without a new best online success, the lr times oes.lr_gamma,
-                               # from the best policy's weights)
+                               # from the best policy's weights; seed 10: held at its best, not lifted)
   lr_milestones: []            # oes.lr_schedule=step: update counts after which the lr is multiplied by lr_gamma
   lr_gamma: 0.3                # oes.lr_schedule=step / plateau: the factor (1e-4 * 0.3 = 3e-5)
   lr_patience: 3               # oes.lr_schedule=plateau: judged policies (rejected steps included) in a row
