@@ -121,12 +121,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
         if not 0 < float(oes.get("lr_gamma", 0.3)) <= 1:
             raise ValueError(f"oes.lr_gamma must be in (0, 1], got {oes.get('lr_gamma')!r}.")
     if oes.get("lr_schedule", "constant") == "plateau":
-        patience, restore = oes.get("lr_patience", 3), oes.get("lr_restore_best", True)
-        if not (isinstance(patience, int) and not isinstance(patience, bool) and patience >= 1):
-            raise ValueError(f"oes.lr_patience must be an int >= 1 (judged policies without a new best "
-                             f"online success before oes.lr_schedule=plateau lowers the lr), got {patience!r}.")
-        if not isinstance(restore, bool):
-            raise ValueError(f"oes.lr_restore_best must be true or false, got {restore!r}.")
+        PlateauRestart.check_settings(patience=oes.get("lr_patience", 3), gamma=oes.get("lr_gamma", 0.3),
+                                      restore=oes.get("lr_restore_best", True), prefix="oes.",
+                                      names=("lr_patience", "lr_gamma", "lr_restore_best"))
     if cfg.env.scenes.mode not in ("fixed", "pool", "random"):
         raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {cfg.env.scenes.mode!r}.")
     if int(cfg.env.num_envs) < 1 or (oes.mirrored and int(cfg.env.num_envs) % 2):
@@ -376,14 +373,16 @@ class PlateauRestart:
         self._remeasure = False
 
     @staticmethod
-    def check_settings(*, patience, gamma, restore, prefix: str = "PlateauRestart: ") -> None:
-        """One clear error for a bad setting (``prefix`` names where it came from)."""
+    def check_settings(*, patience, gamma, restore, prefix: str = "PlateauRestart: ",
+                       names: tuple[str, str, str] = ("patience", "gamma", "restore")) -> None:
+        """One clear error for a bad setting (``prefix`` + ``names``: what the caller calls them)."""
         if not (isinstance(patience, int) and not isinstance(patience, bool) and patience >= 1):
-            raise ValueError(f"{prefix}patience must be an int >= 1, got {patience!r}.")
+            raise ValueError(f"{prefix}{names[0]} must be an int >= 1 (judged policies without a new best "
+                             f"online success before the lr is lowered), got {patience!r}.")
         if not 0 < float(gamma) <= 1:
-            raise ValueError(f"{prefix}gamma must be in (0, 1], got {gamma!r}.")
+            raise ValueError(f"{prefix}{names[1]} must be in (0, 1], got {gamma!r}.")
         if not isinstance(restore, bool):
-            raise ValueError(f"{prefix}restore must be true or false, got {restore!r}.")
+            raise ValueError(f"{prefix}{names[2]} must be true or false, got {restore!r}.")
 
     @torch.no_grad()
     def observe(self, successes: int, episodes: int, update: int | None = None) -> bool:
@@ -391,8 +390,8 @@ class PlateauRestart:
 
         Returns ``True`` when this was a restart that moved the parameters (``restore``): the
         episodes just counted belong to a policy that is gone, so the caller must discard them
-        and measure the restored one (that measurement is not counted as a stall). ``update``: the number of updates the policy has had, kept
-        to name the best one.
+        and measure the restored one (that measurement is not counted as a stall). ``update``:
+        the number of updates the policy has had, kept to name the best one.
         """
         successes, episodes = int(successes), int(episodes)
         if episodes < 1 or not 0 <= successes <= episodes:
@@ -408,12 +407,12 @@ class PlateauRestart:
         if self.wait < self.patience:
             return False
         self.wait = 0
-        lrs = [group["lr"] for group in self.optim.param_groups]
+        lr_from = self.optim.param_groups[0]["lr"]
         for group in self.optim.param_groups:
             group["lr"] = group["lr"] * self.gamma
         self.restarts.append({"after_update": update, "rate": successes / episodes,
                               "best_update": self.best_update, "best_rate": self.best[0] / self.best[1],
-                              "lr_from": lrs[0], "lr_to": lrs[0] * self.gamma, "restored": self.restore})
+                              "lr_from": lr_from, "lr_to": lr_from * self.gamma, "restored": self.restore})
         if not self.restore:
             return False
         for p, b in zip(self.params, self._best_params):
