@@ -40,6 +40,18 @@ def main(argv=None) -> None:
         rate, (lo, hi), n = getattr(result, args.key), getattr(result, f"{args.key}_ci"), result.num_episodes
         rows.append((name, rate, lo, hi, n))
         print(f"{name:12s}{n:6d}{rate:8.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")
+    from torchrl_oes.provenance import provenance_differences
+
+    # the same seeds pair the episodes' scenes and latents; on another software stack or CPU the
+    # simulation itself may differ, so there the pairing holds for the inputs, not bit for bit
+    unknown = [name for name, res in runs.items() if not res.get("provenance")]
+    if unknown and len(runs) > 1:
+        print(f"note: no provenance recorded for {', '.join(unknown)} (written before 2026-12-17): "
+              "whether the evaluations ran on one software stack is not known")
+    for a, b in itertools.combinations([n for n in runs if n not in unknown], 2):
+        diff = provenance_differences(runs[a]["provenance"], runs[b]["provenance"])
+        if diff:
+            print(f"note: {a} and {b} were evaluated on different stacks ({'; '.join(diff)})")
     print(f"\n{'a vs b':24s}{'only a':>8s}{'only b':>8s}{'McNemar p':>12s}{'scenes a>b / a<b / =':>24s}")
     for a, b in itertools.combinations(runs, 2):
         c = paired_comparison(runs[a], runs[b], key=args.key)

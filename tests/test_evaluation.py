@@ -288,7 +288,28 @@ def test_cli_runs_on_checkpoint(tmp_path, capsys):
     assert "success_at_end" in capsys.readouterr().out
     assert main(["--checkpoint", str(ckpt), "--episodes", "1", "--scenes", "fixed", "--no-clip-actions",
                  "--no-progress", "--json", str(out)]) == 0
-    assert json.loads(out.read_text())["clip_actions"] is False
+    data = json.loads(out.read_text())
+    assert data["clip_actions"] is False
+    # what it was computed with: the checkpoint's weights and the software stack
+    from importlib.metadata import version
+
+    from torchrl_oes.modules import FlowMatchingActor
+    from torchrl_oes.sft import weights_fingerprint
+
+    assert data["checkpoint_fingerprint"] == weights_fingerprint(FlowMatchingActor.load_checkpoint(ckpt).state_dict())
+    assert data["provenance"]["packages"]["torch"] == version("torch")
+    assert data["provenance"]["packages"]["mani_skill"] == version("mani_skill")
+
+
+def test_provenance_differences_name_what_changed():
+    from torchrl_oes.provenance import provenance, provenance_differences
+
+    here = provenance()
+    assert provenance_differences(here, provenance()) == []
+    other = {**here, "cpu": "another cpu", "packages": {**here["packages"], "numpy": "0.0.1"}}
+    assert provenance_differences(here, other) == [f"cpu {here['cpu']} vs another cpu",
+                                                   f"numpy {here['packages']['numpy']} vs 0.0.1"]
+    assert provenance_differences(None, here) == ["no provenance recorded"]
 
 
 def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path, monkeypatch):
@@ -352,7 +373,20 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
     row = capsys.readouterr().out.splitlines()[-1].split()
     assert row[:6] == ["a", "vs", "b", "1100", "0", "<1e-300"]
     tool.main([f"a={tmp_path / 'a.json'}", f"b={tmp_path / 'b.json'}"])
-    assert capsys.readouterr().out.splitlines()[-1].split()[3:6] == ["8", "2", "0.11"]
+    out = capsys.readouterr().out
+    assert out.splitlines()[-1].split()[3:6] == ["8", "2", "0.11"]
+    assert "note: no provenance recorded for a, b" in out
+    # evaluations made on different recorded stacks: said, and the table still printed
+    from torchrl_oes.provenance import provenance
+
+    here = provenance()
+    for name, cpu in (("pa", here["cpu"]), ("pb", "another cpu")):
+        (tmp_path / f"{name}.json").write_text(json.dumps({**ev(a if name == "pa" else b),
+                                                            "provenance": {**here, "cpu": cpu}}))
+    tool.main([f"a={tmp_path / 'pa.json'}", f"b={tmp_path / 'pb.json'}"])
+    out = capsys.readouterr().out
+    assert f"note: a and b were evaluated on different stacks (cpu {here['cpu']} vs another cpu)" in out
+    assert "no provenance recorded" not in out and out.splitlines()[-1].split()[3:6] == ["8", "2", "0.11"]
     # a missing or unreadable file: one error naming it, before any table is printed
     (tmp_path / "bad.json").write_text("{")
     for arg, match in ((f"c={tmp_path / 'missing.json'}", "c: no evaluation JSON at"),

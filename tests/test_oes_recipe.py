@@ -64,6 +64,19 @@ def test_default_config_composes_with_the_sft_section():
     assert old.eval.clip_actions is False and small.eval.clip_actions is False  # measured unclipped
 
 
+def test_the_long_experiment_is_the_measured_20_update_command():
+    # +experiment=long must stay the command line the README's 20-update results were measured with
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        base = compose(config_name="oes_maniskill")
+        long = compose(config_name="oes_maniskill", overrides=["+experiment=long"])
+        measured = compose(config_name="oes_maniskill", overrides=[
+            "oes.num_updates=20", "oes.lr_schedule=step", "oes.lr_milestones=[12]", "oes.actor_checkpoints=[12,16]",
+            "oes.keep_best=true", "oes.step_check.final=true", "oes.step_check.reference=best", "eval.every=4"])
+    assert OmegaConf.to_container(long) == OmegaConf.to_container(measured) != OmegaConf.to_container(base)
+    assert long.oes.lr == 1e-4 and long.oes.omega_size == 400 and long.oes.sigma == 0.02  # the default's
+    validate_oes_config(long)
+
+
 @pytest.mark.parametrize(
     "override, match",
     [
@@ -300,13 +313,23 @@ def test_step_lr_schedule_is_the_constant_run_resumed_at_the_lower_lr(tmp_path, 
     assert not all(torch.equal(v, final.state_dict()[k]) for k, v in at_two.state_dict().items())
 
 
-def test_keep_best_saves_the_policy_with_the_highest_online_success(tmp_path, sft_cache):
+def test_keep_best_saves_the_policy_with_the_highest_online_success(tmp_path, sft_cache, monkeypatch):
+    from torchrl_oes import evaluation
     from torchrl_oes.modules import FlowMatchingActor
     from torchrl_oes.online_es import BEST_ACTOR_FILE
 
+    evaluated = {}  # label -> the weights of the policy the final evaluation ran
+    evaluate_policy = evaluation.evaluate_policy
+
+    def spy(policy, env, **kwargs):
+        evaluated[kwargs["label"]] = {k: v.clone() for k, v in policy.state_dict().items()}
+        return evaluate_policy(policy, env, **kwargs)
+
+    monkeypatch.setattr(evaluation, "evaluate_policy", spy)  # run_online_es imports it when it runs
     run = tmp_path / "run"
+    quiet = [o for o in QUIET_RUN if not o.startswith("eval.final_episodes=")]
     summary = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.keep_best=true", "oes.actor_checkpoints=[1,2]",
-                                 *QUIET_RUN, cache=sft_cache), run_dir=run)
+                                 *quiet, "eval.final_episodes=2", "eval.baseline=false", cache=sft_cache), run_dir=run)
     # row u of train_stats was computed from the Omega the policy after u - 1 updates filled
     rates = [r["judged_successes"] / r["judged_episodes"] for r in summary["train_stats"]]
     best = summary["best"]
@@ -319,6 +342,23 @@ def test_keep_best_saves_the_policy_with_the_highest_online_success(tmp_path, sf
     expected = torch.load(same, weights_only=False)["state_dict"]
     assert all(torch.equal(v, expected[k]) for k, v in saved.state_dict().items())
     assert "best online success" in summary["table"]
+    # the last policy was never judged (no oes.step_check.final), so the kept one differs from it and
+    # the final evaluation runs both on the same episodes: the last as "adapted", the kept as "kept"
+    assert best["same_as_last"] is False and set(summary["final"]) == {"adapted", "kept"}
+    label = f"kept best (after {best['update']} updates)"
+    assert summary["final"]["kept"]["label"] == label and summary["final"]["kept"]["num_episodes"] == 2
+    assert all(torch.equal(v, expected[k]) for k, v in evaluated[label].items())
+    last = torch.load(run / "oes_actor.pt", weights_only=False)["state_dict"]
+    assert all(torch.equal(v, last[k]) for k, v in evaluated["Online-ES (3 updates)"].items())
+    assert label in summary["table"]
+    # what the run was computed with: the SFT baseline's weights and the software stack
+    from torchrl_oes.sft import weights_fingerprint
+
+    sft = torch.load(summary["sft_checkpoint"], weights_only=False)["state_dict"]
+    assert summary["sft_fingerprint"] == weights_fingerprint(sft)
+    from importlib.metadata import version
+
+    assert summary["provenance"]["packages"]["torchrl"] == version("torchrl")
 
 
 def test_plateau_restarts_from_the_best_policy_at_a_lower_lr(tmp_path, sft_cache, monkeypatch):

@@ -788,7 +788,13 @@ def main(argv: Sequence[str] | None = None) -> int:
           f"horizon {horizon}, scenes {scenes}, clip_actions {args.clip_actions}")
     print(result.table())
     if args.json:
-        Path(args.json).write_text(json.dumps({**result.to_dict(), "clip_actions": args.clip_actions}, indent=2))
+        from torchrl_oes.provenance import provenance
+        from torchrl_oes.sft import weights_fingerprint
+
+        Path(args.json).write_text(json.dumps({
+            **result.to_dict(), "clip_actions": args.clip_actions, "checkpoint": str(path),
+            "checkpoint_fingerprint": weights_fingerprint(actor.state_dict()), "provenance": provenance(),
+        }, indent=2))
         print(f"wrote {args.json}")
     return 0
 

@@ -633,6 +633,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         EvalResult, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
         plot_success_curve,
     )
+    from torchrl_oes.provenance import provenance
     from torchrl_oes.sft import cache_key, load_sft_baseline, validate_config, weights_fingerprint
 
     validate_oes_config(cfg)
@@ -1071,6 +1072,14 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         if with_baseline:
             final["baseline"] = evaluate_baseline(int(ev.final_episodes), f"baseline ({base_name}, no updates)")
         final["adapted"] = evaluate(actor, int(ev.final_episodes), f"{method} ({updates} updates)")
+        if best is not None and (run_dir / BEST_ACTOR_FILE).is_file():
+            # oes.keep_best: the kept policy on the same episodes, unless it is the last one
+            kept_sd = torch.load(run_dir / BEST_ACTOR_FILE, map_location=device, weights_only=False)["state_dict"]
+            best["same_as_last"] = all(torch.equal(v, kept_sd[k]) for k, v in actor.state_dict().items())
+            if not best["same_as_last"]:
+                kept = copy.deepcopy(actor)
+                kept.load_state_dict(kept_sd)
+                final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
     if ev.every and final and (not curve or curve[-1]["update"] != updates):
         curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
@@ -1097,7 +1106,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             finals, run_dir / "per_scene.png",
             f"{method}, {env_id}, {scenes['mode']} scenes: final success per scene",
             labels={"adapted": method}))
-        if len(finals) == 2:
+        if {"baseline", "adapted"} <= set(finals):
             up = sum(r["adapted_rate"] > r["baseline_rate"] for r in per_scene)
             down = sum(r["adapted_rate"] < r["baseline_rate"] for r in per_scene)
             lines.append(f"per scene ({len(per_scene)} scenes, see per_scene.png): adapted above "
@@ -1105,7 +1114,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     if best is not None:
         lines.append(f"best online success {best['online_success']:.3f} ({best['judged_successes']} / "
                      f"{best['judged_episodes']} perturbed episodes) after {best['update']} updates: "
-                     f"{run_dir / BEST_ACTOR_FILE}")
+                     f"{run_dir / BEST_ACTOR_FILE}"
+                     + (" (the same weights as the last policy)" if best.get("same_as_last") else ""))
     for r in [] if plateau is None else plateau.restarts:
         lines.append(f"lr_schedule=plateau: online {r['rate']:.3f} after {r['after_update']} updates, best "
                      f"{r['best_rate']:.3f} after {r['best_update']}: lr {r['lr_from']:.3g} -> {r['lr_to']:.3g}"
@@ -1126,7 +1136,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
         "time": {"train_s": train_time, "eval_s": offsets["eval_s"] + eval_time,
                  "total_s": offsets["total_s"] + time.perf_counter() - t_start},
-        "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path),
+        "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path), "sft_fingerprint": sft_fingerprint,
+        "provenance": provenance(),
         "state": str(state_path) if state_path.is_file() else None, "resumed": resumed,
         "optimizer_resets": optimizer_resets, "lr_changes": lr_changes,
         "lr_restarts": None if plateau is None else plateau.restarts,
