@@ -71,7 +71,7 @@ def test_the_long_experiment_is_the_measured_20_update_command():
         long = compose(config_name="oes_maniskill", overrides=["+experiment=long"])
         measured = compose(config_name="oes_maniskill", overrides=[
             "oes.num_updates=20", "oes.lr_schedule=step", "oes.lr_milestones=[12]", "oes.actor_checkpoints=[12,16]",
-            "oes.keep_best=true", "oes.step_check.final=true", "oes.step_check.reference=best", "eval.every=4"])
+            "oes.keep_best=true", "oes.step_check.final=true", "eval.every=4"])
     assert OmegaConf.to_container(long) == OmegaConf.to_container(measured) != OmegaConf.to_container(base)
     assert long.oes.lr == 1e-4 and long.oes.omega_size == 400 and long.oes.sigma == 0.02  # the default's
     validate_oes_config(long)

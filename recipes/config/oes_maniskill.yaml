@@ -9,6 +9,9 @@
 #                                                       # R/oes_actor_best.pt >= 0.95 afresh on 5 of 6 seeds
 #                                                       # (35-46 min a run on one core, its evaluations off:
 #                                                       # docs/results/keep_best/command.txt)
+#   python recipes/oes_maniskill.py +experiment=long     # the same as one flag, with the curve every 4 updates
+#                                                       # and the kept policy evaluated beside the last one
+#                                                       # (recipes/config/experiment/long.yaml)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
 #       eval.every=0 env.parallel=false oes.step_check.z=null eval.clip_actions=false  # the pool at Adam 1e-4
