@@ -108,8 +108,9 @@ oes:
     reference: last            # compare with the last accepted point (last) or the best rate so far (best;
                                # seed 4: rejected its drifting step, ended lower: 0.786 vs 0.819 fresh;
                                # with keep_best, 20 updates: seed 10 0.956 kept / 0.969 last vs 0.936 / 0.923,
-                               # seed 8 0.962 / 0.980 vs 0.961 / 0.923 (one run each),
-                               # README "The step check against the best rate")
+                               # seed 8 0.962 / 0.980 vs 0.961 / 0.923 (one run each); seed 9 0.962 / 0.961,
+                               # seed 11 0.933 / 0.933 (0.970 / 0.969 with last, on an earlier install):
+                               # README "The step check against the best rate", "... on two more seeds")
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
   control: null                # random_outcome: a control run, not a method: outcomes replaced by
                                # coin flips at the running success rate (same S:F mix, no signal)
