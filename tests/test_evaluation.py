@@ -312,6 +312,20 @@ def test_provenance_differences_name_what_changed():
     assert provenance_differences(None, here) == ["no provenance recorded"]
 
 
+def test_provenance_records_the_kernels_torch_dispatches_to():
+    # same packages, other vector ISA: the SFT weights differ (README "Reproducing across machines")
+    import torch
+
+    from torchrl_oes.provenance import provenance, provenance_differences
+
+    here = provenance()
+    assert here["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
+    assert here["torch_threads"] == torch.get_num_threads()
+    other = {**here, "cpu_capability": "DEFAULT", "torch_threads": here["torch_threads"] + 1}
+    assert provenance_differences(here, other) == [f"cpu_capability {here['cpu_capability']} vs DEFAULT",
+                                                   f"torch_threads {here['torch_threads']} vs {here['torch_threads'] + 1}"]
+
+
 def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path, monkeypatch):
     from torchrl_oes.evaluation import per_scene_comparison, plot_per_scene
 

@@ -1,4 +1,4 @@
-"""What a result was computed with: the package versions, Python, platform and CPU.
+"""What a result was computed with: the package versions, Python, platform, CPU and torch's kernels.
 
 Runs on one machine and software stack repeat episode for episode (the SFT baseline regenerated
 from empty caches has the same weights fingerprint). Across stacks they need not: on
@@ -6,6 +6,12 @@ from empty caches has the same weights fingerprint). Across stacks they need not
 earlier session's (README, "Reproducing across machines"). The recipe's ``summary.json`` and the
 evaluation CLI's ``--json`` therefore record :func:`provenance`, and
 ``benchmarks/paired_compare.py`` says when two evaluations it pairs were made on different stacks.
+
+The CPU matters even with identical packages: torch dispatches its CPU kernels by the vector
+instruction set it finds (``torch.backends.cpu.get_cpu_capability()``: ``AVX2``, ``AVX512``, ...),
+and the SFT baseline trained from the same demos with ``ATEN_CPU_CAPABILITY=default`` has other
+weights than with ``AVX2`` on the same machine (README, "Reproducing across machines"). The record
+therefore keeps that capability and torch's intra-op thread count beside the CPU model.
 """
 from __future__ import annotations
 
@@ -29,16 +35,32 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
+def _torch_kernels() -> tuple[str | None, int | None]:
+    try:
+        import torch
+    except ImportError:
+        return None, None
+    return torch.backends.cpu.get_cpu_capability(), torch.get_num_threads()
+
+
 def provenance() -> dict:
-    """``{"python", "platform", "cpu", "packages": {name: version or None}}`` of this process."""
+    """``{"python", "platform", "cpu", "cpu_capability", "torch_threads", "packages": {name: version}}``.
+
+    ``cpu_capability`` is the instruction set torch's CPU kernels use in this process and
+    ``torch_threads`` its intra-op thread count; a package that is not installed has version ``None``.
+    """
     packages = {}
     for name in PACKAGES:
         try:
             packages[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             packages[name] = None
+    capability, threads = _torch_kernels()
     return {"python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu_model(),
-            "packages": packages}
+            "cpu_capability": capability, "torch_threads": threads, "packages": packages}
+
+
+_FIELDS = ("python", "platform", "cpu", "cpu_capability", "torch_threads")
 
 
 def provenance_differences(a: dict | None, b: dict | None) -> list[str]:
@@ -48,7 +70,7 @@ def provenance_differences(a: dict | None, b: dict | None) -> list[str]:
     """
     if not a or not b:
         return ["no provenance recorded"]
-    out = [f"{k} {a.get(k)} vs {b.get(k)}" for k in ("python", "platform", "cpu") if a.get(k) != b.get(k)]
+    out = [f"{k} {a.get(k)} vs {b.get(k)}" for k in _FIELDS if a.get(k) != b.get(k)]
     pa, pb = a.get("packages", {}), b.get("packages", {})
     out += [f"{k} {pa.get(k)} vs {pb.get(k)}" for k in sorted(set(pa) | set(pb)) if pa.get(k) != pb.get(k)]
     return out
