@@ -8,6 +8,8 @@
 #   2. installs the project with its `dev` extra into it. torch is pinned to 2.13.0: on a machine
 #      without a GPU that resolves to a CPU wheel (no multi-GB CUDA download); on Linux with an
 #      NVIDIA GPU the same pin takes PyPI's CUDA build. Override with TORCH_SPEC="torch==X".
+#      Every other package is held to the version the README's results were measured with
+#      (scripts/constraints.txt); TORCHRL_OES_CONSTRAINTS=none installs the newest allowed instead.
 #   3. checks that SAPIEN can open a Vulkan device (it needs one even for state observations).
 #      If not, on Debian 12 it installs Mesa 25 lavapipe (CPU Vulkan) from bookworm-backports;
 #      on other Debian/Ubuntu systems it installs libvulkan1 + mesa-vulkan-drivers. Then checks again.
@@ -18,6 +20,7 @@ cd "$ROOT"
 PY="${PYTHON:-python3}"
 VENV="$ROOT/.venv"
 TORCH_SPEC="${TORCH_SPEC:-torch==2.13.0}"
+CONSTRAINTS="${TORCHRL_OES_CONSTRAINTS:-$ROOT/scripts/constraints.txt}"
 
 log() { printf '[setup] %s\n' "$*"; }
 
@@ -35,15 +38,16 @@ VPY="$VENV/bin/python"
 
 # ---------------------------------------------------------------- 2. python packages
 stamp="$VENV/.torchrl_oes-installed"
-want="$(cat pyproject.toml | sha1sum | cut -c1-16)-$TORCH_SPEC"
+if [ "$CONSTRAINTS" = none ]; then pins=(); else pins=(-c "$CONSTRAINTS"); fi
+want="$(cat pyproject.toml "${pins[@]:1}" | sha1sum | cut -c1-16)-$TORCH_SPEC"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  log "installing python packages (torch spec: $TORCH_SPEC)"
+  log "installing python packages (torch spec: $TORCH_SPEC, constraints: $CONSTRAINTS)"
   pipq() { "$VPY" -m pip install --quiet --disable-pip-version-check "$@" 2>&1 \
       | grep -v -e "^WARNING: Location" -e "BuildBackendWarning" || true; }
   pipq --upgrade pip
   # torch first and pinned, so nothing later pulls a different (CUDA) build on a CPU machine.
   pipq "$TORCH_SPEC"
-  pipq -e ".[dev]" "$TORCH_SPEC"
+  pipq -e ".[dev]" "$TORCH_SPEC" "${pins[@]}"
   "$VPY" -c "import torch, torchrl, tensordict, mani_skill, sapien, hydra" \
     || { log "python packages failed to install (see above)"; exit 1; }
   echo "$want" > "$stamp"
