@@ -70,7 +70,9 @@ def provenance_differences(a: dict | None, b: dict | None) -> list[str]:
     """
     if not a or not b:
         return ["no provenance recorded"]
-    out = [f"{k} {a.get(k)} vs {b.get(k)}" for k in _FIELDS if a.get(k) != b.get(k)]
+    # a field a record lacks (cpu_capability / torch_threads before they were recorded) reads "unrecorded"
+    out = [f"{k} {a.get(k, 'unrecorded')} vs {b.get(k, 'unrecorded')}" for k in _FIELDS
+           if a.get(k, "unrecorded") != b.get(k, "unrecorded")]
     pa, pb = a.get("packages", {}), b.get("packages", {})
     out += [f"{k} {pa.get(k)} vs {pb.get(k)}" for k in sorted(set(pa) | set(pb)) if pa.get(k) != pb.get(k)]
     return out
