@@ -325,8 +325,7 @@ def test_provenance_records_the_kernels_torch_dispatches_to():
     assert provenance_differences(here, other) == [f"cpu_capability {here['cpu_capability']} vs DEFAULT",
                                                    f"torch_threads {here['torch_threads']} vs {here['torch_threads'] + 1}"]
     older = {k: v for k, v in here.items() if k not in ("cpu_capability", "torch_threads")}
-    assert provenance_differences(older, here) == [f"cpu_capability unrecorded vs {here['cpu_capability']}",
-                                                   f"torch_threads unrecorded vs {here['torch_threads']}"]
+    assert provenance_differences(older, here) == []  # not recorded is not a difference
 
 
 def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path, monkeypatch):

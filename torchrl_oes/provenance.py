@@ -66,13 +66,14 @@ _FIELDS = ("python", "platform", "cpu", "cpu_capability", "torch_threads")
 def provenance_differences(a: dict | None, b: dict | None) -> list[str]:
     """What differs between two :func:`provenance` records (``"numpy 1.26.4 vs 2.0.0"``, ...).
 
-    An absent record (results written before 2026-12-17) gives ``["no provenance recorded"]``.
+    An absent record (results written before 2026-12-17) gives ``["no provenance recorded"]``; a
+    field only one of the two records has is left out.
     """
     if not a or not b:
         return ["no provenance recorded"]
-    # a field a record lacks (cpu_capability / torch_threads before they were recorded) reads "unrecorded"
-    out = [f"{k} {a.get(k, 'unrecorded')} vs {b.get(k, 'unrecorded')}" for k in _FIELDS
-           if a.get(k, "unrecorded") != b.get(k, "unrecorded")]
+    # a field one record lacks (cpu_capability / torch_threads, recorded since 2026-12-17 late) is
+    # not counted as a difference: the stack it describes is not known to differ
+    out = [f"{k} {a[k]} vs {b[k]}" for k in _FIELDS if k in a and k in b and a[k] != b[k]]
     pa, pb = a.get("packages", {}), b.get("packages", {})
     out += [f"{k} {pa.get(k)} vs {pb.get(k)}" for k in sorted(set(pa) | set(pb)) if pa.get(k) != pb.get(k)]
     return out
