@@ -18,6 +18,8 @@ from __future__ import annotations
 import platform
 from importlib import metadata
 
+import torch
+
 __all__ = ["PACKAGES", "provenance", "provenance_differences"]
 
 #: the distributions whose versions decide the numbers: the model, the data path and the simulator
@@ -35,14 +37,6 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown"
 
 
-def _torch_kernels() -> tuple[str | None, int | None]:
-    try:
-        import torch
-    except ImportError:
-        return None, None
-    return torch.backends.cpu.get_cpu_capability(), torch.get_num_threads()
-
-
 def provenance() -> dict:
     """``{"python", "platform", "cpu", "cpu_capability", "torch_threads", "packages": {name: version}}``.
 
@@ -55,9 +49,9 @@ def provenance() -> dict:
             packages[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             packages[name] = None
-    capability, threads = _torch_kernels()
     return {"python": platform.python_version(), "platform": platform.platform(), "cpu": _cpu_model(),
-            "cpu_capability": capability, "torch_threads": threads, "packages": packages}
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "torch_threads": torch.get_num_threads(),
+            "packages": packages}
 
 
 _FIELDS = ("python", "platform", "cpu", "cpu_capability", "torch_threads")
