@@ -6,7 +6,8 @@
 # one at the end, on the same episodes. Measured (one run per training seed, fresh evaluation):
 # the kept policy >= 0.95 on 5 of 6 seeds. Add oes.step_check.reference=best to judge every step
 # against the best rate so far (README, "The step check against the best rate": 3 of 4 seeds).
-# 35-70 min of training on one core here (PushCube-v1, fixed scene; measured runs), plus the evaluations.
+# 35-106 min of training on one core here (PushCube-v1, fixed scene; the measured runs' summary.json
+# time.train_s, the longer ones with other jobs beside them), plus the evaluations.
 oes:
   num_updates: 20
   lr_schedule: step
