@@ -82,6 +82,7 @@ def test_the_long_experiment_is_the_measured_20_update_command():
     [
         ("oes.sigma=0", "oes.sigma must be > 0"),
         ("oes.feedback=binary", "oes.feedback must be"),
+        ("oes.feedback_baseline=median", "oes.feedback_baseline must be null, none or mean"),
         ("oes.optimizer=lbfgs", "oes.optimizer must be"),
         ("oes.num_updates=0", "oes.num_updates must be"),
         ("env.scenes.mode=sometimes", "env.scenes.mode must be"),
@@ -148,6 +149,8 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     assert first["num_success"] == 1 and first["num_failure"] == 0
     assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's
     assert first["noise_norm"] > 0
+    assert first["feedback_baseline"] == 0.0  # J as given by default (oes.feedback_baseline=null)
+    assert (run / "oes_maniskill" / "scalars" / "train" / "feedback_baseline.csv").is_file()
     # cosine schedule: the first update uses oes.lr, the second half of it (T_max = 2)
     assert first["lr"] == pytest.approx(cfg.oes.lr)
     assert summary["train_stats"][1]["lr"] == pytest.approx(0.5 * cfg.oes.lr)
@@ -795,6 +798,28 @@ def test_loss_target_follows_oes_target(tmp_path):
     assert keys == {"executed": ("next", "ran"), "perturbed": ("next", "tau_plus_eps")}
     with pytest.raises(ValueError, match="oes.target must be"):
         validate_oes_config(_cfg(tmp_path, "oes.target=clipped"))
+
+
+def test_feedback_baseline_reaches_the_loss_and_may_change_on_resume(tmp_path):
+    from omegaconf import OmegaConf
+
+    from torchrl_oes import online_es
+    from torchrl_oes.modules import make_flow_actor
+    from torchrl_oes.online_es import STATE_FORMAT, make_oes_loss
+    from torchrl_oes.sft import cache_key
+    from torchrl_oes.transforms import TrajectoryPerturbation
+
+    actor, pert = make_flow_actor(obs_dim=3, action_dim=2, chunk_size=4), TrajectoryPerturbation(0.1)
+    assert make_oes_loss(_cfg(tmp_path), actor, pert).baseline is None  # the paper's J by default
+    assert make_oes_loss(_cfg(tmp_path, "oes.feedback_baseline=mean"), actor, pert).baseline == "mean"
+    old = _cfg(tmp_path)
+    state = {"format": STATE_FORMAT, "config": OmegaConf.to_container(old, resolve=True),
+             "sft_cache_key": cache_key(old.sft)}
+    centered = _cfg(tmp_path, "oes.feedback_baseline=mean")
+    assert online_es.resume_mismatches(state, centered) == []  # a second stage may center J
+    del state["config"]["oes"]["feedback_baseline"]  # a state saved before the setting existed
+    assert online_es.resume_mismatches(state, old) == []
+    assert online_es.resume_mismatches(state, _cfg(tmp_path, "oes.feedback=success_only"))  # the method may not
 
 
 def test_fill_postfix_shows_what_the_next_update_waits_for():

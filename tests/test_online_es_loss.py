@@ -317,3 +317,78 @@ def test_flow_matching_actor_drop_in():
     assert float(out["drift"]) < 1e-5
     assert all(p.grad is not None for p in actor.action_expert.parameters())
     assert all(p.grad is None for p in encoder.parameters())
+
+
+# ---------------------------------------------------------------------------- (a') ES baseline
+@pytest.mark.parametrize("with_weights", [False, True])
+def test_mean_baseline_gradient_matches_closed_form(with_weights):
+    """baseline="mean": ∇L = -2/|Ω| Σ (J_i - b) ε ∇τ, b the (weighted) trajectory mean of J."""
+    policy = make_policy()
+    td, eps = fresh_batch(policy, n=15, num_traj=5)  # trajectories of 3 chunks, J = +,-,+,+,-
+    traj = td["collector", "traj_ids"]
+    J_traj = torch.tensor([1.0, -1.0, 1.0, 1.0, -1.0])
+    w_traj = torch.tensor([1.0, 2.0, 0.5, 1.5, 1.0]) if with_weights else torch.ones(5)
+    if with_weights:
+        td["trajectory_weight"] = w_traj[traj]
+    out = OnlineESLoss(policy, baseline="mean")(td)
+    out["loss_oes"].backward()
+    b = (w_traj * J_traj).sum() / w_traj.sum()
+    torch.testing.assert_close(out["feedback_baseline"], b)
+    torch.testing.assert_close(out["feedback_mean"], J_traj.mean())  # the raw J, not centered
+    with torch.no_grad():
+        x = torch.cat([policy.encoder(td["observation"]), td["flow_noise"].flatten(-2)], -1)
+    Jc = (J_traj - b)[traj] * w_traj[traj]
+    e = eps.flatten(-2)
+    grad_W = -2 / w_traj.sum() * torch.einsum("k,ki,kj->ij", Jc, e, x)
+    torch.testing.assert_close(policy.action_expert.weight.grad, grad_W, rtol=1e-4, atol=1e-6)
+    # unequal trajectory lengths: b is a mean over trajectories, not over chunks
+    uneven = td[:13]  # the last trajectory keeps 2 chunks, the one before it 2 as well
+    per_traj = torch.stack([J_traj[i] for i in uneven["collector", "traj_ids"].unique()])
+    w = w_traj[uneven["collector", "traj_ids"].unique()]
+    torch.testing.assert_close(
+        OnlineESLoss(policy, baseline="mean")(uneven)["feedback_baseline"], (w * per_traj).sum() / w.sum()
+    )
+
+
+def test_mean_baseline_makes_the_feedback_modes_agree():
+    """Centered, J = ±1 is twice J = 1/0; an all-success batch carries no gradient."""
+    grads = {}
+    for mode in ("failure_aware", "success_only"):
+        policy = make_policy()
+        td, _ = fresh_batch(policy)
+        if mode == "success_only":
+            td["feedback"] = (td["feedback"] > 0).float()
+        OnlineESLoss(policy, feedback=mode, baseline="mean")(td)["loss_oes"].backward()
+        grads[mode] = policy.action_expert.weight.grad.clone()
+    torch.testing.assert_close(grads["failure_aware"], 2 * grads["success_only"])
+    # without the baseline they differ (the success term's weight is not the same)
+    policy = make_policy()
+    td, _ = fresh_batch(policy)
+    OnlineESLoss(policy)(td)["loss_oes"].backward()
+    assert not torch.allclose(policy.action_expert.weight.grad, grads["failure_aware"])
+    policy = make_policy()
+    td, _ = fresh_batch(policy)
+    td["feedback"] = torch.ones_like(td["feedback"])
+    out = OnlineESLoss(policy, baseline="mean")(td)
+    out["loss_oes"].backward()
+    assert float(out["loss_oes"].detach()) == 0.0 and not policy.action_expert.weight.grad.any()
+    with pytest.raises(ValueError, match="baseline must be"):
+        OnlineESLoss(policy, baseline="median")
+
+
+def test_mean_baseline_lowers_the_variance_of_a_mostly_successful_batch():
+    """Same ε draws, J mostly +1: the centered gradient scatters less around the same mean."""
+    policy = make_policy()
+    g = torch.Generator().manual_seed(1)
+    plain, centered = [], []
+    for rep in range(200):
+        td, _ = fresh_batch(policy, n=20, num_traj=1, seed=rep)
+        td["collector", "traj_ids"] = torch.arange(20)
+        td["feedback"] = torch.where(torch.rand(20, generator=g) < 0.9, 1.0, -1.0)
+        for fn, store in ((OnlineESLoss(policy), plain), (OnlineESLoss(policy, baseline="mean"), centered)):
+            policy.zero_grad()
+            fn(td)["loss_oes"].backward()
+            store.append(policy.action_expert.bias.grad.clone())
+    plain, centered = torch.stack(plain), torch.stack(centered)
+    # J independent of ε here: both estimate a zero direction; centering cuts the scatter
+    assert centered.pow(2).sum(-1).mean() < 0.5 * plain.pow(2).sum(-1).mean()

@@ -36,10 +36,11 @@ STATE_FORMAT = 1
 
 # what a resumed run may change: how long it runs, how many envs collect, how it is evaluated
 # and logged, which actor checkpoints it keeps, the lr (not under the cosine or step schedules:
-# resume_mismatches). Everything else (the method, the scenes, the eval seed, the SFT baseline)
+# resume_mismatches) and the feedback baseline. Everything else (the method, the scenes, the eval seed, the SFT baseline)
 # must match.
 _FREE_ON_RESUME = (
     "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer", "oes.lr",
+    "oes.feedback_baseline",  # a second stage may center J (the steps' rule, like the lr)
     "oes.actor_checkpoints", "oes.keep_best",
     "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "eval.clip_actions", "logger",
@@ -48,7 +49,8 @@ _FREE_ON_RESUME = (
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
                    "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
-                   "oes.lr_milestones": [], "oes.lr_gamma": 0.3, "oes.lr_patience": 3, "oes.lr_restore_best": True}
+                   "oes.lr_milestones": [], "oes.lr_gamma": 0.3, "oes.lr_patience": 3, "oes.lr_restore_best": True,
+                   "oes.feedback_baseline": None}
 
 
 # Every result measured before 2026-12-16 evaluated the chunks unclipped (only the simulator's
@@ -95,6 +97,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.sigma_end must be > 0 or null, got {oes.sigma_end!r}.")
     if oes.feedback not in ("failure_aware", "success_only"):
         raise ValueError(f"oes.feedback must be failure_aware or success_only, got {oes.feedback!r}.")
+    if oes.get("feedback_baseline", None) not in (None, "none", "mean"):
+        raise ValueError(f"oes.feedback_baseline must be null, none or mean, got {oes.feedback_baseline!r}.")
     if oes.get("success", "once") not in ("once", "at_end"):
         raise ValueError(f"oes.success must be once (J from the first success; episodes end there) or "
                          f"at_end (J from the state at the horizon), got {oes.success!r}.")
@@ -449,10 +453,11 @@ def make_oes_loss(cfg: DictConfig, actor, perturbation):
     the drawn ``ε``, the clip being part of the black box ``J(clip(τ + ε))``; with ``executed``,
     a policy output outside the bounds turns ``τ̂ - τ`` into a clipping correction that does not
     average to zero and, weighted by ``Σ J > 0``, pulls the policy whatever the outcomes were.
+    ``oes.feedback_baseline=mean`` weights each trajectory by ``J - mean_Ω J`` instead of ``J``.
     """
     from torchrl_oes.objectives import OnlineESLoss
 
-    loss_fn = OnlineESLoss(actor, feedback=cfg.oes.feedback)
+    loss_fn = OnlineESLoss(actor, feedback=cfg.oes.feedback, baseline=cfg.oes.get("feedback_baseline", None))
     key = perturbation.perturbed_key if cfg.oes.get("target", "executed") == "perturbed" else perturbation.executed_key
     loss_fn.set_keys(executed_action=("next", key))
     return loss_fn
@@ -1038,6 +1043,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 log({"loss/oes": row["loss_oes"], "train/num_success": row["num_success"],
                      "train/num_failure": row["num_failure"], "train/drift": row.get("drift", 0.0),
                      "train/noise_norm": row.get("noise_norm", 0.0), "train/sigma": sigma,
+                     "train/feedback_baseline": row["feedback_baseline"],
                      "train/episodes": episodes_run, "train/online_successes": successes_run}, updates)
                 bar.update(1)
                 # the last update's point is the final evaluation below (more episodes)

@@ -55,6 +55,9 @@ oes:
   omega_size: 400              # |Omega|, trajectories per update (the paper: 10)
   success_fraction: 0.8        # target S share of Omega (8:2); |S| > 2|F| always holds
   feedback: failure_aware      # failure_aware (J = +1/-1) or success_only (J = 1/0)
+  feedback_baseline: null      # null (J as given, the paper) or mean: weight each trajectory by J - mean_Omega(J),
+                               # the ES baseline (same direction in expectation, less variance when Omega is
+                               # mostly successes); may change on resume
   success: once                # what counts as a success for J: once (solved at some step; episodes end
                                # there) or at_end (solved when the horizon ends; episodes run to it, so J
                                # also rewards holding the goal: success_at_end falls for fast runs with once)

@@ -59,6 +59,15 @@ class OnlineESLoss(LossModule):
     Keyword Args:
         feedback (str, optional): ``"failure_aware"`` (default; ``J ∈ {+1, -1}``) or
             ``"success_only"`` (``J ∈ {1, 0}``). A feedback value outside the mode's set raises.
+        baseline (str, optional): ``None`` / ``"none"`` (default: ``J`` as given, the paper's
+            estimator) or ``"mean"``: each term is weighted by ``J_i - b`` with ``b`` the mean
+            feedback of the trajectories in the batch (``Σ_i w_i J_i / Σ_i w_i`` with weights),
+            detached -- the ES baseline. At fresh data ``E[ε] = 0`` and ``ε`` is drawn after
+            ``(o, z)``, so ``b Σ ε ∇_θ τ`` has mean zero: the direction is the same in
+            expectation, with less variance when the batch is mostly one outcome (at a success
+            rate ``p``, ``Σ_i (J_i - b)²`` is ``|Ω| · 4p(1-p)`` instead of ``|Ω|``). With it the
+            two feedback modes give the same direction (``failure_aware``'s centered ``J`` is
+            twice ``success_only``'s), and an all-success batch gives a zero loss.
         average (str, optional): ``"trajectories"`` (default) or ``"chunks"``: what ``"mean"``
             divides by (see above).
         chunk_reduction (str, optional): ``"sum"`` (default) or ``"mean"`` over a chunk's entries.
@@ -83,7 +92,8 @@ class OnlineESLoss(LossModule):
     ``J <= 0``, counted per trajectory when ``traj_ids`` are present, else per chunk),
     ``"feedback_mean"`` (mean ``J``, same counting), ``"num_trajectories"``, ``"num_chunks"``,
     ``"drift"`` (mean ``‖π_θ(o, z) - τ‖`` at the current parameters: ``~0`` on fresh data) and
-    ``"noise_norm"`` (mean ``‖τ̂ - τ‖``) -- the last two only when ``action`` is present.
+    ``"noise_norm"`` (mean ``‖τ̂ - τ‖``) -- the last two only when ``action`` is present -- and
+    ``"feedback_baseline"`` (the ``b`` subtracted from ``J``; ``0`` without a baseline).
 
     Examples:
         >>> import torch
@@ -143,6 +153,7 @@ class OnlineESLoss(LossModule):
         actor_network: TensorDictModuleBase,
         *,
         feedback: Literal["failure_aware", "success_only"] = "failure_aware",
+        baseline: Literal["none", "mean"] | None = None,
         average: Literal["trajectories", "chunks"] = "trajectories",
         chunk_reduction: Literal["sum", "mean"] = "sum",
         reduction: Literal["mean", "sum", "none"] = "mean",
@@ -156,6 +167,8 @@ class OnlineESLoss(LossModule):
             raise ValueError(
                 f"feedback must be one of {tuple(_FEEDBACK_VALUES)}, got {feedback!r}."
             )
+        if baseline not in (None, "none", "mean"):
+            raise ValueError(f"baseline must be None, 'none' or 'mean', got {baseline!r}.")
         if average not in ("trajectories", "chunks"):
             raise ValueError(f"average must be 'trajectories' or 'chunks', got {average!r}.")
         if chunk_reduction not in ("sum", "mean"):
@@ -172,6 +185,7 @@ class OnlineESLoss(LossModule):
             if key is not None:
                 setattr(self.tensor_keys, name, unravel_key(key))
         self.feedback = feedback
+        self.baseline = None if baseline == "none" else baseline
         self.average = average
         self.chunk_reduction = chunk_reduction
         self.reduction = reduction
@@ -360,10 +374,6 @@ class OnlineESLoss(LossModule):
             executed = torch.where(
                 valid.reshape(*batch_shape, *(1,) * len(event_dims)), executed, chunk.detach()
             )
-        sq = (executed - chunk).pow(2)
-        sq = sq.sum(event_dims) if self.chunk_reduction == "sum" else sq.mean(event_dims)
-        per_chunk = feedback * sq
-
         weight = tensordict.get(keys.weight, None)
         if weight is not None:
             weight = self._per_chunk(weight, batch_shape, keys.weight).to(executed.dtype)
@@ -375,6 +385,14 @@ class OnlineESLoss(LossModule):
         traj_ids = tensordict.get(keys.traj_ids, None)
         if traj_ids is not None:
             traj_ids = self._per_chunk(traj_ids, batch_shape, keys.traj_ids)
+
+        if self.baseline == "mean":
+            b = self._trajectory_mean(feedback, traj_ids, valid_or_all, weight)
+        else:
+            b = feedback.new_zeros(())
+        sq = (executed - chunk).pow(2)
+        sq = sq.sum(event_dims) if self.chunk_reduction == "sum" else sq.mean(event_dims)
+        per_chunk = (feedback - b) * sq
 
         if self.reduction == "none":
             loss = self._reduce_loss(per_chunk, tensordict, reduction="none", weights=weight)
@@ -391,7 +409,30 @@ class OnlineESLoss(LossModule):
         metrics = self._metrics(
             tensordict, executed, chunk.detach(), feedback, traj_ids, valid_or_all
         )
+        metrics["feedback_baseline"] = b.detach()
         return TensorDict({"loss_oes": loss, **metrics}, batch_size=[])
+
+    @staticmethod
+    def _trajectory_mean(
+        feedback: torch.Tensor, traj_ids: torch.Tensor | None, valid: torch.Tensor,
+        weight: torch.Tensor | None,
+    ) -> torch.Tensor:
+        """``b = Σ_i w_i J_i / Σ_i w_i`` over the trajectories of ``Ω`` (one ``J_i`` each)."""
+        J = feedback[valid]
+        w = None if weight is None else weight[valid]
+        if traj_ids is not None:
+            uniq, inverse = torch.unique(traj_ids[valid], return_inverse=True)
+            counts = torch.zeros(uniq.numel(), dtype=J.dtype, device=J.device).index_add_(
+                0, inverse, torch.ones_like(J)
+            )
+            J = torch.zeros_like(counts).index_add_(0, inverse, J) / counts
+            if w is not None:  # one weight per trajectory: the mean of its chunks' weights
+                w = torch.zeros_like(counts).index_add_(0, inverse, w) / counts
+        if J.numel() == 0:
+            return J.new_zeros(())
+        if w is None:
+            return J.mean()
+        return (w * J).sum() / w.sum().clamp_min(torch.finfo(J.dtype).tiny)
 
     @staticmethod
     def _num_omega(
