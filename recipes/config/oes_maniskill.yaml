@@ -57,7 +57,9 @@ oes:
   feedback: failure_aware      # failure_aware (J = +1/-1) or success_only (J = 1/0)
   feedback_baseline: null      # null (J as given, the paper) or mean: weight each trajectory by J - mean_Omega(J),
                                # the ES baseline (same direction in expectation, less variance when Omega is
-                               # mostly successes); may change on resume
+                               # mostly successes); may change on resume. One run each (README, "The ES
+                               # baseline on J"): seed 11 kept 0.990 after 9 updates (plain 0.933), seed 9
+                               # 0.850 (plain 0.962); resumed 20 -> 28 at 3e-5: 0.958 (0.932) and 0.953 (0.960)
   success: once                # what counts as a success for J: once (solved at some step; episodes end
                                # there) or at_end (solved when the horizon ends; episodes run to it, so J
                                # also rewards holding the goal: success_at_end falls for fast runs with once)
