@@ -62,8 +62,10 @@ class OnlineESLoss(LossModule):
         baseline (str, optional): ``None`` / ``"none"`` (default: ``J`` as given, the paper's
             estimator) or ``"mean"``: each term is weighted by ``J_i - b`` with ``b`` the mean
             feedback of the trajectories in the batch (``Σ_i w_i J_i / Σ_i w_i`` with weights),
-            detached -- the ES baseline. At fresh data ``E[ε] = 0`` and ``ε`` is drawn after
-            ``(o, z)``, so ``b Σ ε ∇_θ τ`` has mean zero: the direction is the same in
+            detached -- the ES baseline. At fresh data with ``τ̂ = τ + ε`` (the recipe's
+            ``oes.target=perturbed``), ``E[ε] = 0`` and ``ε`` is drawn after ``(o, z)``, so
+            ``b Σ ε ∇_θ τ`` has mean zero (a clipped ``τ̂`` adds a correction that does not
+            average out, and the baseline then removes ``b`` times it): the direction is the same in
             expectation, with less variance when the batch is mostly one outcome (at a success
             rate ``p``, ``Σ_i (J_i - b)²`` is ``|Ω| · 4p(1-p)`` instead of ``|Ω|``). With it the
             two feedback modes give the same direction (``failure_aware``'s centered ``J`` is
