@@ -385,11 +385,14 @@ class OnlineESLoss(LossModule):
             weight = torch.where(valid_or_all, weight, 0)
 
         traj_ids = tensordict.get(keys.traj_ids, None)
+        trajectories = None  # (number of trajectories, each valid chunk's trajectory index), found once
         if traj_ids is not None:
             traj_ids = self._per_chunk(traj_ids, batch_shape, keys.traj_ids)
+            uniq, inverse = torch.unique(traj_ids[valid_or_all], return_inverse=True)
+            trajectories = (uniq.numel(), inverse)
 
         if self.baseline == "mean":
-            b = self._trajectory_mean(feedback, traj_ids, valid_or_all, weight)
+            b = self._trajectory_mean(feedback, valid_or_all, weight, trajectories)
         else:
             b = feedback.new_zeros(())
         sq = (executed - chunk).pow(2)
@@ -400,66 +403,65 @@ class OnlineESLoss(LossModule):
             loss = self._reduce_loss(per_chunk, tensordict, reduction="none", weights=weight)
         elif self.reduction == "sum":
             loss = self._reduce_loss(per_chunk, tensordict, reduction="sum", weights=weight)
-        elif self.average == "chunks" or traj_ids is None:
+        elif self.average == "chunks" or trajectories is None:
             loss = self._reduce_loss(per_chunk, tensordict, reduction="mean", weights=weight)
         else:
             total = self._reduce_loss(per_chunk, tensordict, reduction="sum", weights=weight)
-            loss = total / self._num_omega(traj_ids, valid_or_all, weight).clamp_min(
+            loss = total / self._num_omega(valid_or_all, weight, trajectories).clamp_min(
                 torch.finfo(total.dtype).tiny
             )
 
         metrics = self._metrics(
-            tensordict, executed, chunk.detach(), feedback, traj_ids, valid_or_all
+            tensordict, executed, chunk.detach(), feedback, trajectories, valid_or_all
         )
         metrics["feedback_baseline"] = b.detach()
         return TensorDict({"loss_oes": loss, **metrics}, batch_size=[])
 
     @staticmethod
+    def _per_trajectory_mean(values: torch.Tensor, trajectories: tuple[int, torch.Tensor]) -> torch.Tensor:
+        """The mean of ``values`` (one per valid chunk) over each trajectory's chunks."""
+        num, inverse = trajectories
+        counts = torch.zeros(num, dtype=values.dtype, device=values.device).index_add_(
+            0, inverse, torch.ones_like(values)
+        )
+        return torch.zeros_like(counts).index_add_(0, inverse, values) / counts
+
+    @classmethod
     def _trajectory_mean(
-        feedback: torch.Tensor, traj_ids: torch.Tensor | None, valid: torch.Tensor,
-        weight: torch.Tensor | None,
+        cls, feedback: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None,
+        trajectories: tuple[int, torch.Tensor] | None,
     ) -> torch.Tensor:
         """``b = Σ_i w_i J_i / Σ_i w_i`` over the trajectories of ``Ω`` (one ``J_i`` each)."""
         J = feedback[valid]
         w = None if weight is None else weight[valid]
-        if traj_ids is not None:
-            uniq, inverse = torch.unique(traj_ids[valid], return_inverse=True)
-            counts = torch.zeros(uniq.numel(), dtype=J.dtype, device=J.device).index_add_(
-                0, inverse, torch.ones_like(J)
-            )
-            J = torch.zeros_like(counts).index_add_(0, inverse, J) / counts
+        if trajectories is not None:
+            J = cls._per_trajectory_mean(J, trajectories)
             if w is not None:  # one weight per trajectory: the mean of its chunks' weights
-                w = torch.zeros_like(counts).index_add_(0, inverse, w) / counts
+                w = cls._per_trajectory_mean(w, trajectories)
         if J.numel() == 0:
             return J.new_zeros(())
         if w is None:
             return J.mean()
         return (w * J).sum() / w.sum().clamp_min(torch.finfo(J.dtype).tiny)
 
-    @staticmethod
+    @classmethod
     def _num_omega(
-        traj_ids: torch.Tensor, valid: torch.Tensor, weight: torch.Tensor | None
+        cls, valid: torch.Tensor, weight: torch.Tensor | None, trajectories: tuple[int, torch.Tensor]
     ) -> torch.Tensor:
         """``|Ω|`` (or ``Σ_i w_i``): trajectories with at least one valid chunk."""
-        ids = traj_ids[valid]
-        uniq, inverse = torch.unique(ids, return_inverse=True)
         if weight is None:
-            return torch.as_tensor(float(uniq.numel()), device=valid.device)
-        w = weight[valid]
+            return torch.as_tensor(float(trajectories[0]), device=valid.device)
         # one weight per trajectory: the mean of its (valid) chunks' weights
-        sums = torch.zeros(uniq.numel(), dtype=w.dtype, device=w.device).index_add_(0, inverse, w)
-        counts = torch.zeros_like(sums).index_add_(0, inverse, torch.ones_like(w))
-        return (sums / counts).sum()
+        return cls._per_trajectory_mean(weight[valid], trajectories).sum()
 
-    def _metrics(self, tensordict, executed, chunk, feedback, traj_ids, valid) -> dict:
+    def _metrics(self, tensordict, executed, chunk, feedback, trajectories, valid) -> dict:
         keys = self.tensor_keys
         num_chunks = valid.sum()
         with torch.no_grad():
             J = feedback[valid]
-            if traj_ids is not None:
-                ids = traj_ids[valid]
-                uniq, inverse = torch.unique(ids, return_inverse=True)
-                first = torch.full((uniq.numel(),), J.numel(), dtype=torch.long, device=J.device)
+            if trajectories is not None:
+                num, inverse = trajectories
+                first = torch.full((num,), J.numel(), dtype=torch.long, device=J.device)
                 first = first.scatter_reduce(
                     0, inverse, torch.arange(J.numel(), device=J.device), reduce="amin"
                 )
