@@ -77,6 +77,19 @@ def test_the_long_experiment_is_the_measured_20_update_command():
     validate_oes_config(long)
 
 
+def test_the_long_centered_experiment_is_the_measured_command():
+    # +experiment=long_centered must stay the command line its README results were measured with
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        long = compose(config_name="oes_maniskill", overrides=["+experiment=long"])
+        centered = compose(config_name="oes_maniskill", overrides=["+experiment=long_centered"])
+        measured = compose(config_name="oes_maniskill", overrides=[
+            "oes.num_updates=20", "oes.lr=3e-5", "oes.lr_schedule=constant", "oes.actor_checkpoints=[12,16]",
+            "oes.keep_best=true", "oes.step_check.final=true", "oes.feedback_baseline=mean", "eval.every=4"])
+    assert OmegaConf.to_container(centered) == OmegaConf.to_container(measured) != OmegaConf.to_container(long)
+    assert centered.oes.omega_size == 400 and centered.oes.sigma == 0.02 and centered.oes.feedback == "failure_aware"
+    validate_oes_config(centered)
+
+
 @pytest.mark.parametrize(
     "override, match",
     [
