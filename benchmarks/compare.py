@@ -29,7 +29,7 @@ Online-ES summaries without them get estimates, marked ``≈``).
 
 The default: 3 seeds x 2 scene settings x 3 methods, ``--budget-chunks 600`` (4800 env steps),
 curve points at 0, 300 and 600 chunks of 16 episodes per policy, a final 40 per policy. Run end
-to end on 2 CPU cores (with a 1-core job beside it): 25.5 min, ~80 s per run (README table). At
+to end on 2 CPU cores (with a 1-core job beside it): 25.5 min, ~80 s per run (docs/experiments.md, "The four-way comparison"). At
 this budget Online-ES gets ~4 updates and PPO / GRPO 4-5 iterations, and 40 episodes give
 intervals of +-0.1 around 0.8: scale ``--budget-chunks`` and the episode counts up for conclusive
 numbers (the Online-ES recipe's default is ~8,000 chunks).

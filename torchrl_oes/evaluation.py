@@ -729,7 +729,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="clip the normalized chunk to [-1, 1] (the demos' range) before it runs, as "
                         "the Online-ES rollout env executes it and the recipe evaluates it (default; "
                         "--no-clip-actions: only the simulator's action bounds, ~ +-4.6 normalized, "
-                        "how the README's numbers before 2026-12-16 were measured)")
+                        "how the results in docs/experiments.md before 2026-12-16 were measured)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the result as json")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p

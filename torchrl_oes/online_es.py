@@ -67,7 +67,7 @@ SMALL_OMEGA_OVERRIDES = (
     "oes.step_check.z=null", *UNCLIPPED_EVAL_OVERRIDES,
 )
 # The recipe's default from 2026-12-13 to 2026-12-14 (|Omega| = 400, Adam 1e-5, no step check):
-# the README's results measured with it name these overrides on top of today's default.
+# the results measured with it (docs/experiments.md) name these overrides on top of today's default.
 ADAM_1E5_OVERRIDES = ("oes.lr=1e-5", "oes.step_check.z=null", *UNCLIPPED_EVAL_OVERRIDES)
 LR_SCHEDULES = ("constant", "cosine", "failure_rate", "step", "plateau")  # oes.lr_schedule
 
@@ -193,7 +193,7 @@ class SuccessStepCheck:
 
     Online-ES's updates are one optimizer step per Ω; with a large step (Adam moves every weight
     by about ``lr`` per update, whatever the gradient's size) one Ω that points the wrong way can
-    undo what earlier updates gained (README, "A larger step"). The episodes that fill the next Ω
+    undo what earlier updates gained (docs/experiments.md, "A larger step"). The episodes that fill the next Ω
     measure the stepped policy anyway, so this check costs no extra episodes: it compares their
     online (perturbed) success rate ``p`` with the rate ``p0`` of the episodes the step was
     computed from, and rejects the step when ``p < p0 - z · se`` (``se`` the standard error of
@@ -207,7 +207,7 @@ class SuccessStepCheck:
     accepted so far (reset by a revert), which also catches a decline spread over several steps
     each within the noise (training seed 4 at Adam 1e-4: 0.753 → 0.708 → 0.654, 1.5 and 1.8
     standard errors per step, 3.3 from the best; there the policy still ended no better than
-    with ``"last"``, README "Training seeds and the step check").
+    with ``"last"``, docs/experiments.md, "Training seeds and the step check").
 
     The optimizer's state (Adam's moments, the lr schedule) is left as it is: a rejection
     changes where the parameters are, not the gradient history. The check reads real outcomes,
@@ -342,10 +342,10 @@ class PlateauRestart:
 
     The step from a stalled run's best is the one a decaying schedule would take only later:
     training seed 10 on 1e-4 then 3e-5 (``oes.lr_schedule=step``) peaked at 0.925 online after 4
-    updates and drifted to 0.80-0.88 over the next 16 (README, ``oes.keep_best`` on four more seeds).
+    updates and drifted to 0.80-0.88 over the next 16 (docs/experiments.md, ``oes.keep_best`` on four more seeds).
     Measured there (one run, patience 4, Adam 1e-4): it held the run at its best (online 0.88-0.93,
     four restarts down to lr 8e-7) but did not lift it (kept 0.936, last 0.946 afresh), while the
-    step check's ``reference="best"`` did (0.956 / 0.969; README, "The step check against the best
+    step check's ``reference="best"`` did (0.956 / 0.969; docs/experiments.md, "The step check against the best
     rate, and a plateau restart").
 
     Args:

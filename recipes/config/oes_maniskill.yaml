@@ -3,7 +3,7 @@
 #   python recipes/oes_maniskill.py                       # the embedded default (CPU, ~17 min on 2 cores)
 #   python recipes/oes_maniskill.py run_dir=R oes.resume=true oes.num_updates=12  # 8 more updates on run R:
 #                                                       # fresh-seed >= 0.95: 3 of 8 training seeds as trained,
-#                                                       # 6 of 8 unclipped (README)
+#                                                       # 6 of 8 unclipped (docs/experiments.md)
 #   python recipes/oes_maniskill.py oes.num_updates=20 oes.lr_schedule=step 'oes.lr_milestones=[12]' \
 #       oes.keep_best=true oes.step_check.final=true     # 20 updates, 1e-4 then 3e-5, the best policy kept:
 #                                                       # R/oes_actor_best.pt >= 0.95 afresh on 5 of 6 seeds
@@ -14,7 +14,7 @@
 #                                                       # (recipes/config/experiment/long.yaml)
 #   python recipes/oes_maniskill.py +experiment=long_centered  # 20 updates with the ES baseline on J at a constant
 #                                                       # Adam 3e-5 (recipes/config/experiment/long_centered.yaml;
-#                                                       # README "The ES baseline at Adam 3e-5 from the start":
+#                                                       # docs/experiments.md "The ES baseline at Adam 3e-5 from the start":
 #                                                       # >= 0.95 afresh on 5 of 5 seeds, 57-83 min a run)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
@@ -47,7 +47,7 @@ env:
     order: random              # pool order: random or cycle
 
 oes:
-  # The default is the large-|Omega| setting that measurably learns here (README, "Results on the
+  # The default is the large-|Omega| setting that measurably learns here (docs/experiments.md, "Results on the
   # fixed scene"): with |Omega| = 10 an update's ES direction is almost pure noise (cosine <= 0.07
   # with the ES gradient, benchmarks/es_signal.py); 400 trajectories per update make it ~0.5
   # (3,000-trajectory measurement; the 50-scene pool's signal is ~6x weaker).
@@ -61,7 +61,7 @@ oes:
   feedback: failure_aware      # failure_aware (J = +1/-1) or success_only (J = 1/0)
   feedback_baseline: null      # null (J as given, the paper) or mean: weight each trajectory by J - mean_Omega(J),
                                # the ES baseline (same direction in expectation, less variance when Omega is
-                               # mostly successes); may change on resume. One run each (README, "The ES
+                               # mostly successes); may change on resume. One run each (docs/experiments.md, "The ES
                                # baseline on J"): seed 11 kept 0.990 after 9 updates (plain 0.933), seed 9
                                # 0.850 (plain 0.962); resumed 20 -> 28 at 3e-5: 0.958 (0.932) and 0.953 (0.960)
   success: once                # what counts as a success for J: once (solved at some step; episodes end
@@ -92,7 +92,7 @@ oes:
   lr_schedule: constant        # constant, cosine (decays oes.lr to 0 over oes.num_updates), failure_rate
                                # (each step's lr = oes.lr * min(1, f / f_first): f the online failure rate of
                                # the episodes it is computed from, f_first the first Omega's; the step
-                               # shrinks as the policy converges; README, "A step that shrinks") or step
+                               # shrinks as the policy converges; docs/experiments.md, "A step that shrinks") or step
                                # (torch's MultiStepLR: oes.lr times oes.lr_gamma after each of oes.lr_milestones
                                # updates; e.g. oes.lr_milestones=[12]: 1e-4 for 12 updates, then 3e-5) or
                                # plateau (torchrl_oes.online_es.PlateauRestart: after oes.lr_patience judged
@@ -119,7 +119,7 @@ oes:
                                # with keep_best, 20 updates: seed 10 0.956 kept / 0.969 last vs 0.936 / 0.923,
                                # seed 8 0.962 / 0.980 vs 0.961 / 0.923 (one run each); seed 9 0.962 / 0.961,
                                # seed 11 0.933 / 0.933 (0.970 / 0.969 with last, on an earlier install):
-                               # README "The step check against the best rate", "... on two more seeds")
+                               # docs/experiments.md "The step check against the best rate", "... on two more seeds")
   seed: 0                      # seeds the perturbation, the policy's latent draws and the envs
   control: null                # random_outcome: a control run, not a method: outcomes replaced by
                                # coin flips at the running success rate (same S:F mix, no signal)
@@ -130,7 +130,7 @@ oes:
                                # policy is judged only with oes.step_check.final=true. Selected on the same
                                # episodes that rank it: evaluate it afresh. 20 updates, 1e-4 then 3e-5
                                # (oes.lr_schedule=step): kept policies >= 0.95 afresh on 5 of 6 seeds,
-                               # last checkpoints on 4 of the same 6 (README, "oes.keep_best on four more seeds")
+                               # last checkpoints on 4 of the same 6 (docs/experiments.md, "oes.keep_best on four more seeds")
   checkpoint_every: 1          # save the training state (policy, optimizer, sigma schedule, RNGs, curve)
                                # to run_dir/oes_state.pt every this many updates; 0 = never
   resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
@@ -152,8 +152,8 @@ eval:
                                # count once and reuse it (false: evaluate it again at every point)
   clip_actions: true           # execute the evaluated chunks clipped to the perturbation's bounds ([-1, 1]
                                # normalized: the demos' range), as the rollout env executes clip(tau + eps);
-                               # false: only the simulator's bounds, how the README's numbers before
-                               # 2026-12-16 were measured (README, "Evaluated as trained")
+                               # false: only the simulator's bounds, how the numbers measured before
+                               # 2026-12-16 were measured (docs/experiments.md, "Evaluated as trained")
 
 logger:
   backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow or none
