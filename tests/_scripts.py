@@ -1,4 +1,4 @@
-"""Loads the repository's scripts (``benchmarks/*.py``, ``recipes/*.py``) as modules for the tests."""
+"""Loads the repository's scripts (``benchmarks/*.py``, ``recipes/*.py``, ``examples/*.py``) as modules for the tests."""
 from __future__ import annotations
 
 import importlib.util

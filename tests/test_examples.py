@@ -1,21 +1,15 @@
-"""examples/: the scripts a user copies from run and do what their docstrings say."""
+"""examples/: the scripts a user copies from run and do what their docstrings say (the ManiSkill
+one needs an SFT checkpoint: tests/test_oes_recipe.py, which trains a small one)."""
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
+from _scripts import load_script
 
 from torchrl_oes.evaluation import wilson_interval
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
-
 
 def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, EXAMPLES / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(f"examples/{name}.py")
 
 
 @pytest.mark.parametrize("seed", [0, 1])

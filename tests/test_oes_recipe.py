@@ -877,3 +877,20 @@ def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
     assert 0 <= summary["discordant_pairs"] <= summary["pairs"]
     for row in summary["train_stats"]:
         assert row["discordant_pairs"] <= row["pairs"] <= summary["pairs"]
+
+
+def test_the_maniskill_example_runs_the_loop_on_a_checkpoint(tmp_path, sft_cache):
+    """examples/online_es_maniskill.py: the recipe's core loop on a saved FlowMatchingActor."""
+    from torchrl_oes.sft import load_or_train_sft
+
+    _, path, _ = load_or_train_sft(_cfg(tmp_path, cache=sft_cache).sft)
+    example = load_script("examples/online_es_maniskill.py")
+    out = example.main(["--checkpoint", str(path), "--updates", "1", "--omega", "1", "--success-fraction", "1.0",
+                        "--max-episodes-without-fill", "40", "--max-episode-steps", "90",
+                        "--eval-episodes", "2", "--sim-backend", "cpu"])
+    assert out["updates"] == 1 and out["episodes"] >= 1
+    assert out["before"].num_episodes == out["after"].num_episodes == 2
+    base = torch.load(path, weights_only=True)["state_dict"]
+    adapted = out["actor"].state_dict()
+    moved = max(float((adapted[k].float() - base[k].float()).abs().max()) for k in base)
+    assert 0 < moved < 1e-3  # one Adam step of 1e-4 away from the checkpoint's weights
