@@ -15,10 +15,14 @@ writes and caches under ``~/.cache/torchrl_oes/sft/``)::
 
     python examples/online_es_maniskill.py --checkpoint ~/.cache/torchrl_oes/sft/*/actor.pt
 
-The defaults are the main recipe's (fixed scene 1000, |Ω| = 400 at 8:2, σ = 0.02, Adam 1e-4,
-4 updates, the regression onto ``τ + ε``, the step check at 2 standard errors). The unperturbed
-success before and after is measured on the same evaluation episodes (seeded scene, initial
-state and latents), executed as trained (chunks clipped to ``[-1, 1]`` normalized).
+The defaults are the main recipe's (fixed scene 1000, 2 envs, |Ω| = 400 at 8:2, σ = 0.02, Adam
+1e-4, 4 updates, the regression onto ``τ + ε``, the step check at 2 standard errors, seed 0), and
+so are the seeds: with ``--serial`` it makes the same episodes and the same weights as
+``python recipes/oes_maniskill.py base_checkpoint=CKPT env.parallel=false`` (checked by
+``tests/test_oes_recipe.py::test_the_maniskill_example_trains_as_the_recipe_does``). The
+unperturbed success before and after is measured on the same evaluation episodes (seed 123:
+the same scene, initial states and latents for both policies), executed as trained (chunks
+clipped to ``[-1, 1]`` normalized).
 """
 from __future__ import annotations
 
@@ -50,19 +54,25 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--step-check-z", type=float, default=2.0, help="<= 0 turns the step check off")
     p.add_argument("--scene", type=int, default=1000, help="the fixed scene's seed")
     p.add_argument("--max-episode-steps", type=int, default=100)
-    p.add_argument("--num-envs", type=int, default=1, help="CPU sim: workers (ParallelEnv); GPU sim: one batched env")
+    p.add_argument("--num-envs", type=int, default=2, help="CPU sim: workers; GPU sim: one batched env")
+    p.add_argument("--serial", action="store_true", help="CPU sim: SerialEnv (one process) instead of ParallelEnv")
     p.add_argument("--sim-backend", default="auto", help="auto (GPU sim when CUDA works), cpu or physx_cuda")
-    p.add_argument("--eval-episodes", type=int, default=200)
+    p.add_argument("--eval-episodes", type=int, default=400, help="0: no evaluation")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="save the adapted policy here (FlowMatchingActor checkpoint)")
     return p.parse_args(argv)
 
 
 def evaluate(actor, args, env_id: str, control_mode: str):
     """Unperturbed success of ``actor`` on ``--eval-episodes`` seeded episodes (a fresh env each
-    time: ManiSkill's CPU sim carries solver state across the episodes of a reused env)."""
-    env = make_policy_env(actor, env_id, num_envs=1, scenes=args.scene, control_mode=control_mode,
+    time: ManiSkill's CPU sim carries solver state across the episodes of a reused env); ``None``
+    with ``--eval-episodes 0``. The evaluation samples under ``torch.random.fork_rng``: it leaves
+    the training's random draws as they were."""
+    if args.eval_episodes <= 0:
+        return None
+    env = make_policy_env(actor, env_id, num_envs=args.num_envs, scenes=args.scene, control_mode=control_mode,
                           max_episode_steps=args.max_episode_steps, sim_backend=args.sim_backend,
-                          clip_actions=(-1.0, 1.0))
+                          parallel=not args.serial, clip_actions=(-1.0, 1.0))
     try:
         return evaluate_policy(actor, env, num_episodes=args.eval_episodes, seed=123, progress=False)
     finally:
@@ -76,14 +86,15 @@ def main(argv=None) -> dict:
     env_id, control_mode = extra["env_id"], extra["control_mode"]
     before = evaluate(actor, args, env_id, control_mode)
 
+    torch.manual_seed(args.seed)  # the policy's latents z (seeded where the recipe seeds them)
     # the rollout env: episodes end at their first success (J from "success" at the last step)
     env = make_maniskill_env(env_id, num_envs=args.num_envs, chunk_size=actor.chunk_size, scenes=args.scene,
                              control_mode=control_mode, max_episode_steps=args.max_episode_steps,
-                             sim_backend=args.sim_backend)
+                             sim_backend=args.sim_backend, parallel=not args.serial)
     env = add_action_scaling(env, actor)  # the policy's normalized chunks -> env units (TorchRL ActionScaling)
     perturbation = TrajectoryPerturbation(args.sigma, seed=args.seed)
     env.append_transform(perturbation)
-    env.set_seed(args.seed)
+    env.set_seed(args.seed)  # scene draws and the perturbation's ε
 
     sampler = SuccessRatioSampler(args.omega, args.success_fraction,
                                   max_episodes_without_fill=args.max_episodes_without_fill)
@@ -98,7 +109,7 @@ def main(argv=None) -> dict:
     collector = Collector(env, actor, frames_per_batch=args.num_envs * max(1, chunks_per_episode // 3),
                           total_frames=-1, auto_register_policy_transforms=False)
 
-    updates, episodes, successes, judged = 0, 0, 0, (0, 0)
+    updates, episodes, successes, judged, stats = 0, 0, 0, (0, 0), []
     try:
         for batch in collector:
             flat = batch.reshape(-1)
@@ -126,6 +137,8 @@ def main(argv=None) -> dict:
                 sampler.update_policy_version()  # on-policy: what is stored now is the old policy's
                 collector.update_policy_weights_()
                 updates += 1
+                stats.append({"update": updates, "judged_episodes": n_new, "judged_successes": s_new,
+                              "loss_oes": out["loss_oes"].item(), "drift": float(out["drift"])})
                 print(f"update {updates}: online success {s_new / max(n_new, 1):.3f} ({n_new} episodes), "
                       f"Ω {int(out['num_success'])} S / {int(out['num_failure'])} F, "
                       f"loss {out['loss_oes'].item():.4g}, drift {float(out['drift']):.1e}")
@@ -135,12 +148,17 @@ def main(argv=None) -> dict:
         collector.shutdown()
         env.close()
 
+    if args.out:  # loadable like the input: FlowMatchingActor.load_checkpoint / the evaluation CLI
+        actor.save_checkpoint(args.out, extra={**extra, "oes_updates": updates, "base_checkpoint": args.checkpoint})
     after = evaluate(actor, args, env_id, control_mode)
     for name, r in (("base policy", before), (f"after {updates} updates", after)):
+        if r is None:
+            continue
         lo, hi = r.success_once_ci
         print(f"{name:>18}: success_once {r.success_once:.3f} [{lo:.3f}, {hi:.3f}] (n = {r.num_episodes})")
     print(f"training episodes: {episodes}")
-    return {"before": before, "after": after, "updates": updates, "episodes": episodes, "actor": actor}
+    return {"before": before, "after": after, "updates": updates, "episodes": episodes, "stats": stats,
+            "actor": actor}
 
 
 if __name__ == "__main__":

@@ -879,18 +879,28 @@ def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
         assert row["discordant_pairs"] <= row["pairs"] <= summary["pairs"]
 
 
-def test_the_maniskill_example_runs_the_loop_on_a_checkpoint(tmp_path, sft_cache):
-    """examples/online_es_maniskill.py: the recipe's core loop on a saved FlowMatchingActor."""
+def test_the_maniskill_example_trains_as_the_recipe_does(tmp_path, sft_cache):
+    """examples/online_es_maniskill.py, the recipe's core loop in one page, on a saved policy: with
+    the recipe's settings it makes the recipe's updates (the same episodes, the same weights)."""
     from torchrl_oes.sft import load_or_train_sft
 
     _, path, _ = load_or_train_sft(_cfg(tmp_path, cache=sft_cache).sft)
+    small = ["oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=40",
+             "env.num_envs=1"]
+    summary = run_online_es(_cfg(tmp_path, f"base_checkpoint='{path}'", *small, "eval.every=0",
+                                 "eval.final_episodes=0", "eval.baseline=false", "logger.backend=none",
+                                 cache=sft_cache), run_dir=tmp_path / "recipe")
     example = load_script("examples/online_es_maniskill.py")
-    out = example.main(["--checkpoint", str(path), "--updates", "1", "--omega", "1", "--success-fraction", "1.0",
-                        "--max-episodes-without-fill", "40", "--max-episode-steps", "90",
-                        "--eval-episodes", "2", "--sim-backend", "cpu"])
-    assert out["updates"] == 1 and out["episodes"] >= 1
-    assert out["before"].num_episodes == out["after"].num_episodes == 2
+    out = example.main(["--checkpoint", str(path), "--updates", "2", "--omega", "1", "--success-fraction", "1.0",
+                        "--max-episodes-without-fill", "40", "--num-envs", "1", "--serial",
+                        "--max-episode-steps", "90", "--eval-episodes", "2", "--sim-backend", "cpu",
+                        "--out", str(tmp_path / "example.pt")])
+    assert out["updates"] == 2 and out["before"].num_episodes == out["after"].num_episodes == 2
+    for ours, theirs in zip(out["stats"], summary["train_stats"], strict=True):
+        assert (ours["judged_episodes"], ours["judged_successes"]) == (theirs["judged_episodes"], theirs["judged_successes"])
+        assert ours["loss_oes"] == pytest.approx(theirs["loss_oes"], rel=1e-6)
+    recipe_weights = torch.load(summary["checkpoint"], weights_only=True)["state_dict"]
+    example_weights = torch.load(tmp_path / "example.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(recipe_weights[k], example_weights[k]) for k in recipe_weights)
     base = torch.load(path, weights_only=True)["state_dict"]
-    adapted = out["actor"].state_dict()
-    moved = max(float((adapted[k].float() - base[k].float()).abs().max()) for k in base)
-    assert 0 < moved < 1e-3  # one Adam step of 1e-4 away from the checkpoint's weights
+    assert any(not torch.equal(base[k], example_weights[k]) for k in base)  # and they did move
