@@ -17,8 +17,9 @@ writes and caches under ``~/.cache/torchrl_oes/sft/``)::
 
 The defaults are the main recipe's (fixed scene 1000, 2 envs, |Ω| = 400 at 8:2, σ = 0.02, Adam
 1e-4, 4 updates, the regression onto ``τ + ε``, the step check at 2 standard errors, seed 0), and
-so are the seeds: with ``--serial`` it makes the same episodes and the same weights as
-``python recipes/oes_maniskill.py base_checkpoint=CKPT env.parallel=false`` (checked by
+so are the seeds: it makes the same episodes and the same weights as
+``python recipes/oes_maniskill.py base_checkpoint=CKPT`` (checked, ParallelEnv here against the
+recipe's ``env.parallel=false``, by
 ``tests/test_oes_recipe.py::test_the_maniskill_example_trains_as_the_recipe_does``). The
 unperturbed success before and after is measured on the same evaluation episodes (seed 123:
 the same scene, initial states and latents for both policies), executed as trained (chunks
@@ -145,8 +146,8 @@ def main(argv=None) -> dict:
             if updates >= args.updates:
                 break
     finally:
-        collector.shutdown()
-        env.close()
+        collector.shutdown()  # closes a batched env (ParallelEnv) with it
+        env.close(raise_if_closed=False)
 
     if args.out:  # loadable like the input: FlowMatchingActor.load_checkpoint / the evaluation CLI
         actor.save_checkpoint(args.out, extra={**extra, "oes_updates": updates, "base_checkpoint": args.checkpoint})

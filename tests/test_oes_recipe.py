@@ -881,7 +881,8 @@ def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
 
 def test_the_maniskill_example_trains_as_the_recipe_does(tmp_path, sft_cache):
     """examples/online_es_maniskill.py, the recipe's core loop in one page, on a saved policy: with
-    the recipe's settings it makes the recipe's updates (the same episodes, the same weights)."""
+    the recipe's settings it makes the recipe's updates (the same episodes, the same weights), in a
+    ParallelEnv worker as in the recipe's SerialEnv (env.parallel=false)."""
     from torchrl_oes.sft import load_or_train_sft
 
     _, path, _ = load_or_train_sft(_cfg(tmp_path, cache=sft_cache).sft)
@@ -892,7 +893,7 @@ def test_the_maniskill_example_trains_as_the_recipe_does(tmp_path, sft_cache):
                                  cache=sft_cache), run_dir=tmp_path / "recipe")
     example = load_script("examples/online_es_maniskill.py")
     out = example.main(["--checkpoint", str(path), "--updates", "2", "--omega", "1", "--success-fraction", "1.0",
-                        "--max-episodes-without-fill", "40", "--num-envs", "1", "--serial",
+                        "--max-episodes-without-fill", "40", "--num-envs", "1",  # its ParallelEnv default
                         "--max-episode-steps", "90", "--eval-episodes", "2", "--sim-backend", "cpu",
                         "--out", str(tmp_path / "example.pt")])
     assert out["updates"] == 2 and out["before"].num_episodes == out["after"].num_episodes == 2
