@@ -8,13 +8,9 @@ from _scripts import load_script
 from torchrl_oes.evaluation import wilson_interval
 
 
-def _load(name: str):
-    return load_script(f"examples/{name}.py")
-
-
 @pytest.mark.parametrize("seed", [0, 1])
 def test_online_es_toy_learns(seed, capsys):
-    toy = _load("online_es_toy")
+    toy = load_script("examples/online_es_toy.py")
     out = toy.main(["--updates", "20", "--eval-episodes", "400", "--seed", str(seed)])
     (s0, n0), (s1, n1) = out["before"], out["after"]
     assert out["updates"] == 20 and out["episodes"] > 0
@@ -26,6 +22,6 @@ def test_online_es_toy_learns(seed, capsys):
 def test_online_es_toy_control_is_the_same_evaluation():
     """Without updates the evaluation repeats episode for episode (seeded env and latents), so
     before/after differences in the example are the updates' doing."""
-    toy = _load("online_es_toy")
+    toy = load_script("examples/online_es_toy.py")
     out = toy.main(["--updates", "0", "--eval-episodes", "300"])
     assert out["before"] == out["after"] and out["episodes"] == 0
