@@ -152,7 +152,7 @@ eval:
                                # count once and reuse it (false: evaluate it again at every point)
   clip_actions: true           # execute the evaluated chunks clipped to the perturbation's bounds ([-1, 1]
                                # normalized: the demos' range), as the rollout env executes clip(tau + eps);
-                               # false: only the simulator's bounds, how the numbers measured before
+                               # false: only the simulator's bounds, how the results before
                                # 2026-12-16 were measured (docs/experiments.md, "Evaluated as trained")
 
 logger:
