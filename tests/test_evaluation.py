@@ -357,6 +357,27 @@ def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path, monkeypatch):
     assert legend == ["baseline (0.250 overall)", "outcome-blind control (0.750 overall)"]
 
 
+def test_success_curve_leaves_out_a_series_that_was_not_evaluated(tmp_path, monkeypatch):
+    """eval.baseline=false (e.g. a control run): no SFT line, and no legend entry for it."""
+    import matplotlib.pyplot as plt
+
+    from torchrl_oes.evaluation import plot_success_curve
+
+    def point(update, rate):
+        return {"success_once": rate, "success_once_ci": [rate - 0.1, rate + 0.1]}
+
+    closed = []
+    monkeypatch.setattr(plt, "close", closed.append)
+    both = [{"update": u, "adapted": point(u, 0.5 + 0.1 * u), "baseline": point(u, 0.5)} for u in (0, 2)]
+    plot_success_curve(both, tmp_path / "a.png", "t", "Online-ES")
+    adapted_only = [{"update": u, "adapted": point(u, 0.6)} for u in (0, 2)]
+    plot_success_curve(adapted_only, tmp_path / "b.png", "t", "outcome-blind control")
+    labels = [[t.get_text() for t in fig.axes[0].get_legend().get_texts()] for fig in closed]
+    assert labels == [["Online-ES", "SFT baseline (no updates)"], ["outcome-blind control"]]
+    assert [len(fig.axes[0].lines) for fig in closed] == [2, 1]
+    assert (tmp_path / "b.png").stat().st_size > 0
+
+
 def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_path, capsys):
     from torchrl_oes.evaluation import paired_comparison
 

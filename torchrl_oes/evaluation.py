@@ -802,7 +802,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 def plot_success_curve(curve: list[dict], path, title: str, label: str, x: str = "update"):
     """Success (95% Wilson band) of the adapted policy and the SFT baseline against ``x``, as a PNG.
 
-    ``curve`` holds points ``{x: ..., "adapted": EvalResult.to_dict(), "baseline": ...}``.
+    ``curve`` holds points ``{x: ..., "adapted": EvalResult.to_dict(), "baseline": ...}``; a
+    series with no points (e.g. ``eval.baseline=false``) is left out of the plot and its legend.
     """
     import matplotlib
 
@@ -812,7 +813,9 @@ def plot_success_curve(curve: list[dict], path, title: str, label: str, x: str =
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, color, lab in (("adapted", "tab:blue", label),
                              ("baseline", "tab:gray", "SFT baseline (no updates)")):
-        pts = [p for p in curve if name in p]
+        pts = [p for p in curve if p.get(name)]
+        if not pts:
+            continue
         xs = [p[x] for p in pts]
         ax.plot(xs, [p[name]["success_once"] for p in pts], marker="o", color=color, label=lab)
         ax.fill_between(xs, [p[name]["success_once_ci"][0] for p in pts],

@@ -1269,6 +1269,8 @@ def _plot_tasks(summaries: dict, path: Path) -> str:
                 ys.append(res["success_once"])
                 errs[0].append(res["success_once"] - res["success_once_ci"][0])
                 errs[1].append(res["success_once_ci"][1] - res["success_once"])
+        if not xs:
+            continue  # e.g. eval.baseline=false: no bars, no legend entry
         ax.bar(xs, ys, width=0.38, color=color, yerr=errs, capsize=4, label=label)
     ax.set_xticks(range(len(summaries)), list(summaries), fontsize=8)
     ax.set_ylabel("final success_once (95% Wilson CI)")
