@@ -88,7 +88,9 @@ oes:
                                # is seed-fragile (oes.seed=1: 0.623 after 4); with it, 0.70-0.94 after 4
                                # over seeds 0-4, 7, and 6 of 8 seeds >= 0.95 (fresh eval) within 12
                                # updates. Its outcome-blind control collapses (0.307; 0.41 with the
-                               # check). At |Omega| = 10 use ~1e-6 (SMALL_OMEGA_OVERRIDES)
+                               # check); on the pinned install, with the check, it ends at 0.72 / 0.49 /
+                               # 0.68 afresh over seeds 0-2 (SFT 0.644; Online-ES 0.945 / 0.850 on
+                               # seeds 0 / 1). At |Omega| = 10 use ~1e-6 (SMALL_OMEGA_OVERRIDES)
   lr_schedule: constant        # constant, cosine (decays oes.lr to 0 over oes.num_updates), failure_rate
                                # (each step's lr = oes.lr * min(1, f / f_first): f the online failure rate of
                                # the episodes it is computed from, f_first the first Omega's; the step
