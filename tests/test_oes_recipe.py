@@ -747,6 +747,27 @@ def test_several_tasks_run_one_after_another_with_one_table(tmp_path):
     assert cfg.tasks is not None and cfg.sft.env.env_id == "PushCube-v1"  # the input is untouched
 
 
+def test_task_bar_plot_leaves_out_a_series_that_was_not_evaluated(tmp_path, monkeypatch):
+    """Several tasks with eval.baseline=false: Online-ES bars only, no empty SFT legend entry."""
+    import matplotlib.pyplot as plt
+
+    from torchrl_oes.online_es import _plot_tasks
+
+    def res(rate):
+        return {"success_once": rate, "success_once_ci": [rate - 0.1, rate + 0.1]}
+
+    closed = []
+    monkeypatch.setattr(plt, "close", closed.append)
+    both = {t: {"final": {"adapted": res(0.8), "baseline": res(0.5)}} for t in ("A-v1", "B-v1")}
+    _plot_tasks(both, tmp_path / "a.png")
+    adapted_only = {t: {"final": {"adapted": res(0.8)}} for t in ("A-v1", "B-v1")}
+    _plot_tasks(adapted_only, tmp_path / "b.png")
+    labels = [[t.get_text() for t in fig.axes[0].get_legend().get_texts()] for fig in closed]
+    assert labels == [["SFT baseline (no updates)", "Online-ES"], ["Online-ES"]]
+    assert [len(fig.axes[0].patches) for fig in closed] == [4, 2]
+    assert (tmp_path / "b.png").stat().st_size > 0
+
+
 def test_random_outcome_control_relabels_finished_episodes_only():
     from tensordict import TensorDict
 
