@@ -15,7 +15,7 @@
 #   python recipes/oes_maniskill.py +experiment=long_centered  # 20 updates with the ES baseline on J at a constant
 #                                                       # Adam 3e-5 (recipes/config/experiment/long_centered.yaml;
 #                                                       # docs/experiments.md "The ES baseline at Adam 3e-5 from the start":
-#                                                       # >= 0.95 afresh on 9 of 9 seeds, 57-93 min a run)
+#                                                       # >= 0.95 afresh on 12 of 12 seeds, 57-100 min a run)
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
 #       eval.every=0 env.parallel=false oes.step_check.z=null eval.clip_actions=false  # the pool at Adam 1e-4
