@@ -766,6 +766,19 @@ def test_task_bar_plot_leaves_out_a_series_that_was_not_evaluated(tmp_path, monk
     assert labels == [["SFT baseline (no updates)", "Online-ES"], ["Online-ES"]]
     assert [len(fig.axes[0].patches) for fig in closed] == [4, 2]
     assert (tmp_path / "b.png").stat().st_size > 0
+    # a rate near 100% (PullCube-v1 reaches 0.988): neither the legend nor a bar's label covers a bar
+    near_one = {t: {"final": {"adapted": {"success_once": 0.99, "success_once_ci": [0.97, 0.995]},
+                              "baseline": res(0.7)}} for t in ("A-v1", "B-v1")}
+    _plot_tasks(near_one, tmp_path / "c.png")
+    fig = closed[-1]
+    ax = fig.axes[0]
+    renderer = fig.canvas.get_renderer()
+    legend = ax.get_legend().get_window_extent(renderer)
+    bars = [patch.get_window_extent(renderer) for patch in ax.patches]
+    assert not any(legend.overlaps(bar) for bar in bars)
+    labels = [text for text in ax.texts if text.get_text()]
+    assert sorted(t.get_text() for t in labels) == ["0.700", "0.700", "0.990", "0.990"]
+    assert not any(t.get_window_extent(renderer).overlaps(bar) for t in labels for bar in bars)
 
 
 def test_random_outcome_control_relabels_finished_episodes_only():

@@ -1272,10 +1272,14 @@ def _plot_tasks(summaries: dict, path: Path) -> str:
         if not xs:
             continue  # e.g. eval.baseline=false: no bars, no legend entry
         ax.bar(xs, ys, width=0.38, color=color, yerr=errs, capsize=4, label=label)
+        for x, y, hi in zip(xs, ys, errs[1]):  # the rate above its interval
+            ax.text(x, y + hi + 0.01, f"{y:.3f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(range(len(summaries)), list(summaries), fontsize=8)
     ax.set_ylabel("final success_once (95% Wilson CI)")
-    ax.set_ylim(0, 1.05)
-    ax.legend(loc="upper right", fontsize=8)
+    # headroom above 1 for the labels and the legend, so neither covers a bar near 100%
+    ax.set_ylim(0, 1.25)
+    ax.set_yticks([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
+    ax.legend(loc="upper center", ncol=2, fontsize=8)
     ax.set_title("Online-ES per task")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
