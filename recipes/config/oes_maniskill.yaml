@@ -163,7 +163,9 @@ logger:
   progress: true               # tqdm bars
 
 tasks: null                    # a list of env ids (e.g. [PushCube-v1,PullCube-v1]): the whole job per task
-                               # (own demos + SFT baseline each, same settings), one table + tasks.png
+                               # (own demos + SFT baseline each, same settings), one table + tasks.png;
+                               # [PushCube-v1,PullCube-v1]: PullCube 0.735 -> 0.988 (n = 400), 56 min in all
+                               # (docs/experiments.md "Several tasks")
 base_checkpoint: null          # a FlowMatchingActor checkpoint (.pt) to adapt instead of the SFT baseline:
                                # an earlier run's oes_actor.pt, an SFT checkpoint or your own flow policy. No demos
                                # or SFT are made; it is also the no-update control. Its extra must name sft.env's
