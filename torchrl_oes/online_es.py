@@ -1271,9 +1271,8 @@ def _plot_tasks(summaries: dict, path: Path) -> str:
                 errs[1].append(res["success_once_ci"][1] - res["success_once"])
         if not xs:
             continue  # e.g. eval.baseline=false: no bars, no legend entry
-        ax.bar(xs, ys, width=0.38, color=color, yerr=errs, capsize=4, label=label)
-        for x, y, hi in zip(xs, ys, errs[1]):  # the rate above its interval
-            ax.text(x, y + hi + 0.01, f"{y:.3f}", ha="center", va="bottom", fontsize=7)
+        bars = ax.bar(xs, ys, width=0.38, color=color, yerr=errs, capsize=4, label=label)
+        ax.bar_label(bars, fmt="{:.3f}", padding=2, fontsize=7)  # the rate, above its interval
     ax.set_xticks(range(len(summaries)), list(summaries), fontsize=8)
     ax.set_ylabel("final success_once (95% Wilson CI)")
     # headroom above 1 for the labels and the legend, so neither covers a bar near 100%
