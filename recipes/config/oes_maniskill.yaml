@@ -164,7 +164,7 @@ logger:
 
 tasks: null                    # a list of env ids (e.g. [PushCube-v1,PullCube-v1]): the whole job per task
                                # (own demos + SFT baseline each, same settings), one table + tasks.png;
-                               # [PushCube-v1,PullCube-v1]: PullCube 0.735 -> 0.988 (n = 400), 56 min in all
+                               # [PushCube-v1,PullCube-v1]: PullCube 0.735 -> 0.988 (n = 400), 56 min in all; seeds 1, 2 -> 0.998, 1.000
                                # (docs/experiments.md "Several tasks")
 base_checkpoint: null          # a FlowMatchingActor checkpoint (.pt) to adapt instead of the SFT baseline:
                                # an earlier run's oes_actor.pt, an SFT checkpoint or your own flow policy. No demos
