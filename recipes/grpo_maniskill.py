@@ -23,7 +23,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from torchrl_oes.rl import validate_rl_common
 
@@ -187,14 +187,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         env.close()
 
     # ---- 5. final before/after evaluation (same seed, same scenes), checkpoint, summary
-    ckpt = run_dir / "grpo_actor.pt"
-    actor.save_checkpoint(ckpt, extra={
-        **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
-        "grpo_config": OmegaConf.to_container(cfg.grpo, resolve=True),
-        "sde_config": OmegaConf.to_container(cfg.sde, resolve=True),
-        "sigma": policy.sigma.detach().tolist(), "grpo_iterations": len(recorder.stats),
-        "sft_checkpoint": str(sft_path),
-    })
+    ckpt = recorder.save_actor(actor, policy, sft_path)
     return recorder.finish(updates=len(recorder.stats), chunks=chunks_run, episodes_run=episodes_run,
                            checkpoint=ckpt, sft_path=sft_path,
                            extra={"gradient_steps": updates, "train_successes": successes_run})

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from torchrl_oes.rl import validate_rl_common
 
@@ -145,14 +145,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         collector.shutdown()
 
     # ---- 5. final before/after evaluation (same seed, same scenes), checkpoint, summary
-    ckpt = run_dir / "ppo_actor.pt"
-    actor.save_checkpoint(ckpt, extra={
-        **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
-        "ppo_config": OmegaConf.to_container(cfg.ppo, resolve=True),
-        "sde_config": OmegaConf.to_container(cfg.sde, resolve=True),
-        "sigma": policy.sigma.detach().tolist(), "ppo_iterations": len(recorder.stats),
-        "sft_checkpoint": str(sft_path),
-    })
+    ckpt = recorder.save_actor(actor, policy, sft_path)
     torch.save(critic.state_dict(), run_dir / "ppo_critic.pt")
     return recorder.finish(updates=len(recorder.stats), chunks=chunks, episodes_run=episodes_run,
                            checkpoint=ckpt, sft_path=sft_path,

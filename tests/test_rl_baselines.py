@@ -20,7 +20,12 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_oes.envs.scenes import SceneScheduler
-from torchrl_oes.modules import FlowChainDistribution, FlowSDEActor, make_flow_actor
+from torchrl_oes.modules import (
+    FlowChainDistribution,
+    FlowMatchingActor,
+    FlowSDEActor,
+    make_flow_actor,
+)
 from torchrl_oes.rl import (
     episode_returns,
     group_ids_for_rollout,
@@ -319,6 +324,13 @@ def _check_summary(summary, run, method):
     # the last point is the final evaluation (2 episodes), not a 1-episode one run just before it
     assert [p["adapted"]["num_episodes"] for p in summary["curve"]] == [1, 1, 2]
     assert list(run.rglob("*.csv")), "the TorchRL CSV logger wrote nothing"
+    # the fine-tuned actor is a FlowMatchingActor checkpoint that names its task and method config
+    key = method.lower()
+    assert Path(summary["checkpoint"]) == run / f"{key}_actor.pt"
+    extra = FlowMatchingActor.load_checkpoint(summary["checkpoint"]).checkpoint_extra
+    assert extra[f"{key}_iterations"] == len(summary["train_stats"]) == 2
+    assert {"env_id", "control_mode", f"{key}_config", "sde_config", "sigma"} <= set(extra)
+    assert extra["env_id"] == summary["env_id"] and extra["sft_checkpoint"] == summary["sft_checkpoint"]
 
 
 def test_ppo_recipe_runs(caches, tmp_path):

@@ -426,6 +426,26 @@ class RunRecorder:
             self.eval_point(update, chunks=chunks, episodes_run=episodes_run)
 
     # -- the end of the run
+    def save_actor(self, actor, sde_policy, sft_path: Path) -> Path:
+        """Saves the fine-tuned flow actor as ``run_dir/<method>_actor.pt``.
+
+        A :meth:`FlowMatchingActor.save_checkpoint` file (so ``python -m torchrl_oes.evaluation
+        --checkpoint`` and ``base_checkpoint=`` read it), whose ``extra`` keeps the SFT
+        checkpoint's ``env_id`` / ``control_mode`` / ``chunk_size`` and adds the method's config
+        (``<method>_config``), the SDE config, the learned exploration ``sigma``, the number of
+        iterations and the SFT checkpoint's path.
+        """
+        key = self.method.lower()
+        path = self.run_dir / f"{key}_actor.pt"
+        actor.save_checkpoint(path, extra={
+            **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
+            f"{key}_config": OmegaConf.to_container(self.cfg[key], resolve=True),
+            "sde_config": OmegaConf.to_container(self.cfg.sde, resolve=True),
+            "sigma": sde_policy.sigma.detach().tolist(), f"{key}_iterations": len(self.stats),
+            "sft_checkpoint": str(sft_path),
+        })
+        return path
+
     def finish(self, *, updates: int, chunks: int, episodes_run: int, checkpoint: Path,
                sft_path: Path, extra: Mapping[str, Any] | None = None) -> dict:
         train_s = self.train_time()
