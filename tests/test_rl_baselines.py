@@ -330,6 +330,7 @@ def _check_summary(summary, run, method):
     extra = FlowMatchingActor.load_checkpoint(summary["checkpoint"]).checkpoint_extra
     assert extra[f"{key}_iterations"] == len(summary["train_stats"]) == 2
     assert {"env_id", "control_mode", f"{key}_config", "sde_config", "sigma"} <= set(extra)
+    assert "eval" not in extra  # the SFT's own evaluation is not passed on as the tuned policy's
     assert extra["env_id"] == summary["env_id"] and extra["sft_checkpoint"] == summary["sft_checkpoint"]
 
 

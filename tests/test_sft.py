@@ -124,6 +124,10 @@ def test_train_sft_end_to_end(dirs, trained):
     assert (extra["chunk_size"], extra["max_episode_steps"]) == (4, 16)
     assert extra["config"]["train"]["steps"] == 6 and extra["eval"]["fixed"]["num_episodes"] == 2
     assert len(extra["eval_history"]) == 1 and extra["eval_history"][0]["step"] == 3
+    # a fine-tuned copy keeps the task metadata but not the SFT policy's own evaluation
+    kept = sft.inherited_extra(loaded)
+    assert "eval" not in kept and set(kept) == set(extra) - {"eval"}
+    assert kept["env_id"] == "PushCube-v1" and kept["chunk_size"] == 4
     # weights and normalization round-trip; the actions were normalized from the demos
     torch.testing.assert_close(loaded.action_loc, actor.action_loc)
     assert not torch.equal(actor.action_scale, torch.ones_like(actor.action_scale))

@@ -639,7 +639,13 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         plot_success_curve,
     )
     from torchrl_oes.provenance import provenance
-    from torchrl_oes.sft import cache_key, load_sft_baseline, validate_config, weights_fingerprint
+    from torchrl_oes.sft import (
+        cache_key,
+        inherited_extra,
+        load_sft_baseline,
+        validate_config,
+        weights_fingerprint,
+    )
 
     validate_oes_config(cfg)
     validate_config(cfg.sft)
@@ -882,7 +888,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         """The adapted policy as a loadable checkpoint (``oes_actor.pt``; ``oes.actor_checkpoints``,
         ``oes.keep_best``)."""
         actor.save_checkpoint(path, extra={
-            **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
+            **inherited_extra(actor),
             "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
             "sft_checkpoint": str(sft_path), **extra,
         })

@@ -34,6 +34,7 @@ from tensordict.utils import NestedKey
 from torch import nn
 
 from torchrl_oes.evaluation import plot_success_curve
+from torchrl_oes.sft import inherited_extra
 
 __all__ = [
     "RunRecorder",
@@ -438,7 +439,7 @@ class RunRecorder:
         key = self.method.lower()
         path = self.run_dir / f"{key}_actor.pt"
         actor.save_checkpoint(path, extra={
-            **{k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"},
+            **inherited_extra(actor),
             f"{key}_config": OmegaConf.to_container(self.cfg[key], resolve=True),
             "sde_config": OmegaConf.to_container(self.cfg.sde, resolve=True),
             "sigma": sde_policy.sigma.detach().tolist(), f"{key}_iterations": len(self.stats),

@@ -580,6 +580,16 @@ def train_sft(
     return actor, ckpt, results
 
 
+def inherited_extra(actor) -> dict:
+    """What a fine-tuned copy of an SFT actor keeps of its checkpoint's ``extra``.
+
+    Everything (``env_id``, ``control_mode``, ``chunk_size``, demos, config, ...) but ``"eval"``:
+    that is the SFT policy's own evaluation, which :func:`load_sft_checkpoint` would otherwise
+    report for the fine-tuned policy.
+    """
+    return {k: v for k, v in getattr(actor, "checkpoint_extra", {}).items() if k != "eval"}
+
+
 def load_sft_checkpoint(path: str | os.PathLike) -> tuple[Any, dict]:
     """Loads an SFT checkpoint: ``(actor, {scenes_name: EvalResult})`` (eval from its ``extra``)."""
     from torchrl_oes.evaluation import EvalResult
