@@ -3,7 +3,11 @@
 pair the episodes only one policy solved, the exact McNemar p-value and the per-scene up/down
 counts (``torchrl_oes.evaluation.paired_comparison``).
 
-    python benchmarks/paired_compare.py sft=SFT.json oes=OES.json control=CONTROL.json [--plot P.png]
+    python benchmarks/paired_compare.py sft=SFT.json oes=OES.json control=CONTROL.json [--plot P.png] \
+        [--per-scene-plot S.png]
+
+``--plot`` draws each policy's rate with its interval; ``--per-scene-plot`` each scene's rate per
+policy, side by side (``torchrl_oes.evaluation.plot_per_scene``), for pools of scenes.
 """
 from __future__ import annotations
 
@@ -19,6 +23,8 @@ def main(argv=None) -> None:
     parser.add_argument("runs", nargs="+", help="NAME=PATH of an evaluation JSON with episodes")
     parser.add_argument("--key", default="success_once", choices=["success_once", "success_at_end"])
     parser.add_argument("--plot", default=None, help="write the rates with their intervals as a PNG")
+    parser.add_argument("--per-scene-plot", default=None,
+                        help="write each scene's rate per policy (bars side by side) as a PNG")
     parser.add_argument("--title", default="paired evaluation")
     args = parser.parse_args(argv)
     runs = {}
@@ -34,9 +40,10 @@ def main(argv=None) -> None:
         except json.JSONDecodeError as err:
             parser.error(f"{name}: {path} is not an evaluation JSON ({err})")
     print(f"{'policy':12s}{'n':>6s}{'rate':>8s}{'95% CI':>18s}")
-    rows = []
+    rows, recounted = [], {}
     for name, res in runs.items():
         result = EvalResult.from_dict(res)  # recounted from the episodes
+        recounted[name] = result.to_dict()
         rate, (lo, hi), n = getattr(result, args.key), getattr(result, f"{args.key}_ci"), result.num_episodes
         rows.append((name, rate, lo, hi, n))
         print(f"{name:12s}{n:6d}{rate:8.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")
@@ -78,6 +85,11 @@ def main(argv=None) -> None:
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)
         print(f"wrote {args.plot}")
+    if args.per_scene_plot:
+        from torchrl_oes.evaluation import plot_per_scene
+
+        plot_per_scene(recounted, args.per_scene_plot, args.title, key=args.key)
+        print(f"wrote {args.per_scene_plot}")
 
 
 if __name__ == "__main__":

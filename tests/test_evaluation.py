@@ -355,6 +355,15 @@ def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path, monkeypatch):
                    labels={"adapted": "outcome-blind control"})
     legend = [t.get_text() for t in closed[0].axes[0].get_legend().get_texts()]
     assert legend == ["baseline (0.250 overall)", "outcome-blind control (0.750 overall)"]
+    # key="success_at_end" draws that rate (bar heights and legend), and a bad key is one error
+    at_end = {**res({0: (4, 1)}), "success_at_end": 0.0}
+    at_end["per_scene"] = [{**s, "success_at_end": 0} for s in at_end["per_scene"]]
+    plot_per_scene({"a": at_end}, tmp_path / "e.png", "t", key="success_at_end")
+    ax = closed[1].axes[0]
+    assert [b.get_height() for b in ax.patches] == [0.0] and ax.get_ylabel() == "success_at_end per scene"
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["a (0.000 overall)"]
+    with pytest.raises(ValueError, match="key must be 'success_once' or 'success_at_end'"):
+        plot_per_scene({"a": at_end}, tmp_path / "f.png", "t", key="return")
 
 
 def test_success_curve_leaves_out_a_series_that_was_not_evaluated(tmp_path, monkeypatch):
@@ -378,7 +387,7 @@ def test_success_curve_leaves_out_a_series_that_was_not_evaluated(tmp_path, monk
     assert (tmp_path / "b.png").stat().st_size > 0
 
 
-def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_path, capsys):
+def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_path, capsys, monkeypatch):
     from torchrl_oes.evaluation import paired_comparison
 
     def ev(outcomes):  # what the CLI's --json holds: EvalResult.to_dict() with its episodes
@@ -424,6 +433,17 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
     out = capsys.readouterr().out
     assert f"note: a and b were evaluated on different stacks (cpu {here['cpu']} vs another cpu)" in out
     assert "no provenance recorded" not in out and out.splitlines()[-1].split()[3:6] == ["8", "2", "0.11"]
+    # --per-scene-plot: each scene's rate per policy, recounted from the episodes (not the stored summary)
+    import matplotlib.pyplot as plt
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)
+    stale = {**ev(a), "per_scene": []}
+    (tmp_path / "stale.json").write_text(json.dumps(stale))
+    tool.main([f"a={tmp_path / 'stale.json'}", f"b={tmp_path / 'b.json'}", "--per-scene-plot", str(tmp_path / "s.png")])
+    assert f"wrote {tmp_path / 's.png'}" in capsys.readouterr().out and (tmp_path / "s.png").stat().st_size > 0
+    heights = [round(p.get_height(), 3) for p in figures[-1].axes[0].patches]
+    # scene 0 holds the even episodes, scene 1 the odd ones: a solves 7 / 10 and 6 / 10, b 4 / 10 and 3 / 10
+    assert heights == [0.7, 0.6, 0.4, 0.3]
     # a missing or unreadable file: one error naming it, before any table is printed
     (tmp_path / "bad.json").write_text("{")
     for arg, match in ((f"c={tmp_path / 'missing.json'}", "c: no evaluation JSON at"),

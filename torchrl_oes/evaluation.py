@@ -853,17 +853,21 @@ def per_scene_comparison(results: dict[str, dict], key: str = "success_once") ->
     return [rows[k] for k in sorted(rows)]
 
 
-def plot_per_scene(results: dict[str, dict], path, title: str, labels: dict[str, str] | None = None):
-    """Per-scene ``success_once`` of several evaluations side by side (bars), as a PNG.
+def plot_per_scene(results: dict[str, dict], path, title: str, labels: dict[str, str] | None = None,
+                   key: str = "success_once"):
+    """Per-scene rates of several evaluations side by side (bars), as a PNG.
 
-    ``labels`` names the bars of ``results``' keys in the legend (default: the keys).
+    ``labels`` names the bars of ``results``' keys in the legend (default: the keys); ``key`` is
+    the rate drawn, ``success_once`` (default) or ``success_at_end``.
     """
+    if key not in ("success_once", "success_at_end"):
+        raise ValueError(f"plot_per_scene: key must be 'success_once' or 'success_at_end', got {key!r}.")
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = per_scene_comparison(results)
+    rows = per_scene_comparison(results, key=key)
     names = list(results)
     fig, ax = plt.subplots(figsize=(min(14.0, max(6.0, 0.14 * len(rows) * len(names))), 3.8))
     width = 0.8 / max(1, len(names))
@@ -871,15 +875,17 @@ def plot_per_scene(results: dict[str, dict], path, title: str, labels: dict[str,
     for i, name in enumerate(names):
         xs = [j + (i - (len(names) - 1) / 2) * width for j in range(len(rows))]
         ax.bar(xs, [r[f"{name}_rate"] for r in rows], width=width, color=colors.get(name),
-               label=f"{(labels or {}).get(name, name)} ({results[name]['success_once']:.3f} overall)")
+               label=f"{(labels or {}).get(name, name)} ({results[name][key]:.3f} overall)")
     ax.set_xticks(range(len(rows)), [str(r["scene_id"]) for r in rows], fontsize=6)
     ax.set_xlabel("scene_id")
-    ax.set_ylabel("success_once per scene")
+    ax.set_ylabel(f"{key} per scene")
     ax.set_ylim(0, 1.05)
     ax.set_title(title)
-    ax.legend(loc="lower right", fontsize=8)
+    # below the axes: inside, the legend would hide the bars of the last scenes
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=min(len(names), 5), fontsize=8,
+              frameon=False)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
 
