@@ -19,7 +19,7 @@
 #   python recipes/oes_maniskill.py env.scenes.mode=pool  # 50-scene pool instead of a fixed scene
 #   python recipes/oes_maniskill.py env.scenes.mode=pool oes.omega_size=2500 oes.max_episodes_without_fill=8000 \
 #       eval.every=0 env.parallel=false oes.step_check.z=null eval.clip_actions=false  # the pool at Adam 1e-4
-#       (0.614 -> 0.863 unclipped, 54 min; pinned install: 0.581 -> 0.842 / 0.832, seeds 0 / 1, control 0.295)
+#       (0.614 -> 0.863 unclipped, 54 min; pinned install: 0.581 -> 0.842 / 0.832 / 0.807, seeds 0-2, control 0.295)
 #
 # Pipeline: demos -> SFT baseline (cached, the `sft` section is recipes/config/sft_maniskill.yaml)
 # -> Online-ES (perturbed rollouts, Omega with |S| > 2|F|, OnlineESLoss, one optimizer step per
