@@ -43,7 +43,7 @@ def main(argv=None) -> None:
     rows, recounted = [], {}
     for name, res in runs.items():
         result = EvalResult.from_dict(res)  # recounted from the episodes
-        recounted[name] = result.to_dict()
+        recounted[name] = result.to_dict(episodes=False)  # rates and per-scene counts
         rate, (lo, hi), n = getattr(result, args.key), getattr(result, f"{args.key}_ci"), result.num_episodes
         rows.append((name, rate, lo, hi, n))
         print(f"{name:12s}{n:6d}{rate:8.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")

@@ -364,6 +364,9 @@ def test_per_scene_comparison_joins_evaluations_by_scene(tmp_path, monkeypatch):
     assert [t.get_text() for t in ax.get_legend().get_texts()] == ["a (0.000 overall)"]
     with pytest.raises(ValueError, match="key must be 'success_once' or 'success_at_end'"):
         plot_per_scene({"a": at_end}, tmp_path / "f.png", "t", key="return")
+    with pytest.raises(ValueError, match="key must be 'success_once' or 'success_at_end'"):
+        per_scene_comparison({"a": at_end}, key="return")
+    assert not (tmp_path / "f.png").exists()
 
 
 def test_success_curve_leaves_out_a_series_that_was_not_evaluated(tmp_path, monkeypatch):

@@ -839,6 +839,8 @@ def per_scene_comparison(results: dict[str, dict], key: str = "success_once") ->
     the rate is that of ``key`` (``success_once`` or ``success_at_end``); scenes absent from one
     evaluation get ``n = 0`` and ``rate = nan`` there.
     """
+    if key not in ("success_once", "success_at_end"):
+        raise ValueError(f"per-scene rates: key must be 'success_once' or 'success_at_end', got {key!r}.")
     rows: dict[tuple[int, int], dict] = {}
     for name, res in results.items():
         for s in res.get("per_scene", []):
@@ -860,8 +862,6 @@ def plot_per_scene(results: dict[str, dict], path, title: str, labels: dict[str,
     ``labels`` names the bars of ``results``' keys in the legend (default: the keys); ``key`` is
     the rate drawn, ``success_once`` (default) or ``success_at_end``.
     """
-    if key not in ("success_once", "success_at_end"):
-        raise ValueError(f"plot_per_scene: key must be 'success_once' or 'success_at_end', got {key!r}.")
     import matplotlib
 
     matplotlib.use("Agg")
