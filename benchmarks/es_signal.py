@@ -20,15 +20,18 @@ perturbed trajectories as the recipe does (same env, perturbation, SFT checkpoin
   ``mean(J) · E[h]``, is removed). A ``rho`` of the real ``J`` no larger than the permuted one's
   means the update direction does not come from the outcomes.
 
-Both regression targets are measured on the same trajectories: ``executed`` (``clip(τ + ε)``, the
-recipe's default) and ``perturbed`` (``τ + ε``). Settings are the recipe's; ``--oes`` overrides
-them (several ``--setting NAME OVERRIDES...`` groups measure several settings in one run).
+Both regression targets are measured on the same trajectories (``--targets`` picks one):
+``executed`` (``clip(τ + ε)``) and ``perturbed`` (``τ + ε``, the recipe's default). Settings are
+the recipe's; ``--oes`` overrides them (several ``--setting NAME OVERRIDES...`` groups measure
+several settings in one run). The policy is the SFT baseline, or the recipe's ``base_checkpoint``
+when one is given (e.g. a run's ``oes_actor_1.pt``: the signal the next update would follow).
 Episodes are taken as they come (the recipe's 8:2 selection of Ω is not applied: ``rho`` is a
 per-trajectory quantity).
 
     python benchmarks/es_signal.py                          # the recipe's settings (sigma 0.02), 300 trajectories
     python benchmarks/es_signal.py --setting sigma0.02_mirrored oes.sigma=0.02 oes.mirrored=true
     python benchmarks/es_signal.py --trajectories 600 --setting sigma0.05 oes.sigma=0.05 --setting sigma0.02 oes.sigma=0.02
+    python benchmarks/es_signal.py --targets perturbed --oes base_checkpoint=RUN/oes_actor_1.pt   # after update 1
 
 Outputs under ``--out``: ``table.txt``, ``es_signal.png`` (predicted cosine against ``|Ω|`` per
 setting and target, real vs outcome-blind ``J``), ``results.json`` and ``grams.pt`` (per setting
@@ -46,6 +49,7 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG_DIR = ROOT / "recipes" / "config"
+TARGETS = ("executed", "perturbed")
 
 
 def compose(overrides: list[str]):
@@ -99,17 +103,32 @@ def collect_trajectories(cfg, actor, num: int, *, progress: bool = False):
 
 
 def trajectory_gradients(loss_fn, trajs: list[dict]) -> tuple[torch.Tensor, list[float]]:
-    """``[n, P]`` gradients ``h_i`` of each trajectory's loss at ``J = 1``, and each one's drift."""
+    """``[n, P]`` gradients ``h_i`` of each trajectory's loss at ``J = 1``, and each one's drift.
+
+    Kept in the parameters' dtype (float32: 4 bytes per parameter and trajectory, 2.1 GB for
+    3,000 trajectories of 174k parameters); :func:`gram_matrix` takes the products in float64.
+    """
     params = [p for p in loss_fn.parameters() if p.requires_grad]
-    grads, drifts = [], []
-    for traj in trajs:
+    grads, drifts = None, []
+    for i, traj in enumerate(trajs):
         td = traj["td"].clone()
         td.set("feedback", torch.ones(td.shape[0]))
         out = loss_fn(td)
-        h = torch.autograd.grad(out["loss_oes"], params)
-        grads.append(torch.cat([g.reshape(-1) for g in h]).double())
+        h = torch.cat([g.reshape(-1) for g in torch.autograd.grad(out["loss_oes"], params)])
+        if grads is None:
+            grads = h.new_empty(len(trajs), h.numel())
+        grads[i] = h
         drifts.append(float(out["drift"]) if "drift" in out.keys() else float("nan"))
-    return torch.stack(grads), drifts
+    return grads, drifts
+
+
+def gram_matrix(grads: torch.Tensor, block: int = 8192) -> torch.Tensor:
+    """``h_i·h_j`` in float64, over column blocks (no float64 copy of the whole ``[n, P]``)."""
+    gram = torch.zeros(grads.shape[0], grads.shape[0], dtype=torch.float64)
+    for start in range(0, grads.shape[1], block):
+        g = grads[:, start : start + block].double()
+        gram += g @ g.T
+    return gram
 
 
 def unit_gram(gram: torch.Tensor, J: torch.Tensor, groups: torch.Tensor | None) -> torch.Tensor:
@@ -278,13 +297,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--oes", nargs="*", default=[], help="Hydra overrides for every setting")
     p.add_argument("--sft", nargs="*", default=[], help="overrides of the shared sft section")
     p.add_argument("--seed", type=int, default=0, help="oes.seed of the rollouts")
+    p.add_argument("--targets", nargs="+", choices=TARGETS, default=list(TARGETS),
+                   help="regression targets to measure (each costs one gradient per trajectory)")
     p.add_argument("--progress", action="store_true", help="tqdm bars")
     p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/es_signal/<time>)")
     return p
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from torchrl_oes.online_es import make_oes_loss, validate_oes_config
+    from torchrl_oes.online_es import load_base_checkpoint, make_oes_loss, validate_oes_config
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
     args = parser().parse_args(argv)
@@ -302,7 +323,10 @@ def main(argv: list[str] | None = None) -> dict:
         validate_config(cfg.sft)
     t0, results, saved = time.perf_counter(), {}, {}
     for name, cfg in cfgs.items():
-        actor, _, _ = load_or_train_sft(cfg.sft, run_dir=out / "sft")
+        if cfg.get("base_checkpoint", None) is not None:  # the recipe's base_checkpoint: e.g. a run's oes_actor_1.pt
+            actor, policy_path, _ = load_base_checkpoint(cfg.base_checkpoint, cfg)
+        else:
+            actor, policy_path, _ = load_or_train_sft(cfg.sft, run_dir=out / "sft")
         torch.manual_seed(int(cfg.oes.seed))
         t_collect = time.perf_counter()
         trajs, perturbation = collect_trajectories(cfg, actor, args.trajectories, progress=args.progress)
@@ -312,20 +336,21 @@ def main(argv: list[str] | None = None) -> dict:
         if cfg.oes.mirrored:
             ids = {p: i for i, p in enumerate(dict.fromkeys(t["pair"] for t in trajs))}
             groups = torch.tensor([ids[t["pair"]] for t in trajs])
-        res = {"overrides": list(settings[name]), "n": len(trajs), "success_rate": float(success.float().mean()),
-               "collect_s": t_collect, "targets": {}}
+        res = {"overrides": list(settings[name]), "policy": str(policy_path), "n": len(trajs),
+               "success_rate": float(success.float().mean()), "collect_s": t_collect, "targets": {}}
         if groups is not None:
             pair_success = {}
             for t in trajs:
                 pair_success.setdefault(t["pair"], []).append(t["success"])
             full = [v for v in pair_success.values() if len(v) == 2]
             res["pairs"], res["discordant_pairs"] = len(full), sum(v[0] != v[1] for v in full)
-        for target in ("executed", "perturbed"):
+        for target in args.targets:
             cfg.oes.target = target
             loss_fn = make_oes_loss(cfg, actor, perturbation)
             grads, drifts = trajectory_gradients(loss_fn, trajs)
             # the Gram matrix is all the analysis needs: kept to re-analyse without re-collecting
-            gram = grads @ grads.T
+            gram = gram_matrix(grads)
+            del grads
             saved.setdefault(name, {"success": success, "groups": groups})[target] = gram
             res["targets"][target] = analyse(gram, success, groups, omega=args.omega, reps=args.reps,
                                              seed=args.seed)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 from pathlib import Path
 
 import pytest
@@ -120,3 +121,22 @@ def test_tiny_run_measures_both_targets_and_mirrored_pairs(tmp_path, es_signal):
     assert Path(result["plot"]).is_file() and (tmp_path / "out" / "results.json").is_file()
     grams = torch.load(tmp_path / "out" / "grams.pt", weights_only=False)
     assert grams["iid"]["executed"].shape == (8, 8) and grams["mirrored"]["groups"].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+
+
+def test_base_checkpoint_is_the_measured_policy_and_targets_are_chosen(tmp_path, es_signal):
+    sft = ["--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}",
+           "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
+           "logger.backend=none", "logger.progress=false", "env.max_episode_steps=40"]
+    first = es_signal.main(["--trajectories", "4", "--omega", "2", "--reps", "10", "--targets", "executed",
+                            "--out", str(tmp_path / "a"), *sft])["results"]["default"]
+    assert set(first["targets"]) == {"executed"}
+    ckpt = tmp_path / "given.pt"  # the SFT policy under another name: the file given is the one loaded
+    shutil.copy(first["policy"], ckpt)
+    second = es_signal.main(["--trajectories", "4", "--omega", "2", "--reps", "10", "--targets", "perturbed",
+                             "--out", str(tmp_path / "b"), "--oes", f"base_checkpoint={ckpt}", *sft])
+    res = second["results"]["default"]
+    assert res["policy"] == str(ckpt) and set(res["targets"]) == {"perturbed"}
+    assert res["drift_max"]["perturbed"] < 1e-4  # the loss regenerated with the policy that collected
+    assert not (tmp_path / "b" / "sft").exists()  # no SFT step when a policy is given
+    grams = torch.load(tmp_path / "b" / "grams.pt", weights_only=False)
+    assert set(grams["default"]) == {"success", "groups", "perturbed"}
