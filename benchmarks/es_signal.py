@@ -32,6 +32,7 @@ per-trajectory quantity).
     python benchmarks/es_signal.py --setting sigma0.02_mirrored oes.sigma=0.02 oes.mirrored=true
     python benchmarks/es_signal.py --trajectories 600 --setting sigma0.05 oes.sigma=0.05 --setting sigma0.02 oes.sigma=0.02
     python benchmarks/es_signal.py --targets perturbed --oes base_checkpoint=RUN/oes_actor_1.pt   # after update 1
+    python benchmarks/es_signal.py --from-results A/results.json B/results.json --out AB   # one table, one plot
 
 Outputs under ``--out``: ``table.txt``, ``es_signal.png`` (predicted cosine against ``|Ω|`` per
 setting and target, real vs outcome-blind ``J``), ``results.json`` and ``grams.pt`` (per setting
@@ -263,7 +264,7 @@ def plot(results: dict, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    omegas = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000]
+    omegas = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2500, 5000]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
     for ax, jname in zip(axes, ("real J", "centered J")):
         for setting, res in results.items():
@@ -287,6 +288,28 @@ def plot(results: dict, path: Path) -> Path:
     return path
 
 
+def replot(paths: list[Path], out: Path, omega: int) -> dict:
+    """One table and plot of the settings of several earlier runs (their ``results.json``)."""
+    results = {}
+    for path in paths:
+        run = json.loads(Path(path).read_text())
+        if int(run["args"]["omega"]) != omega:
+            raise ValueError(f"{path} was tabulated at --omega {run['args']['omega']}, not {omega}: "
+                             "its cosine columns would not match (pass the same --omega).")
+        for name, res in run["results"].items():
+            if name in results:
+                raise ValueError(f"setting {name!r} appears in more than one of {[str(p) for p in paths]}: "
+                                 "name the runs' settings apart (--setting NAME ...)")
+            results[name] = res
+    out.mkdir(parents=True, exist_ok=True)
+    table = format_table(results, omega)
+    (out / "table.txt").write_text(table + "\n")
+    fig = plot(results, out / "es_signal.png")
+    print(table)
+    print(f"plot: {fig}")
+    return {"results": results, "table": table, "plot": str(fig), "sources": [str(p) for p in paths]}
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--trajectories", type=int, default=300, help="trajectories per setting")
@@ -301,6 +324,8 @@ def parser() -> argparse.ArgumentParser:
                    help="regression targets to measure (each costs one gradient per trajectory)")
     p.add_argument("--progress", action="store_true", help="tqdm bars")
     p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/es_signal/<time>)")
+    p.add_argument("--from-results", nargs="+", type=Path, default=None, metavar="RESULTS_JSON",
+                   help="collect nothing: one table and plot of earlier runs' results.json (setting names must differ)")
     return p
 
 
@@ -309,6 +334,9 @@ def main(argv: list[str] | None = None) -> dict:
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
     args = parser().parse_args(argv)
+    if args.from_results:
+        return replot(args.from_results, args.out or ROOT / "outputs" / "es_signal" / time.strftime("%Y%m%d-%H%M%S"),
+                      args.omega)
     if args.trajectories < 2 * args.omega:
         raise ValueError(f"--trajectories ({args.trajectories}) must be >= 2 * --omega ({args.omega}).")
     torch.set_num_threads(1)

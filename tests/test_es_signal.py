@@ -128,15 +128,26 @@ def test_base_checkpoint_is_the_measured_policy_and_targets_are_chosen(tmp_path,
            "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
            "logger.backend=none", "logger.progress=false", "env.max_episode_steps=40"]
     first = es_signal.main(["--trajectories", "4", "--omega", "2", "--reps", "10", "--targets", "executed",
-                            "--out", str(tmp_path / "a"), *sft])["results"]["default"]
+                            "--setting", "sft", "--out", str(tmp_path / "a"), *sft])["results"]["sft"]
     assert set(first["targets"]) == {"executed"}
     ckpt = tmp_path / "given.pt"  # the SFT policy under another name: the file given is the one loaded
     shutil.copy(first["policy"], ckpt)
     second = es_signal.main(["--trajectories", "4", "--omega", "2", "--reps", "10", "--targets", "perturbed",
-                             "--out", str(tmp_path / "b"), "--oes", f"base_checkpoint={ckpt}", *sft])
-    res = second["results"]["default"]
+                             "--setting", "given", "--out", str(tmp_path / "b"), "--oes", f"base_checkpoint={ckpt}", *sft])
+    res = second["results"]["given"]
     assert res["policy"] == str(ckpt) and set(res["targets"]) == {"perturbed"}
     assert res["drift_max"]["perturbed"] < 1e-4  # the loss regenerated with the policy that collected
     assert not (tmp_path / "b" / "sft").exists()  # no SFT step when a policy is given
     grams = torch.load(tmp_path / "b" / "grams.pt", weights_only=False)
-    assert set(grams["default"]) == {"success", "groups", "perturbed"}
+    assert set(grams["given"]) == {"success", "groups", "perturbed"}
+    # both runs in one table and plot, without collecting
+    both = es_signal.main(["--omega", "2", "--from-results", str(tmp_path / "a" / "results.json"),
+                           str(tmp_path / "b" / "results.json"), "--out", str(tmp_path / "ab")])
+    rows = both["table"].splitlines()[1:]
+    assert [r.split()[:2] for r in rows] == [["sft", "executed"]] * 2 + [["given", "perturbed"]] * 2
+    assert (tmp_path / "ab" / "es_signal.png").is_file()
+    with pytest.raises(ValueError, match="appears in more than one"):
+        es_signal.main(["--omega", "2", "--from-results", str(tmp_path / "a" / "results.json"),
+                        str(tmp_path / "a" / "results.json"), "--out", str(tmp_path / "aa")])
+    with pytest.raises(ValueError, match="--omega 2, not 10"):
+        es_signal.main(["--from-results", str(tmp_path / "a" / "results.json"), "--out", str(tmp_path / "a10")])
