@@ -67,7 +67,9 @@ oes:
   success: once                # what counts as a success for J: once (solved at some step; episodes end
                                # there) or at_end (solved when the horizon ends; episodes run to it, so J
                                # also rewards holding the goal: success_at_end falls for fast runs with once)
-  max_staleness: 1             # drop trajectories older than this many updates (0 = strictly on-policy)
+  max_staleness: 1             # drop trajectories older than this many updates (0 = strictly on-policy). 1 also
+                               # keeps the previous policy's left-over failures for the next Omega: 230-270 of 500 in
+                               # update 2 on the PullCube-v1 pool (docs/experiments.md, "a second step at sigma = 0.01")
   max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
   sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
                                # pairs disagree at 0.02: the outcome still varies smoothly with eps

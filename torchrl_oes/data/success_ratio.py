@@ -78,7 +78,12 @@ class SuccessRatioSampler(Sampler):
     :meth:`update_policy_version` after every optimizer step. A complete trajectory whose oldest
     chunk is more than ``max_staleness`` versions old is dropped. The default ``1`` keeps
     episodes that were in flight across one update (their first chunks come from the previous
-    policy) and discards anything older; ``0`` is strictly on-policy.
+    policy) and discards anything older; ``0`` is strictly on-policy. Note that ``1`` also keeps
+    episodes run *entirely* by the previous policy that the last Ω did not take: the failures
+    collected beyond ``n_F`` while successes were still being gathered. When the success rate
+    jumps after an update, they fill the next Ω's failure slots (measured on the PullCube-v1 pool
+    with ``|Ω| = 2,500``: 230-270 of update 2's 500 failures; the loss's ``drift`` metric, ~0 on fresh
+    data, shows them). Use ``0`` where that matters.
 
     **Feedback.** The sampler's ``info`` carries ``feedback_key`` per chunk (``J`` of its
     trajectory: ``+1/-1`` with ``feedback="failure_aware"``, ``1/0`` with ``"success_only"``), the
