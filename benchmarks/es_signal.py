@@ -241,7 +241,8 @@ def analyse(gram: torch.Tensor, success: torch.Tensor, groups: torch.Tensor | No
 
 
 def format_table(results: dict, omega: int) -> str:
-    head = (f"{'setting':22s}{'target':10s}{'J':12s}{'n':>5s}{'succ':>6s}{'rho':>10s}{'95% CI':>22s}"
+    w = max([22] + [len(name) + 2 for name in results])  # the setting column fits the longest name
+    head = (f"{'setting':{w}s}{'target':10s}{'J':12s}{'n':>5s}{'succ':>6s}{'rho':>10s}{'95% CI':>22s}"
             f"{'null 95%':>10s}{'p':>7s}{f'cos@{omega}':>9s}{f'meas@{omega}':>9s}{'blind':>8s}"
             f"{'|Ω| cos.5':>11s}")
     lines = [head]
@@ -251,7 +252,7 @@ def format_table(results: dict, omega: int) -> str:
                 lo, hi = r["rho_ci"]
                 need = r["omega_for_cos_0.5"]
                 lines.append(
-                    f"{setting:22s}{target:10s}{jname:12s}{res['n']:5d}{res['success_rate']:6.2f}"
+                    f"{setting:{w}s}{target:10s}{jname:12s}{res['n']:5d}{res['success_rate']:6.2f}"
                     f"{r['rho']:10.5f}{f'[{lo:.5f}, {hi:.5f}]':>22s}{r['rho_null_95']:10.5f}"
                     f"{r['p_value']:7.3f}{r['cos_pred']:9.3f}{r[f'cos{omega}']:9.3f}"
                     f"{r[f'cos{omega}_blind']:8.3f}{('inf' if math.isinf(need) else f'{need:.0f}'):>11s}")
