@@ -303,12 +303,17 @@ def replot(paths: list[Path], out: Path, omega: int) -> dict:
                                  "name the runs' settings apart (--setting NAME ...)")
             results[name] = res
     out.mkdir(parents=True, exist_ok=True)
-    table = format_table(results, omega)
-    (out / "table.txt").write_text(table + "\n")
-    fig = plot(results, out / "es_signal.png")
+    table, fig = write_table_and_plot(results, out, omega)
     print(table)
     print(f"plot: {fig}")
     return {"results": results, "table": table, "plot": str(fig), "sources": [str(p) for p in paths]}
+
+
+def write_table_and_plot(results: dict, out: Path, omega: int) -> tuple[str, Path]:
+    """``out/table.txt`` and ``out/es_signal.png`` of ``results``; returns the table and the plot's path."""
+    table = format_table(results, omega)
+    (out / "table.txt").write_text(table + "\n")
+    return table, plot(results, out / "es_signal.png")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -335,13 +340,12 @@ def main(argv: list[str] | None = None) -> dict:
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
     args = parser().parse_args(argv)
+    out = args.out or ROOT / "outputs" / "es_signal" / time.strftime("%Y%m%d-%H%M%S")
     if args.from_results:
-        return replot(args.from_results, args.out or ROOT / "outputs" / "es_signal" / time.strftime("%Y%m%d-%H%M%S"),
-                      args.omega)
+        return replot(args.from_results, out, args.omega)
     if args.trajectories < 2 * args.omega:
         raise ValueError(f"--trajectories ({args.trajectories}) must be >= 2 * --omega ({args.omega}).")
     torch.set_num_threads(1)
-    out = args.out or ROOT / "outputs" / "es_signal" / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)
     settings = {s[0]: s[1:] for s in (args.setting or [["default"]])}
     base = ["env.parallel=false", f"oes.seed={args.seed}", "logger.progress=false",
@@ -388,9 +392,7 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"[{time.perf_counter() - t0:5.0f}s] {name}: {len(trajs)} trajectories, success "
               f"{res['success_rate']:.3f}" + (f", {res['discordant_pairs']}/{res['pairs']} discordant pairs"
                                               if groups is not None else ""), flush=True)
-    table = format_table(results, args.omega)
-    fig = plot(results, out / "es_signal.png")
-    (out / "table.txt").write_text(table + "\n")
+    table, fig = write_table_and_plot(results, out, args.omega)
     torch.save(saved, out / "grams.pt")
     result = {"args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
               "results": results, "table": table, "plot": str(fig), "wall_s": time.perf_counter() - t0}
