@@ -108,6 +108,7 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("oes.lr_schedule=plateau oes.lr_restore_best=maybe", "oes.lr_restore_best must be true or false"),
         ("oes.actor_checkpoints=4", "oes.actor_checkpoints must be a list of update counts"),
         ("oes.keep_best=maybe", "oes.keep_best must be true or false"),
+        ("oes.in_flight_only=maybe", "oes.in_flight_only must be true or false"),
         ("oes.actor_checkpoints=[0]", "oes.actor_checkpoints must be a list of update counts"),
         ("oes.resume=maybe", "oes.resume must be"),
         ("oes.resume_optimizer=maybe", "oes.resume_optimizer must be true or false"),
@@ -939,3 +940,46 @@ def test_the_maniskill_example_trains_as_the_recipe_does(tmp_path, sft_cache):
     assert all(torch.equal(recipe_weights[k], example_weights[k]) for k in recipe_weights)
     base = torch.load(path, weights_only=True)["state_dict"]
     assert any(not torch.equal(base[k], example_weights[k]) for k in base)  # and they did move
+
+
+def test_the_pullcube_pool_experiment_is_the_measured_command():
+    # +experiment=pullcube_pool must stay the command line its README results were measured with
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        preset = compose(config_name="oes_maniskill", overrides=["+experiment=pullcube_pool"])
+        measured = compose(config_name="oes_maniskill", overrides=[
+            "sft.env.env_id=PullCube-v1", "env.scenes.mode=pool", "oes.omega_size=2500",
+            "oes.max_episodes_without_fill=12000", "eval.every=0", "env.parallel=false", "oes.step_check.z=null",
+            "eval.clip_actions=true", "eval.baseline=false", "oes.num_updates=2", "oes.sigma_end=0.01",
+            "oes.anneal_updates=1", "oes.actor_checkpoints=[1]", "oes.max_staleness=0"])
+    assert OmegaConf.to_container(preset) == OmegaConf.to_container(measured)
+    assert preset.sft.env.env_id == "PullCube-v1" and preset.oes.sigma == 0.02 and preset.oes.lr == 1e-4
+    validate_oes_config(preset)
+
+
+def test_staleness_benchmark_runs_each_rule_and_counts_the_omega_make_up(tmp_path, sft_cache):
+    bench = load_script("benchmarks/staleness_rules.py")
+    result = bench.main([
+        "--updates", "3", "--num-envs", "2", "--out", str(tmp_path / "out"), "--oes",
+        f"sft.demos.cache_dir={sft_cache / 'demos'}", f"sft.cache.dir={sft_cache / 'sft'}", *RUN_SFT,
+        "sft.eval.every=0", "sft.eval.final_episodes=0", "sft.logger.backend=none", "sft.logger.progress=false",
+        "sft.env.max_episode_steps=90", "oes.omega_size=1", "oes.success_fraction=1.0",
+        "oes.max_episodes_without_fill=60",
+    ])
+    rules = {r["rule"]: r for r in result["results"]}
+    assert list(rules) == ["default", "strict", "in_flight"]
+    assert (rules["default"]["max_staleness"], rules["default"]["in_flight_only"]) == (1, False)
+    assert (rules["strict"]["max_staleness"], rules["strict"]["in_flight_only"]) == (0, False)
+    assert (rules["in_flight"]["max_staleness"], rules["in_flight"]["in_flight_only"]) == (1, True)
+    for r in rules.values():
+        assert r["updates"] == 3 and len(r["omegas"]) == 3 and r["omega_size"] == 1
+        assert r["episodes"] >= 3 and r["episodes_per_update"] == pytest.approx(r["episodes"] / 3)
+    # the rules' contracts, read off what each Omega held (2 envs: an episode can be in flight
+    # across an update): in_flight_only reaches the recipe's sampler, every Omega's trajectories
+    # finished under the policy being updated, in flight across at most one update (max_staleness=1)
+    assert all(o["started_older"] == 0 for o in rules["strict"]["omegas"])
+    flight = rules["in_flight"]["omegas"]
+    assert [o["version"] for o in flight] == [0, 1, 2]
+    assert all(o["ended_older"] == 0 and o["oldest"] >= o["version"] - 1 for o in flight)
+    assert rules["strict"]["drift_mean"] < 1e-4  # every chunk is the current policy's
+    assert "in flight" in result["table"] and Path(result["plot"]).is_file()
+    assert (tmp_path / "out" / "results.json").is_file()

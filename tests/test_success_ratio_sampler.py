@@ -126,7 +126,7 @@ def test_quick_check_answers_as_the_full_scan_would():
     for trial in range(60):
         n = rng.choice([2, 5, 10])
         kwargs = dict(num_trajectories=n, success_fraction=rng.choice([0.8, 1.0]),
-                      max_staleness=rng.choice([0, 1, None]),
+                      max_staleness=rng.choice([0, 1, None]), in_flight_only=rng.choice([False, True]),
                       max_episodes_without_fill=rng.choice([None, 40]))
         size = rng.choice([40, 90, 400])
         quick, full = SuccessRatioSampler(**kwargs), SuccessRatioSampler(**kwargs)
@@ -266,6 +266,54 @@ def test_staleness_drop_with_stamped_versions():
         rb.sample()
     rb.extend(chunks([(4, 2, True)]))
     assert sorted(traj_summary(rb.sample())) == [3, 4]
+
+
+@pytest.mark.parametrize("version_key", [None, "policy_version"])
+def test_in_flight_only_keeps_running_episodes_and_drops_left_overs(version_key):
+    # version 0 leaves two finished trajectories (0 succeeds, 1 fails) that no Omega took, and
+    # trajectory 2 running; after the update 2 finishes and 3 runs wholly under version 1
+    def collect(sampler):
+        rb = make_rb(sampler)
+        rb.extend(chunks([(0, 2, True), (1, 2, False), (2, 1, None)], version=[0, 0, 0]))
+        sampler.update_policy_version(1)
+        rb.extend(chunks([(2, 1, True), (3, 2, True), (4, 2, False)], version=[1, 1, 1]))
+        return rb
+
+    def available(sampler, rb):
+        status = sampler.omega_status(rb.storage)
+        return status["num_successes"], status["num_failures"], status["num_dropped_stale"]
+
+    kw = dict(num_trajectories=2, success_fraction=1.0, version_key=version_key)
+    default = SuccessRatioSampler(max_staleness=1, **kw)
+    assert available(default, collect(default)) == (3, 2, 0)  # the left-overs 0 and 1 are kept
+    strict = SuccessRatioSampler(max_staleness=0, **kw)
+    assert available(strict, collect(strict)) == (1, 1, 3)  # 2 is dropped with them
+    in_flight = SuccessRatioSampler(max_staleness=1, in_flight_only=True, **kw)
+    rb = collect(in_flight)
+    assert available(in_flight, rb) == (2, 1, 2)  # 2 kept, 0 and 1 dropped
+    assert in_flight.last_omega is None
+    assert sorted(traj_summary(rb.sample())) == [2, 3]
+    assert in_flight.last_omega == {
+        "policy_version": 1, "num_trajectories": 2, "num_successes": 2, "num_failures": 0,
+        "num_in_flight": 1, "num_left_over": 0, "oldest_version": 0, "num_dropped_stale": 2,
+    }
+    # the default takes a left-over when the current policy's episodes are short (most recent first)
+    wide = SuccessRatioSampler(max_staleness=1, **{**kw, "num_trajectories": 3})
+    rb = collect(wide)
+    assert sorted(traj_summary(rb.sample())) == [0, 2, 3]
+    made_of = wide.last_omega
+    assert (made_of["num_in_flight"], made_of["num_left_over"], made_of["oldest_version"]) == (1, 1, 0)
+    made_of["num_left_over"] = 9  # a copy: the record is the sampler's
+    assert wide.last_omega["num_left_over"] == 1
+    # max_staleness still bounds how old the in-flight part may be
+    old = SuccessRatioSampler(max_staleness=1, in_flight_only=True, **kw)
+    rb = make_rb(old)
+    rb.extend(chunks([(5, 1, None)], version=[0]))
+    old.update_policy_version(2)
+    rb.extend(chunks([(5, 1, True), (6, 1, True)], version=[2, 2]))
+    assert available(old, rb) == (1, 0, 1)
+    assert "in_flight_only=True" in repr(in_flight)
+    assert in_flight.state_dict()["in_flight_only"] is True
 
 
 def test_discard_stored_drops_everything_stored_so_far():
@@ -452,6 +500,7 @@ def test_empty_buffer():
         (dict(success_fraction=1.2), "success_fraction"),
         (dict(feedback="binary"), "feedback"),
         (dict(max_staleness=-1), "max_staleness"),
+        (dict(in_flight_only="yes"), "in_flight_only must be a bool"),
         (dict(max_episodes_without_fill=0), "max_episodes_without_fill"),
     ],
 )

@@ -48,7 +48,7 @@ _FREE_ON_RESUME = (
 )
 # settings added after STATE_FORMAT 1 was written: a state that lacks one was trained with this value
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
-                   "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
+                   "oes.in_flight_only": False, "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
                    "oes.lr_milestones": [], "oes.lr_gamma": 0.3, "oes.lr_patience": 3, "oes.lr_restore_best": True,
                    "oes.feedback_baseline": None}
 
@@ -114,6 +114,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
     if not isinstance(oes.get("keep_best", False), bool):
         raise ValueError(f"oes.keep_best must be true or false, got {oes.get('keep_best')!r}.")
+    if not isinstance(oes.get("in_flight_only", False), bool):
+        raise ValueError(f"oes.in_flight_only must be true or false, got {oes.get('in_flight_only')!r}.")
     if not _update_counts(oes.get("actor_checkpoints") or []):
         raise ValueError(f"oes.actor_checkpoints must be a list of update counts >= 1, got {oes.get('actor_checkpoints')!r}.")
     if oes.get("lr_schedule", "constant") == "step":
@@ -744,7 +746,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     )
     sampler = SuccessRatioSampler(
         int(oes.omega_size), float(oes.success_fraction), feedback=oes.feedback,
-        max_staleness=oes.max_staleness, mirrored=bool(oes.mirrored),
+        max_staleness=oes.max_staleness, in_flight_only=oes.in_flight_only,
+        mirrored=bool(oes.mirrored),
         max_episodes_without_fill=oes.max_episodes_without_fill,
         success_key=feedback_success_key(oes),
     )
@@ -1040,8 +1043,12 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 collector.update_policy_weights_()
                 updates += 1
                 row = {k: float(v.detach()) for k, v in out.items()}
+                made_of = sampler.last_omega  # its staleness: trajectories in flight / left over
                 row.update(update=updates, sigma=float(sigma), episodes=episodes_run, lr=lr_used,
-                           online_successes=successes_run, judged_episodes=n_new, judged_successes=s_new)
+                           online_successes=successes_run, judged_episodes=n_new, judged_successes=s_new,
+                           omega_in_flight=made_of["num_in_flight"], omega_left_over=made_of["num_left_over"],
+                           omega_version=made_of["policy_version"], omega_oldest_version=made_of["oldest_version"],
+                           dropped_stale=made_of["num_dropped_stale"])
                 if oes.mirrored:
                     row.update(pairs=pairs_run, discordant_pairs=discordant_run)
                     log({"train/pairs": pairs_run, "train/discordant_pairs": discordant_run}, updates)
@@ -1050,7 +1057,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                      "train/num_failure": row["num_failure"], "train/drift": row.get("drift", 0.0),
                      "train/noise_norm": row.get("noise_norm", 0.0), "train/sigma": sigma,
                      "train/feedback_baseline": row["feedback_baseline"],
-                     "train/episodes": episodes_run, "train/online_successes": successes_run}, updates)
+                     "train/episodes": episodes_run, "train/online_successes": successes_run,
+                     "train/omega_in_flight": row["omega_in_flight"], "train/omega_left_over": row["omega_left_over"],
+                     "train/dropped_stale": row["dropped_stale"]}, updates)
                 bar.update(1)
                 # the last update's point is the final evaluation below (more episodes)
                 last_with_final = updates == int(oes.num_updates) and int(ev.final_episodes)

@@ -70,6 +70,10 @@ oes:
   max_staleness: 1             # drop trajectories older than this many updates (0 = strictly on-policy). 1 also
                                # keeps the previous policy's left-over failures for the next Omega: 230-270 of 500 in
                                # update 2 on the PullCube-v1 pool (docs/experiments.md, "a second step at sigma = 0.01")
+  in_flight_only: false        # true: of the trajectories with older chunks, keep only those still running at the
+                               # update (drops the previous policy's left-overs, keeps its episodes in flight).
+                               # Here: success_once no lower, success_at_end 0.658 / 0.646 / 0.812 -> 0.874 / 0.823 /
+                               # 0.853 (seeds 0-2, fresh; docs/experiments.md "Dropping the previous policy's left-overs")
   max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
   sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
                                # pairs disagree at 0.02: the outcome still varies smoothly with eps

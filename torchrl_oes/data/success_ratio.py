@@ -83,7 +83,10 @@ class SuccessRatioSampler(Sampler):
     collected beyond ``n_F`` while successes were still being gathered. When the success rate
     jumps after an update, they fill the next Ω's failure slots (measured on the PullCube-v1 pool
     with ``|Ω| = 2,500``: 230-270 of update 2's 500 failures; the loss's ``drift`` metric, ~0 on fresh
-    data, shows them). Use ``0`` where that matters.
+    data, shows them). Use ``0`` where that matters, or ``in_flight_only=True``: it keeps the
+    episodes that were still running when the policy was updated (their last chunk comes from the
+    current policy; older chunks are bounded by ``max_staleness``) and drops every trajectory that
+    had already finished under an older policy.
 
     **Feedback.** The sampler's ``info`` carries ``feedback_key`` per chunk (``J`` of its
     trajectory: ``+1/-1`` with ``feedback="failure_aware"``, ``1/0`` with ``"success_only"``), the
@@ -113,6 +116,8 @@ class SuccessRatioSampler(Sampler):
     Keyword Args:
         feedback (str, optional): ``"failure_aware"`` (default) or ``"success_only"``.
         max_staleness (int, optional): see above; ``None`` disables the check. Defaults to ``1``.
+        in_flight_only (bool, optional): drop trajectories that finished before the last
+            :meth:`update_policy_version` (see above). Defaults to ``False``.
         mirrored (bool, optional): keep mirrored pairs together. Defaults to ``False``.
         max_episodes_without_fill (int, optional): see above; ``None`` disables it.
             Defaults to ``1000``.
@@ -157,6 +162,7 @@ class SuccessRatioSampler(Sampler):
         *,
         feedback: Literal["failure_aware", "success_only"] = "failure_aware",
         max_staleness: int | None = 1,
+        in_flight_only: bool = False,
         mirrored: bool = False,
         max_episodes_without_fill: int | None = 1000,
         traj_key: NestedKey = ("collector", "traj_ids"),
@@ -199,6 +205,8 @@ class SuccessRatioSampler(Sampler):
             or max_staleness < 0
         ):
             raise ValueError(f"max_staleness must be an int >= 0 or None, got {max_staleness!r}.")
+        if not isinstance(in_flight_only, bool):
+            raise ValueError(f"in_flight_only must be a bool, got {in_flight_only!r}.")
         if max_episodes_without_fill is not None and (
             isinstance(max_episodes_without_fill, bool)
             or int(max_episodes_without_fill) != max_episodes_without_fill
@@ -214,6 +222,7 @@ class SuccessRatioSampler(Sampler):
         self.num_failures_target = n_f
         self.feedback = feedback
         self.max_staleness = None if max_staleness is None else int(max_staleness)
+        self.in_flight_only = in_flight_only
         self.mirrored = bool(mirrored)
         self.max_episodes_without_fill = (
             None if max_episodes_without_fill is None else int(max_episodes_without_fill)
@@ -378,6 +387,7 @@ class SuccessRatioSampler(Sampler):
         min_version = torch.full((uniq.numel(),), torch.iinfo(torch.long).max).scatter_reduce(
             0, segment, versions, reduce="amin"
         )
+        end_version = versions[ends - 1].tolist()  # the policy that ran each trajectory's last chunk
         pair = cols[self.pair_key][last_slot].tolist() if self.mirrored else None
         starts, ends = starts.tolist(), ends.tolist()
         done, success = done.tolist(), success.tolist()
@@ -413,7 +423,7 @@ class SuccessRatioSampler(Sampler):
             if (
                 self.max_staleness is not None
                 and self._policy_version - min_version[j] > self.max_staleness
-            ):
+            ) or (self.in_flight_only and end_version[j] < self._policy_version):
                 self._live[slots] = False
                 self._num_dropped_stale += 1
                 del keep_first[tid]
@@ -425,6 +435,7 @@ class SuccessRatioSampler(Sampler):
                 "slots": slots,
                 "success": bool(success[j]),
                 "last": last_stamp[j],
+                "versions": (min_version[j], end_version[j]),
             }
             groups.setdefault(pair[j] if self.mirrored else tid, []).append(traj_info)
         self._first_stamp = keep_first
@@ -636,8 +647,20 @@ class SuccessRatioSampler(Sampler):
             self._seen_complete.discard(t["tid"])
         self._num_consumed += len(selected)
         n_s_used = sum(t["success"] for t in selected)
+        n_f_used = len(selected) - n_s_used
+        version = self._policy_version
+        self._last_omega = {
+            "policy_version": version,
+            "num_trajectories": len(selected),
+            "num_successes": n_s_used,
+            "num_failures": n_f_used,
+            "num_in_flight": sum(t["versions"][0] < version <= t["versions"][1] for t in selected),
+            "num_left_over": sum(t["versions"][1] < version for t in selected),
+            "oldest_version": min(t["versions"][0] for t in selected),
+            "num_dropped_stale": self._num_dropped_stale,
+        }
         s_left, f_left, incomplete = self._last_counts
-        self._last_counts = (s_left - n_s_used, f_left - (len(selected) - n_s_used), incomplete)
+        self._last_counts = (s_left - n_s_used, f_left - n_f_used, incomplete)
         self._episodes_since_fill = 0
         device = getattr(storage, "device", None)
         if isinstance(device, torch.device) or (isinstance(device, str) and device != "auto"):
@@ -662,6 +685,19 @@ class SuccessRatioSampler(Sampler):
         return data
 
     @property
+    def last_omega(self) -> dict | None:
+        """What the last Ω held (``None`` before the first :meth:`sample`), for logging staleness.
+
+        ``num_trajectories`` / ``num_successes`` / ``num_failures``; ``num_in_flight``: its
+        trajectories that started under an older policy and finished under the current one;
+        ``num_left_over``: those that had finished under an older policy (``in_flight_only``
+        keeps these at 0, ``max_staleness=0`` both); ``oldest_version``: its oldest chunk's
+        policy version; ``policy_version``: the version it was sampled at; ``num_dropped_stale``:
+        the trajectories dropped as stale so far (as :meth:`omega_status` counts them).
+        """
+        return None if self._last_omega is None else dict(self._last_omega)
+
+    @property
     def ran_out(self) -> bool:
         return False
 
@@ -679,6 +715,7 @@ class SuccessRatioSampler(Sampler):
         self._broken_ids: set[int] = set()  # dropped as broken and still running
         self._episodes_since_fill = 0
         self._num_consumed = 0
+        self._last_omega = None
         self._num_dropped_stale = 0
         self._num_dropped_broken = 0
         self._pending = None
@@ -692,6 +729,7 @@ class SuccessRatioSampler(Sampler):
             success_fraction=self.success_fraction,
             feedback=self.feedback,
             max_staleness=-1 if self.max_staleness is None else self.max_staleness,
+            in_flight_only=self.in_flight_only,
             mirrored=self.mirrored,
             policy_version=self._policy_version,
             write_count=self._write_count,
@@ -748,6 +786,7 @@ class SuccessRatioSampler(Sampler):
             f"{type(self).__name__}(num_trajectories={self.num_trajectories}, "
             f"target={self.num_successes_target}:{self.num_failures_target}, "
             f"feedback={self.feedback!r}, max_staleness={self.max_staleness}, "
+            f"in_flight_only={self.in_flight_only}, "
             f"mirrored={self.mirrored}, policy_version={self._policy_version})"
         )
 
