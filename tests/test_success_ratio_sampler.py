@@ -364,6 +364,24 @@ def test_mirrored_pairs_stay_together():
         assert len(omega["collector", "traj_ids"][pair_ids == p].unique()) == 2
 
 
+@pytest.mark.parametrize("version_key", [None, "policy_version"])
+def test_in_flight_only_keeps_a_mirrored_pair_together_across_an_update(version_key):
+    # pair 20 (trajectories 0, 1) is in flight at the update: 0 finished before it, 1 after;
+    # pair 21 (2, 3) finished wholly before it: a left-over pair, dropped whole
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, mirrored=True,
+                                  in_flight_only=True, version_key=version_key)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 1, None), (2, 1, True), (3, 1, True)], pair=[20, 20, 21, 21],
+                     version=[0, 0, 0, 0]))
+    sampler.update_policy_version(1)
+    assert not rb.can_sample()  # 1 still runs; 2 and 3 are left-overs
+    assert sampler.omega_status(rb.storage)["num_dropped_stale"] == 2
+    rb.extend(chunks([(1, 1, True)], pair=[20], version=[1]))
+    omega = rb.sample()
+    assert sorted(traj_summary(omega)) == [0, 1]  # the whole pair, 0 with its partner
+    assert sampler.last_omega["num_in_flight"] == 1 and sampler.last_omega["num_left_over"] == 1
+
+
 def test_mirrored_singletons_and_missing_key():
     sampler = SuccessRatioSampler(num_trajectories=3, success_fraction=1.0, mirrored=True)
     rb = make_rb(sampler)

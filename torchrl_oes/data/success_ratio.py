@@ -86,7 +86,8 @@ class SuccessRatioSampler(Sampler):
     data, shows them). Use ``0`` where that matters, or ``in_flight_only=True``: it keeps the
     episodes that were still running when the policy was updated (their last chunk comes from the
     current policy; older chunks are bounded by ``max_staleness``) and drops every trajectory that
-    had already finished under an older policy.
+    had already finished under an older policy. With ``mirrored=True`` a pair is in flight while
+    either member is, so a member that finished before the update stays with its partner.
 
     **Feedback.** The sampler's ``info`` carries ``feedback_key`` per chunk (``J`` of its
     trajectory: ``+1/-1`` with ``feedback="failure_aware"``, ``1/0`` with ``"success_only"``), the
@@ -394,6 +395,17 @@ class SuccessRatioSampler(Sampler):
         first_stamp, last_stamp = first_stamp.tolist(), last_stamp.tolist()
         min_version = min_version.tolist()
 
+        # in_flight_only with mirrored pairs: a pair is in flight while any member runs or ended
+        # under the current policy, and its members go (or stay) together
+        pairs_in_flight = (
+            {
+                pair[j]
+                for j, tid in enumerate(uniq.tolist())
+                if (not done[j] or end_version[j] >= self._policy_version) and tid not in self._broken_ids
+            }
+            if self.mirrored and self.in_flight_only
+            else set()
+        )
         keep_first, seen, incomplete_pairs, groups = {}, set(), set(), {}
         for j, tid in enumerate(uniq.tolist()):
             slots = live[starts[j] : ends[j]]
@@ -423,7 +435,11 @@ class SuccessRatioSampler(Sampler):
             if (
                 self.max_staleness is not None
                 and self._policy_version - min_version[j] > self.max_staleness
-            ) or (self.in_flight_only and end_version[j] < self._policy_version):
+            ) or (
+                self.in_flight_only
+                and end_version[j] < self._policy_version
+                and not (self.mirrored and pair[j] in pairs_in_flight)
+            ):
                 self._live[slots] = False
                 self._num_dropped_stale += 1
                 del keep_first[tid]
@@ -691,7 +707,8 @@ class SuccessRatioSampler(Sampler):
         ``num_trajectories`` / ``num_successes`` / ``num_failures``; ``num_in_flight``: its
         trajectories that started under an older policy and finished under the current one;
         ``num_left_over``: those that had finished under an older policy (``in_flight_only``
-        keeps these at 0, ``max_staleness=0`` both); ``oldest_version``: its oldest chunk's
+        keeps these at 0 but for the early member of a mirrored pair in flight,
+        ``max_staleness=0`` both); ``oldest_version``: its oldest chunk's
         policy version; ``policy_version``: the version it was sampled at; ``num_dropped_stale``:
         the trajectories dropped as stale so far (as :meth:`omega_status` counts them).
         """
