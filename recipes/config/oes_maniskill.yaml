@@ -72,8 +72,9 @@ oes:
                                # update 2 on the PullCube-v1 pool (docs/experiments.md, "a second step at sigma = 0.01")
   in_flight_only: false        # true: of the trajectories with older chunks, keep only those still running at the
                                # update (drops the previous policy's left-overs, keeps its episodes in flight).
-                               # Here: success_once no lower, success_at_end 0.658 / 0.646 / 0.812 -> 0.874 / 0.823 /
-                               # 0.853 (seeds 0-2, fresh; docs/experiments.md "Dropping the previous policy's left-overs")
+                               # Here: success_once no lower, success_at_end 0.658 / 0.646 / 0.812 / 0.391 -> 0.874 /
+                               # 0.823 / 0.853 / 0.513 (seeds 0-2, 4; seed 3 unchanged; fresh; docs/experiments.md
+                               # "Dropping the previous policy's left-overs")
   max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
   sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
                                # pairs disagree at 0.02: the outcome still varies smoothly with eps
