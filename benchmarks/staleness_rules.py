@@ -52,14 +52,18 @@ def run_rule(name: str, args, extra: list[str]) -> dict:
                "oldest": r["omega_oldest_version"]} for r in summary["train_stats"]]
     episodes = summary["train_stats"][-1]["episodes"]
     later = omegas[1:]  # update 1's Omega has no older policy to mix in
+
+    def per_omega(count) -> float:
+        return sum(count(o) for o in later) / max(len(later), 1)
+
     return {
         "rule": name, "overrides": RULES[name], "updates": summary["updates"], "episodes": episodes,
         "omega_size": int(cfg.oes.omega_size), "max_staleness": cfg.oes.max_staleness,
         "in_flight_only": bool(cfg.oes.in_flight_only),
-        "fresh_per_omega": sum(o["trajectories"] - o["started_older"] for o in later) / max(len(later), 1),
+        "fresh_per_omega": per_omega(lambda o: o["trajectories"] - o["started_older"]),
         "episodes_per_update": episodes / max(len(omegas), 1),
-        "started_older_per_omega": sum(o["started_older"] for o in later) / max(len(later), 1),
-        "ended_older_per_omega": sum(o["ended_older"] for o in later) / max(len(later), 1),
+        "started_older_per_omega": per_omega(lambda o: o["started_older"]),
+        "ended_older_per_omega": per_omega(lambda o: o["ended_older"]),
         "dropped_stale": summary["train_stats"][-1]["dropped_stale"],  # as of the last Omega's scan
         "drift_mean": sum(r["drift"] for r in summary["train_stats"][1:]) / max(len(summary["train_stats"]) - 1, 1),
         "omegas": omegas,

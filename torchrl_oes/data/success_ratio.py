@@ -394,20 +394,21 @@ class SuccessRatioSampler(Sampler):
         done, success = done.tolist(), success.tolist()
         first_stamp, last_stamp = first_stamp.tolist(), last_stamp.tolist()
         min_version = min_version.tolist()
+        tids = uniq.tolist()
 
         # in_flight_only with mirrored pairs: a pair is in flight while any member runs or ended
         # under the current policy, and its members go (or stay) together
         pairs_in_flight = (
             {
                 pair[j]
-                for j, tid in enumerate(uniq.tolist())
+                for j, tid in enumerate(tids)
                 if (not done[j] or end_version[j] >= self._policy_version) and tid not in self._broken_ids
             }
             if self.mirrored and self.in_flight_only
             else set()
         )
         keep_first, seen, incomplete_pairs, groups = {}, set(), set(), {}
-        for j, tid in enumerate(uniq.tolist()):
+        for j, tid in enumerate(tids):
             slots = live[starts[j] : ends[j]]
             if tid in self._broken_ids:
                 # more chunks of a trajectory already dropped as broken: dropped too
