@@ -106,3 +106,75 @@ def test_online_es_fills_omega_from_one_batched_env_in_one_go():
     # the perturbed chunk minus the policy's chunk is the recorded noise, row by row
     torch.testing.assert_close(batch["next", "action_perturbed"] - batch["action"],
                                batch["next", "action_noise"])
+
+
+def test_random_scenes_on_a_batched_env_are_labelled_with_the_seed_that_placed_them():
+    # ManiSkill's GPU sim places every row of one reset call from the call's first seed; the rows
+    # carry that seed, and a single-row env reset with it reproduces the first row's scene
+    env = ManiSkillWrapper(FakeManiSkillEnv(4), scenes="random")
+    env.set_seed(3)
+    for _ in range(2):
+        td = env.reset()
+        seeds = td["scene_seed"].view(-1)
+        assert (seeds == seeds[0]).all() and (td["scene_id"] == -1).all()
+        torch.testing.assert_close(td["observation"][0], _scene_obs(int(seeds[0])))
+        assert not torch.equal(td["observation"][0], td["observation"][1])  # distinct placements
+
+
+def test_seeded_scene_reset_is_refused_for_labelled_scenes_on_a_batched_env():
+    import pytest
+
+    for scenes in (3, {"mode": "pool", "num_scenes": 3}):
+        with pytest.raises(ValueError, match="scene_reset='seed' with num_envs=4"):
+            ManiSkillWrapper(FakeManiSkillEnv(4), scenes=scenes, scene_reset="seed")
+    ManiSkillWrapper(FakeManiSkillEnv(4), scenes="random", scene_reset="seed")  # one seed per call: fine
+    ManiSkillWrapper(FakeManiSkillEnv(1), scenes=3, scene_reset="seed")  # exact on a single env
+
+
+def test_state_restore_warns_once_for_a_task_it_was_not_checked_on():
+    import types
+    import warnings
+
+    import pytest
+
+    from torchrl_oes.envs import maniskill
+
+    class Unchecked(FakeManiSkillEnv):
+        spec = types.SimpleNamespace(id="RollBall-v1")
+
+    class Checked(FakeManiSkillEnv):
+        spec = types.SimpleNamespace(id="PushCube-v1")
+
+    maniskill._WARNED_STATE_RESTORE.discard("RollBall-v1")
+    with pytest.warns(UserWarning, match="RollBall-v1.*_initialize_episode"):
+        ManiSkillWrapper(Unchecked(4), scenes=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ManiSkillWrapper(Unchecked(4), scenes=3)  # once per task
+        ManiSkillWrapper(Checked(4), scenes=3)
+        ManiSkillWrapper(Unchecked(4), scenes="random")  # nothing is restored
+
+
+def test_a_scene_solved_at_reset_counts_for_success_once():
+    # radius 0.6: every scene starts inside the goal; one full step away leaves it
+    env = ManiSkillWrapper(FakeManiSkillEnv(2, radius=0.6, speed=1.0), scenes=3, ignore_terminations=True)
+    td = env.reset()
+    assert td["success_once"].all()
+    td["action"] = -torch.ones(2, 2)
+    out = env.step(td)["next"]
+    assert not out["success"].any() and not out["success_at_end"].any()
+    assert out["success_once"].all()
+
+
+def test_unseeded_workers_draw_different_random_scenes():
+    import functools
+
+    from torchrl.envs import SerialEnv
+
+    def worker(i, n):
+        return ManiSkillWrapper(FakeManiSkillEnv(1), batch_size=[], worker_index=i, num_workers=n)
+
+    env = SerialEnv(3, [functools.partial(worker, i, 3) for i in range(3)])
+    seeds = env.reset()["scene_seed"].view(-1)
+    assert seeds.unique().numel() == 3, seeds
+    env.close()

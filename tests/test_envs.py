@@ -9,6 +9,7 @@ from torchrl.envs import SerialEnv, TransformedEnv
 from torchrl.envs.utils import RandomPolicy, check_env_specs
 
 from torchrl_oes.envs import ChunkedAction, ManiSkillEnv, ManiSkillWrapper, SceneConfig, make_maniskill_env
+from torchrl_oes.envs.maniskill import STATE_RESTORE_CHECKED
 
 CPU = dict(sim_backend="cpu", control_mode="pd_ee_delta_pos")
 
@@ -65,15 +66,25 @@ def test_fixed_scene_same_initial_observation():
     assert torch.equal(obs, first)
 
 
-def test_state_restore_matches_seeded_reset():
-    by_seed = ManiSkillEnv("PushCube-v1", scenes=SceneConfig(mode="pool", num_scenes=3), **CPU)
+@pytest.mark.parametrize("env_id", sorted(STATE_RESTORE_CHECKED))
+def test_state_restore_matches_seeded_reset(env_id):
+    # the tasks listed in STATE_RESTORE_CHECKED (scene_reset="state" warns for any other)
+    by_seed = ManiSkillEnv(env_id, scenes=SceneConfig(mode="pool", num_scenes=3), **CPU)
     by_state = ManiSkillEnv(
-        "PushCube-v1", scenes=SceneConfig(mode="pool", num_scenes=3), scene_reset="state", **CPU
+        env_id, scenes=SceneConfig(mode="pool", num_scenes=3), scene_reset="state", **CPU
     )
+    actions = torch.Generator().manual_seed(0)
     for _ in range(4):
         a, b = by_seed.reset(), by_state.reset()
         assert a["scene_id"].item() == b["scene_id"].item()
         torch.testing.assert_close(a["observation"], b["observation"], atol=1e-5, rtol=0)
+        for _ in range(3):  # and the episode goes on alike: reward and success from the same goal
+            action = 2 * torch.rand(by_seed.action_spec.shape, generator=actions) - 1
+            a = by_seed.step(a.set("action", action))["next"]
+            b = by_state.step(b.set("action", action.clone()))["next"]
+            torch.testing.assert_close(a["observation"], b["observation"], atol=1e-4, rtol=0)
+            torch.testing.assert_close(a["reward"], b["reward"], atol=1e-4, rtol=0)
+            assert torch.equal(a["success"], b["success"])
 
 
 def test_pool_cycles_and_random_pool_is_seeded():

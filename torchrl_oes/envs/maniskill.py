@@ -34,6 +34,11 @@ from torchrl_oes.envs.scenes import SceneConfig, SceneScheduler
 
 _has_maniskill = importlib.util.find_spec("mani_skill") is not None
 
+# tasks whose scene_reset="state" restore is checked against a seeded reset
+# (tests/test_envs.py::test_state_restore_matches_seeded_reset); others warn once
+STATE_RESTORE_CHECKED = frozenset({"PickCube-v1", "PullCube-v1", "PushCube-v1"})
+_WARNED_STATE_RESTORE: set = set()
+
 __all__ = ["ManiSkillWrapper", "ManiSkillEnv", "make_maniskill_env"]
 
 
@@ -117,12 +122,20 @@ class ManiSkillWrapper(_EnvWrapper):
             :class:`~torchrl_oes.envs.SceneConfig`): ``"random"`` (default, a fresh scene drawn from
             the env's seeded RNG), ``"fixed"`` / an int seed (the same scene every reset), or a pool
             of K scenes cycled or drawn at random. The output carries ``"scene_id"`` (index in the
-            pool, -1 for random scenes) and ``"scene_seed"``.
+            pool, -1 for random scenes) and ``"scene_seed"``. On a batched env (GPU sim) in ``"random"`` mode ManiSkill places all
+            rows of one reset call from a single seed, so those rows carry that call's seed as their
+            ``"scene_seed"``: only a single-row env reproduces a random scene from its seed alone.
         scene_reset: how a scene is restored. ``"seed"`` resets ManiSkill with the scene's seed
             (exact on the CPU sim); ``"state"`` captures each scene's initial state once and
             restores it with ManiSkill's ``reset_to_env_states`` (needed on the GPU sim, where
             ManiSkill draws a batch's placements from the first seed only). ``"auto"`` (default)
-            picks ``"seed"`` for ``num_envs == 1`` and ``"state"`` otherwise.
+            picks ``"seed"`` for ``num_envs == 1`` and ``"state"`` otherwise; ``"seed"`` with
+            ``num_envs > 1`` is only accepted for ``"random"`` scenes. A restored state skips the
+            task's ``_initialize_episode``: tasks that keep episode data outside the sim state
+            (a goal held as a plain tensor, a progress flag: e.g. ManiSkill's ``RollBall``,
+            ``PlugCharger``, ``TurnFaucet``, ``PickClutterYCB``) would keep the previous
+            episode's. The restore is checked against a seeded reset for the tasks in
+            ``STATE_RESTORE_CHECKED`` (the tests); any other task warns once.
         ignore_terminations: if ``True``, episodes run to the time limit whatever happens
             (``terminated`` is always ``False``), and the output carries ``"success_once"`` (the
             episode succeeded at some step so far) and ``"success_at_end"`` (it is successful now),
@@ -132,7 +145,8 @@ class ManiSkillWrapper(_EnvWrapper):
             instead of a simulator crash). Defaults to ``True``.
         worker_index / num_workers: position of this env among the workers of a
             :class:`~torchrl.envs.ParallelEnv` (CPU sim), so that cycled scene pools are spread
-            evenly across workers. Defaults to ``0`` / ``1``.
+            evenly across workers, and unseeded workers draw different random scenes (the scene
+            RNG starts from ``worker_index`` until :meth:`set_seed`). Defaults to ``0`` / ``1``.
         allow_done_after_reset: passed to :class:`~torchrl.envs.EnvBase`.
 
     Output entries (besides the observation): ``"reward"``, ``"done"``, ``"terminated"``,
@@ -143,7 +157,8 @@ class ManiSkillWrapper(_EnvWrapper):
 
     Partial steps: when TorchRL passes a ``"_step"`` mask (e.g. :class:`MultiAction` stopping
     the envs whose episode ended mid-chunk), the rows outside the mask keep their previous outputs
-    and receive a zero action.
+    and receive a zero action (a hold for delta controllers such as ``pd_ee_delta_pos``; their
+    episode is over and they are reset before they count again).
 
     Examples:
         >>> import gymnasium as gym, mani_skill.envs
@@ -228,6 +243,28 @@ class ManiSkillWrapper(_EnvWrapper):
         if scene_reset == "auto":
             scene_reset = "seed" if num_envs == 1 else "state"
         self._scene_config = SceneConfig.from_any(scenes)
+        if scene_reset == "seed" and num_envs > 1 and self._scene_config.mode != "random":
+            raise ValueError(
+                f"scene_reset='seed' with num_envs={num_envs} and {self._scene_config.mode!r} "
+                "scenes: ManiSkill places a batch's rows from one seed, so the rows would not start "
+                "from the scenes they are labelled with. Use scene_reset='state' (or 'auto')."
+            )
+        env_id = getattr(getattr(unwrapped, "spec", None), "id", None)
+        if (
+            scene_reset == "state"
+            and self._scene_config.mode != "random"
+            and env_id is not None  # a registered ManiSkill task (not a stand-in)
+            and env_id not in STATE_RESTORE_CHECKED
+            and env_id not in _WARNED_STATE_RESTORE
+        ):
+            _WARNED_STATE_RESTORE.add(env_id)
+            warnings.warn(
+                f"scene_reset='state' on {env_id}: scenes are restored from a saved sim state, which "
+                "skips the task's _initialize_episode; this is checked against a seeded reset only "
+                f"for {sorted(STATE_RESTORE_CHECKED)}. A task that keeps episode data outside the sim "
+                "state would keep the previous episode's.",
+                stacklevel=2,
+            )
         self._scene_reset = scene_reset
         self._ignore_terminations = bool(ignore_terminations)
         self._validate_actions = bool(validate_actions)
@@ -270,6 +307,7 @@ class ManiSkillWrapper(_EnvWrapper):
             n,
             row_offset=self._worker_index * n,
             row_stride=total_rows,
+            seed=self._worker_index,  # unseeded workers draw different scenes
         )
         self._scene_states: dict[int, Any] = {}
         self._scene_id = torch.full((n, 1), -1, dtype=torch.long, device=self.device)
@@ -379,6 +417,9 @@ class ManiSkillWrapper(_EnvWrapper):
                 for s in self._scene_config.pool:
                     self._scene_state(s)
         obs = self._reset_rows(rows, seeds)
+        if self._scene_config.mode == "random" and n > 1:
+            # ManiSkill placed every row of this call from its first seed: label them with it
+            seeds = seeds[:1].repeat(seeds.numel())
         rows_d = rows.to(self.device)
         # new tensors rather than in-place writes: step outputs share them without a copy
         self._scene_id = self._scene_id.index_put((rows_d,), ids.to(self.device).view(-1, 1))
@@ -388,6 +429,9 @@ class ManiSkillWrapper(_EnvWrapper):
         )
         info = self._env.unwrapped.get_info()
         td = self._make_output(obs, info)
+        if self._ignore_terminations:
+            # a scene already solved at reset counts for success_once from the start
+            self._success_once = self._success_once | _flat_bool(info["success"], n, self.device)
         self._last_next = None
         return td
 
@@ -457,6 +501,8 @@ class ManiSkillWrapper(_EnvWrapper):
             obs, info, reward=reward, terminated=terminated, truncated=truncated,
             done=terminated | truncated,
         )
+        if active is not None:
+            success = success & active.unsqueeze(-1)  # a row outside the mask is not in an episode
         self._success_once = self._success_once | success
         if active is not None and self._last_next is not None and not active.all():
             td = _masked_merge(td, self._last_next, active)
