@@ -178,3 +178,16 @@ def test_unseeded_workers_draw_different_random_scenes():
     seeds = env.reset()["scene_seed"].view(-1)
     assert seeds.unique().numel() == 3, seeds
     env.close()
+
+
+def test_a_task_without_success_gets_one_clear_error():
+    import pytest
+
+    class NoSuccess(FakeManiSkillEnv):
+        def get_info(self):
+            info = super().get_info()
+            del info["success"]
+            return info
+
+    with pytest.raises(ValueError, match="no 'success' entry.*'elapsed_steps', 'fail'"):
+        ManiSkillWrapper(NoSuccess(2), scenes=3)

@@ -330,6 +330,12 @@ class ManiSkillWrapper(_EnvWrapper):
         bool_spec = Categorical(n=2, shape=(*n, 1), dtype=torch.bool, device=self.device)
         self._row_batch = torch.Size([self._num_rows])
         info = base.get_info()
+        if "success" not in info:
+            raise ValueError(
+                f"{base.spec.id if base.spec else type(base).__name__}: the task's info has no "
+                f"'success' entry (it has {sorted(info)}); ManiSkillWrapper reports success every "
+                "step and needs a task whose evaluate() defines it."
+            )
         self._has_fail = "fail" in info
         obs_spec["success"] = bool_spec.clone()
         if self._has_fail:
