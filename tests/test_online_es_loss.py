@@ -104,6 +104,18 @@ def test_reductions_mask_and_weights():
     torch.testing.assert_close(padded_loss, total / 4)
     padded_loss.backward()
     assert torch.isfinite(policy.action_expert.weight.grad).all()
+    # NaN anywhere in a masked chunk (observation, z, J, weight) reaches neither loss nor gradient
+    grad = policy.action_expert.weight.grad.clone()
+    for key in ("observation", "flow_noise", "feedback", "trajectory_weight"):
+        poisoned = padded.clone()
+        if key == "trajectory_weight":
+            poisoned[key] = torch.ones(14)
+        poisoned[key][-2:] = float("nan")
+        policy.zero_grad()
+        out = OnlineESLoss(policy)(poisoned)["loss_oes"]
+        torch.testing.assert_close(out, padded_loss.detach(), msg=key)
+        out.backward()
+        torch.testing.assert_close(policy.action_expert.weight.grad, grad, msg=key)
     # per-trajectory weights: mean divides by Σ_i w_i
     w_traj = torch.tensor([1.0, 2.0, 0.5, 1.5])
     td["trajectory_weight"] = w_traj[td["collector", "traj_ids"]]

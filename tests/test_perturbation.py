@@ -127,6 +127,35 @@ def test_mirrored_pair_ids_split_on_partial_reset():
     assert pair[2] == pair[3] and pair[2] != old[2]  # rows 2, 3 restarted together
 
 
+def test_a_split_pair_gets_independent_noise():
+    # after row 0 restarts alone, rows 0 and 1 run different pairs' episodes: no longer +eps / -eps
+    t = TrajectoryPerturbation(sigma=0.3, seed=0, mirrored=True)
+    env = make_env(t, (4,), radius=1e-6)
+    policy = ToyChunkPolicy(A, H, A, generator=torch.Generator().manual_seed(0))
+    td = env.reset()
+    td = env.reset(td.set("_reset", torch.tensor([True, False, False, False])[:, None]))
+    out = env.step(policy(td))
+    eps = out["next", "action_noise"]
+    pair = out["mirror_pair_id"].squeeze(-1)
+    assert pair[0] != pair[1] and pair[2] == pair[3]
+    torch.testing.assert_close(eps[2], -eps[3])  # the intact pair stays antithetic
+    assert not torch.allclose(eps[0], -eps[1]) and not torch.allclose(eps[0], eps[1])
+    assert 0.15 < eps[1].std().item() < 0.5  # the split row's own draw, std sigma
+
+
+def test_seeded_or_mirrored_inside_batched_env_workers_is_refused():
+    # each worker would hold a copy of the same noise stream (and colliding pair ids)
+    for kwargs in ({"seed": 0}, {"mirrored": True}, {"generator": torch.Generator()}):
+        def make(kwargs=kwargs):
+            return make_env(TrajectoryPerturbation(sigma=0.2, **kwargs), ())
+
+        with pytest.raises(RuntimeError, match="cannot live inside a SerialEnv/ParallelEnv worker"):
+            SerialEnv(2, make)
+    env = SerialEnv(2, lambda: make_env(TrajectoryPerturbation(sigma=0.2), ()))  # unseeded: allowed
+    assert env.reset().batch_size == (2,)
+    env.close()
+
+
 def test_mirrored_odd_batch_errors():
     env = make_env(TrajectoryPerturbation(sigma=0.3, mirrored=True), (3,))
     with pytest.raises(ValueError, match="even"):

@@ -7,7 +7,7 @@ from typing import Literal
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase
-from tensordict.utils import NestedKey, unravel_key
+from tensordict.utils import NestedKey, expand_as_right, unravel_key
 from torchrl.objectives.common import LossModule
 
 __all__ = ["OnlineESLoss"]
@@ -88,6 +88,10 @@ class OnlineESLoss(LossModule):
         * ``weight`` (optional): per-trajectory weights. Defaults to ``"trajectory_weight"``.
         * ``mask`` (optional): padding mask. Defaults to ``("collector", "mask")``, read through
           :attr:`loss_mask_key` (``set_keys(mask=...)`` sets it).
+
+    :attr:`in_keys` lists the required entries only (so that ``td.select(*loss.in_keys)`` works
+    on any batch); the optional ones are read when present. Keep them when you subset a batch:
+    without ``traj_ids`` the ``"mean"`` divides by the number of chunks instead of ``|Ω|``.
 
     Returns (from :meth:`forward`): a ``TensorDict(batch_size=[])`` with ``"loss_oes"`` and the
     detached metrics ``"num_success"`` / ``"num_failure"`` (trajectories with ``J > 0`` /
@@ -251,6 +255,7 @@ class OnlineESLoss(LossModule):
                 "feedback_mean",
                 "drift",
                 "noise_norm",
+                "feedback_baseline",
             ]
         return self._out_keys
 
@@ -355,6 +360,14 @@ class OnlineESLoss(LossModule):
                 f"({int((~torch.isfinite(executed[valid_or_all])).sum())} entries)."
             )
         self._check_feedback(feedback, valid_or_all)
+        if valid is not None:
+            # masked (padding) chunks may hold anything, NaN included: zero what they feed into
+            # differentiable ops (the regenerated chunk, J), since a NaN there would reach the
+            # gradients through 0 * NaN in the backward even though the loss masks it out
+            feedback = torch.where(valid, feedback, 0)
+            regen_td = regen_td.apply(
+                lambda x: torch.where(expand_as_right(valid.to(x.device), x), x, torch.zeros_like(x))
+            )
 
         with self.actor_network_params.to_module(self.actor_network):
             chunk = self.actor_network.regenerate(regen_td)
@@ -371,8 +384,7 @@ class OnlineESLoss(LossModule):
             )
         event_dims = tuple(range(len(batch_shape), executed.ndim))
         if valid is not None:
-            # masked (padding) chunks may hold NaN: select them away *before* any differentiable
-            # op, since a NaN there would reach the gradients through 0 * NaN in the backward
+            # the same for the executed chunk: a masked row regresses onto its own regeneration
             executed = torch.where(
                 valid.reshape(*batch_shape, *(1,) * len(event_dims)), executed, chunk.detach()
             )

@@ -337,11 +337,15 @@ class TrajectoryPerturbation(Transform):
             self._kernels[key] = K
         return K
 
-    def draw_noise(self, shape: torch.Size, batch_dims: int, device, dtype) -> torch.Tensor:
+    def draw_noise(
+        self, shape: torch.Size, batch_dims: int, device, dtype, paired: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Draws ``ε`` of ``shape`` = ``[*B, H, A]`` (``batch_dims = len(B)``), std ``σ``.
 
         Honors ``noise`` (iid / smooth along ``H``) and ``mirrored`` (rows ``2i`` / ``2i + 1`` of
-        the flattened batch get ``ε`` / ``-ε``).
+        the flattened batch get ``ε`` / ``-ε``). ``paired`` (``[n // 2]`` bools, mirrored only):
+        which row pairs still run one pair's episodes; a pair split by a partial reset (its rows
+        hold different pair ids) gets an independent draw for its row ``2i + 1``.
         """
         batch_shape, event_shape = shape[:batch_dims], shape[batch_dims:]
         n = batch_shape.numel()
@@ -360,7 +364,19 @@ class TrajectoryPerturbation(Transform):
         if self.noise == "smooth":
             z = self._kernel(z.shape[-2], device, dtype) @ z
         if self.mirrored:
-            z = torch.stack([z, -z], 1).reshape(n, *event_shape)
+            partner = -z
+            if paired is not None and not bool(paired.all()):
+                split = (~paired.to(device=device, dtype=torch.bool)).nonzero().squeeze(-1)
+                own = torch.randn(
+                    (split.numel(), *event_shape),
+                    generator=self._get_generator(device),
+                    device=device,
+                    dtype=dtype,
+                )
+                if self.noise == "smooth":
+                    own = self._kernel(own.shape[-2], device, dtype) @ own
+                partner = partner.index_copy(0, split, own)
+            z = torch.stack([z, partner], 1).reshape(n, *event_shape)
         return (z * self.sigma.to(device=device, dtype=dtype)).reshape(shape)
 
     def projection(self, H: int, device=None, dtype=torch.float32) -> torch.Tensor | None:
@@ -398,9 +414,10 @@ class TrajectoryPerturbation(Transform):
         return P
 
     def perturb(
-        self, action: torch.Tensor, batch_dims: int
+        self, action: torch.Tensor, batch_dims: int, paired: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Returns ``(ε, τ + ε, executed)`` for a chunk ``action`` of shape ``[*B, H, A]``."""
+        """Returns ``(ε, τ + ε, executed)`` for a chunk ``action`` of shape ``[*B, H, A]``
+        (``paired``: see :meth:`draw_noise`)."""
         if action.ndim < batch_dims + 2:
             raise ValueError(
                 f"TrajectoryPerturbation expects a chunk {self.action_key!r} of shape "
@@ -413,7 +430,7 @@ class TrajectoryPerturbation(Transform):
         if not self._enabled:
             noise = torch.zeros_like(action)
             return noise, action.clone(), torch.clamp(action, low, high)
-        noise = self.draw_noise(action.shape, batch_dims, action.device, action.dtype)
+        noise = self.draw_noise(action.shape, batch_dims, action.device, action.dtype, paired)
         perturbed = action + noise
         executed = perturbed
         P = self.projection(action.shape[-2], action.device, action.dtype)
@@ -444,17 +461,21 @@ class TrajectoryPerturbation(Transform):
                 f"{type(self).__name__}: the chunk {self.action_key!r} is missing from the input "
                 f"tensordict (keys: {list(tensordict.keys(True, True))})."
             )
+        pair = paired = None
+        if self.mirrored:
+            pair = tensordict.get(self.pair_key, None)
+            if pair is None:
+                pair = self._new_pair_ids(tensordict.batch_size, None, None, action.device)
+            rows = pair.reshape(-1, 2)
+            paired = rows[:, 0] == rows[:, 1]
         # the chunk is data from here on: nothing downstream backpropagates into the policy
-        noise, perturbed, executed = self.perturb(action.detach(), tensordict.batch_dims)
+        noise, perturbed, executed = self.perturb(action.detach(), tensordict.batch_dims, paired)
         records = {
             self.noise_key: noise,
             self.perturbed_key: perturbed,
             self.executed_key: executed,
         }
         if self.mirrored:
-            pair = tensordict.get(self.pair_key, None)
-            if pair is None:
-                pair = self._new_pair_ids(tensordict.batch_size, None, None, action.device)
             records[self.pair_key] = pair
         tensordict.set(self.action_key, executed)
         for key, value in records.items():
@@ -522,6 +543,16 @@ class TrajectoryPerturbation(Transform):
                 ),
             )
         return tensordict_reset
+
+    def _check_batched_worker_compat(self) -> None:
+        # called by SerialEnv / ParallelEnv on the transforms of their worker envs
+        if self._seed is not None or self.generator is not None or self.mirrored:
+            raise RuntimeError(
+                f"{type(self).__name__} with a seed, a generator or mirrored=True cannot live "
+                "inside a SerialEnv/ParallelEnv worker: every worker would hold a copy of the same "
+                "noise stream (and pair ids that collide across workers). Put it on the outer "
+                f"env: TransformedEnv(ParallelEnv(N, make_env), {type(self).__name__}(...))."
+            )
 
     def _reset_on_native_autoreset(self, tensordict, tensordict_reset):
         return self._reset(tensordict, tensordict_reset)
