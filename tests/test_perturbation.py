@@ -156,6 +156,22 @@ def test_seeded_or_mirrored_inside_batched_env_workers_is_refused():
     env.close()
 
 
+def test_clone_is_independent():
+    t = TrajectoryPerturbation(sigma_schedule=LinearSigma(0.3, 0.03, 10), seed=0)
+    first = t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32)
+    c = t.clone()
+    c.step_schedule()
+    assert int(t.update_idx) == 0 and float(t.sigma) == pytest.approx(0.3)  # the original did not move
+    assert int(c.update_idx) == 1 and float(c.sigma) < 0.3
+    c.sigma = 0.3
+    # both continue the same stream from the same state, each on its own generator
+    torch.testing.assert_close(
+        c.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32),
+        t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32),
+    )
+    assert c.generator is not t.generator and not torch.equal(first, t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32))
+
+
 def test_mirrored_odd_batch_errors():
     env = make_env(TrajectoryPerturbation(sigma=0.3, mirrored=True), (3,))
     with pytest.raises(ValueError, match="even"):

@@ -544,6 +544,22 @@ class TrajectoryPerturbation(Transform):
             )
         return tensordict_reset
 
+    def clone(self) -> TrajectoryPerturbation:
+        """An independent copy: its own σ schedule, pair counter and noise stream.
+
+        TorchRL's :meth:`Transform.clone` copies shallowly, so a clone would share this one's
+        buffers (``step_schedule`` on either would move both) and generator. The copy starts from
+        the same state (the same next draws) and goes its own way.
+        """
+        out = super().clone()
+        out._buffers = {k: None if v is None else v.clone() for k, v in self._buffers.items()}
+        if self.generator is not None:
+            out.generator = torch.Generator(device=self.generator.device)
+            out.generator.set_state(self.generator.get_state())
+        out._records = None
+        out._reset_key = None
+        return out
+
     def _check_batched_worker_compat(self) -> None:
         # called by SerialEnv / ParallelEnv on the transforms of their worker envs
         if self._seed is not None or self.generator is not None or self.mirrored:
