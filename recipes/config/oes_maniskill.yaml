@@ -74,7 +74,8 @@ oes:
                                # update (drops the previous policy's left-overs, keeps its episodes in flight).
                                # Here: success_once no lower, success_at_end 0.658 / 0.646 / 0.812 / 0.391 -> 0.874 /
                                # 0.823 / 0.853 / 0.513 (seeds 0-2, 4; seed 3 unchanged; fresh; docs/experiments.md
-                               # "Dropping the previous policy's left-overs")
+                               # "Dropping the previous policy's left-overs"); on +experiment=long_centered (seeds
+                               # 0, 3) success_once 0.980 / 0.963, success_at_end 0.643 -> 0.705, 0.912 -> 0.918
   max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
   sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
                                # pairs disagree at 0.02: the outcome still varies smoothly with eps
