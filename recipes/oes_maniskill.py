@@ -23,6 +23,9 @@ from torchrl_oes.online_es import run_online_es, run_online_es_tasks
 @hydra.main(config_path="config", config_name="oes_maniskill", version_base="1.3")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(1)
+    if not cfg.run_dir and cfg.oes.get("resume", False):
+        # Hydra gives every launch a new output folder: there would be nothing to resume from
+        raise ValueError(f"oes.resume={cfg.oes.resume} needs run_dir=<the interrupted run's folder>.")
     run_dir = Path(cfg.run_dir or hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
     if cfg.get("tasks"):
         result = run_online_es_tasks(cfg, run_dir=run_dir)

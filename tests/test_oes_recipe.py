@@ -119,6 +119,13 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
         ("oes.step_check.z=2 oes.max_staleness=null", "oes.step_check needs a bounded oes.max_staleness"),
         ("oes.step_check.z=2 oes.step_check.final=sometimes", "oes.step_check.final must be true or false"),
+        ("oes.step_check.z=null oes.step_check.final=true", "oes.step_check.final=true judges the last step"),
+        ("oes.grad_clip=-1", "oes.grad_clip must be > 0 or null"),
+        ("oes.success_fraction=0.5", "invalid sampler settings"),
+        ("oes.max_episodes_without_fill=0", "invalid sampler settings"),
+        ("oes.noise=smoth", "invalid perturbation settings"),
+        ("oes.smoothing=cubic", "invalid perturbation settings"),
+        ("oes.sigma_end=0.01 oes.anneal_updates=0", "invalid perturbation settings"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, override, match):
@@ -159,6 +166,8 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     # the SFT metadata travels on whether the baseline was trained here (first use of the module's
     # cache) or loaded: the adapted checkpoint can be evaluated on its own
     assert ckpt["extra"]["env_id"] == "PushCube-v1" and ckpt["extra"]["chunk_size"] == cfg.sft.policy.chunk_size
+    # every Omega is judged on episodes of the policy that filled it, never on left-overs alone
+    assert all(r["judged_episodes"] >= 1 for r in summary["train_stats"])
     first = summary["train_stats"][0]
     assert first["num_success"] == 1 and first["num_failure"] == 0
     assert first["drift"] < 1e-4  # fresh data: the regenerated chunk is the executed policy's
@@ -983,3 +992,18 @@ def test_staleness_benchmark_runs_each_rule_and_counts_the_omega_make_up(tmp_pat
     assert rules["strict"]["drift_mean"] < 1e-4  # every chunk is the current policy's
     assert "in flight" in result["table"] and Path(result["plot"]).is_file()
     assert (tmp_path / "out" / "results.json").is_file()
+
+
+def test_the_recipe_refuses_a_resume_without_a_run_dir(tmp_path):
+    # Hydra gives every launch a new output folder: oes.resume=auto would silently start afresh
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "recipes" / "oes_maniskill.py"), "oes.resume=auto",
+           f"hydra.run.dir={tmp_path / 'hydra'}", f"sft.demos.cache_dir={tmp_path / 'demos'}"]
+    bad = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root,
+                         env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert bad.returncode != 0 and "oes.resume=auto needs run_dir=" in bad.stderr
+    assert not (tmp_path / "demos").exists()  # before any work

@@ -128,3 +128,24 @@ def test_best_reference_is_reset_by_a_revert():
     assert check.judge(318, 400) == "accept"  # 0.795: fine against 0.80, not against the old 0.90
     with pytest.raises(ValueError, match="reference must be last or best"):
         SuccessStepCheck([param], reference="max")
+
+
+def test_a_settled_point_is_not_tested_again():
+    # the run's last step passed the final check: a resumed run with more updates measures that
+    # point again and steps from it, rather than judging the same step a second time
+    param = torch.nn.Parameter(torch.tensor([1.0]))
+    check = SuccessStepCheck([param], z=2.0, shrink=0.5, max_retries=2)
+    assert check.judge(80, 100) == "accept"
+    _stepped(check, param, torch.tensor([1.0]))
+    assert check.judge(78, 100) == "accept"  # the step passed
+    check.settle()
+    stepped = param.detach().clone()
+    assert check.judge(50, 100) == "accept"  # not tested: nothing pending
+    torch.testing.assert_close(param.detach(), stepped)
+    assert check.num_rejected == 0 and check._reference == (50, 100)
+    # without settle the same measurement would have backtracked the accepted step
+    other = SuccessStepCheck([torch.nn.Parameter(torch.tensor([1.0]))], z=2.0)
+    other.judge(80, 100)
+    _stepped(other, other.params[0], torch.tensor([1.0]))
+    other.judge(78, 100)
+    assert other.judge(50, 100) == "backtrack"

@@ -159,9 +159,22 @@ def validate_oes_config(cfg: DictConfig) -> None:
         final = oes.step_check.get("final", False)
         if not isinstance(final, bool):
             raise ValueError(f"oes.step_check.final must be true or false, got {final!r}.")
+    elif oes.get("step_check", None) and oes.step_check.get("final", False):
+        raise ValueError("oes.step_check.final=true judges the last step with the step check, which is "
+                         "off (oes.step_check.z=null): set a z or drop final.")
     every = oes.get("checkpoint_every", 1)
     if not (isinstance(every, int) and every >= 0):
         raise ValueError(f"oes.checkpoint_every must be an int >= 0 (0: never), got {every!r}.")
+    clip = oes.get("grad_clip", None)
+    if clip is not None and not float(clip) > 0:
+        raise ValueError(f"oes.grad_clip must be > 0 or null (no clipping), got {clip!r}.")
+    # the perturbation's and the sampler's own checks (noise, smoothing, the sigma anneal, the
+    # S:F ratio, the fill limit), here rather than after the demos and the SFT step
+    for what, build in (("perturbation", _make_perturbation), ("sampler", _make_sampler)):
+        try:
+            build(cfg)
+        except (ValueError, TypeError) as err:
+            raise ValueError(f"oes: invalid {what} settings: {err}") from None
 
 
 def feedback_success_key(oes: DictConfig) -> tuple[str, str]:
@@ -309,6 +322,12 @@ class SuccessStepCheck:
     def _place(self) -> None:
         for p, o, d in zip(self.params, self._origin, self._delta):
             p.copy_(o + self.scale * d)
+
+    def settle(self) -> None:
+        """The point just accepted is final (the run's last step passed): no step is pending, so
+        a later :meth:`judge` (a resumed run with more updates) does not test it again."""
+        self._delta = None
+        self.scale, self.retries = 1.0, 0
 
     @torch.no_grad()
     def restart_at(self, successes: int, episodes: int) -> None:
@@ -474,6 +493,20 @@ def _scenes(cfg: DictConfig) -> dict:
     return {"mode": "random"}
 
 
+def _make_sampler(cfg: DictConfig):
+    """The recipe's :class:`~torchrl_oes.data.SuccessRatioSampler` (Ω of ``oes.omega_size``)."""
+    from torchrl_oes.data import SuccessRatioSampler
+
+    oes = cfg.oes
+    return SuccessRatioSampler(
+        int(oes.omega_size), float(oes.success_fraction), feedback=oes.feedback,
+        max_staleness=oes.max_staleness, in_flight_only=oes.get("in_flight_only", False),
+        mirrored=bool(oes.mirrored),
+        max_episodes_without_fill=oes.max_episodes_without_fill,
+        success_key=feedback_success_key(oes),
+    )
+
+
 def _make_perturbation(cfg: DictConfig):
     from torchrl_oes.transforms import LinearSigma, TrajectoryPerturbation
 
@@ -635,7 +668,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl.record.loggers import get_logger
     from tqdm.auto import tqdm
 
-    from torchrl_oes.data import OmegaFillTimeout, SuccessRatioSampler
+    from torchrl_oes.data import OmegaFillTimeout
     from torchrl_oes.evaluation import (
         EvalResult, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
         plot_success_curve,
@@ -744,13 +777,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         env, actor, frames_per_batch=int(env_cfg.num_envs) * max(1, chunks_per_episode // 3),
         total_frames=-1, auto_register_policy_transforms=False,
     )
-    sampler = SuccessRatioSampler(
-        int(oes.omega_size), float(oes.success_fraction), feedback=oes.feedback,
-        max_staleness=oes.max_staleness, in_flight_only=oes.in_flight_only,
-        mirrored=bool(oes.mirrored),
-        max_episodes_without_fill=oes.max_episodes_without_fill,
-        success_key=feedback_success_key(oes),
-    )
+    sampler = _make_sampler(cfg)
     storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
     rb = ReplayBuffer(storage=LazyTensorStorage(storage_size, device=device), sampler=sampler,
                       batch_size=int(oes.omega_size))
@@ -968,7 +995,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 randomize_outcomes(flat, sampler.success_key, done, successes_run / max(1, episodes_run),
                                    generator=control_rng)
             rb.extend(flat)
-            while collecting() and rb.can_sample():
+            # an Omega needs at least one episode finished since the last one: left-overs alone
+            # (the surplus of the last fill) would be judged by the step check on no new data
+            while collecting() and episodes_run > judged[0] and rb.can_sample():
                 omega = rb.sample()
                 # the episodes finished since the last Omega: the current policy's online success
                 n_new, s_new = episodes_run - judged[0], successes_run - judged[1]
@@ -1019,6 +1048,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                         final_verdict = {"after_update": updates, "judged_episodes": n_new,
                                          "judged_successes": s_new, "step_scale": judged_scale,
                                          "rejected": step_check.num_rejected}
+                        step_check.settle()  # a resume with more updates steps from here
+                        if every_save:
+                            save_state()
                         break
                     step_check.before_step()
                 if failure_scaled:
@@ -1063,14 +1095,17 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 bar.update(1)
                 # the last update's point is the final evaluation below (more episodes)
                 last_with_final = updates == int(oes.num_updates) and int(ev.final_episodes)
+                due = every_save and (updates % every_save == 0 or updates == int(oes.num_updates))
+                if due:
+                    save_state()  # before the evaluation: a crash there keeps this update
+                if updates in actor_checkpoints:
+                    save_actor(run_dir / f"oes_actor_{updates}.pt")
                 if ev.every and updates % int(ev.every) == 0 and not last_with_final:
                     t_eval = time.perf_counter()
                     eval_point(updates, int(ev.episodes))
                     eval_time += time.perf_counter() - t_eval
-                if every_save and (updates % every_save == 0 or updates == int(oes.num_updates)):
-                    save_state()
-                if updates in actor_checkpoints:
-                    save_actor(run_dir / f"oes_actor_{updates}.pt")
+                    if due:
+                        save_state()  # and after it, with its point of the curve
             if not collecting():
                 break
             if time.perf_counter() - t_postfix > 2.0:
@@ -1086,6 +1121,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         bar.close()
         collector.shutdown()
     train_time = train_clock()
+    ckpt = run_dir / "oes_actor.pt"
+    save_actor(ckpt)  # the trained policy on disk before the final evaluation (saved again after)
 
     # ---- final before/after evaluation (same seed, same scenes) and outputs
     final = {}
@@ -1110,7 +1147,6 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         # curve and reuses the baseline's result
         save_state(train_time)
 
-    ckpt = run_dir / "oes_actor.pt"
     save_actor(ckpt)
     lines = [f"Online-ES on {env_id} ({control_mode}), scenes={scenes}, {updates} updates, "
              f"{episodes_run} training episodes, {env_chunks} chunks",
