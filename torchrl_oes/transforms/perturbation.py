@@ -354,28 +354,20 @@ class TrajectoryPerturbation(Transform):
                 "TrajectoryPerturbation(mirrored=True) pairs batch rows (2i, 2i+1) with ε / -ε "
                 f"and needs an even env batch, got batch_size={tuple(batch_shape)} ({n} rows)."
             )
-        rows = n // 2 if self.mirrored else n
-        z = torch.randn(
-            (rows, *event_shape),
-            generator=self._get_generator(device),
-            device=device,
-            dtype=dtype,
-        )
-        if self.noise == "smooth":
-            z = self._kernel(z.shape[-2], device, dtype) @ z
+
+        def unit(rows: int) -> torch.Tensor:
+            """``rows`` unit-std draws of ``event_shape`` (iid, or smoothed along ``H``)."""
+            z = torch.randn(
+                (rows, *event_shape), generator=self._get_generator(device), device=device, dtype=dtype
+            )
+            return self._kernel(z.shape[-2], device, dtype) @ z if self.noise == "smooth" else z
+
+        z = unit(n // 2 if self.mirrored else n)
         if self.mirrored:
             partner = -z
             if paired is not None and not bool(paired.all()):
                 split = (~paired.to(device=device, dtype=torch.bool)).nonzero().squeeze(-1)
-                own = torch.randn(
-                    (split.numel(), *event_shape),
-                    generator=self._get_generator(device),
-                    device=device,
-                    dtype=dtype,
-                )
-                if self.noise == "smooth":
-                    own = self._kernel(own.shape[-2], device, dtype) @ own
-                partner = partner.index_copy(0, split, own)
+                partner = partner.index_copy(0, split, unit(split.numel()))
             z = torch.stack([z, partner], 1).reshape(n, *event_shape)
         return (z * self.sigma.to(device=device, dtype=dtype)).reshape(shape)
 
