@@ -240,7 +240,11 @@ def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache)
     assert second["time"]["train_s"] > first["time"]["train_s"]
     # the sigma schedule and Adam's moments went on from the saved ones instead of restarting
     schedule = LinearSigma(0.02, 0.01, 4)
-    assert [r["sigma"] for r in second["train_stats"]] == pytest.approx([schedule(u) for u in (1, 2, 3)])
+    # (each row: the sigma its Omega ran at, and the one after its update)
+    assert [r["sigma"] for r in second["train_stats"]] == pytest.approx([schedule(u) for u in (0, 1, 2)])
+    assert [r["sigma_next"] for r in second["train_stats"]] == pytest.approx([schedule(u) for u in (1, 2, 3)])
+    sigma_log = (run / "oes_maniskill" / "scalars" / "train" / "sigma.csv").read_text().split()
+    assert [float(line.split(",")[1]) for line in sigma_log] == pytest.approx([schedule(u) for u in (0, 1, 2)])
     saved = torch.load(run / STATE_FILE, weights_only=True)
     assert int(saved["perturbation"]["update_idx"]) == 3
     assert {int(s["step"]) for s in saved["optimizer"]["state"].values()} == {3}
@@ -608,7 +612,8 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_ca
     assert anneal["oes_config"]["anneal_updates"] == 2
     assert all(summary["updates"] == 2 for summary in runs.values())
     sig = [row["sigma"] for row in anneal["train_stats"]]
-    assert sig[0] > sig[1] == pytest.approx(0.05)
+    assert sig == pytest.approx([0.15, 0.10])  # the sigma each Omega ran at
+    assert anneal["train_stats"][-1]["sigma_next"] == pytest.approx(0.05)
     for summary in runs.values():
         assert 0 <= summary["online_successes"] <= summary["episodes"]
     assert "SFT baseline" in result["table"] and Path(result["plot"]).is_file()
@@ -1007,3 +1012,40 @@ def test_the_recipe_refuses_a_resume_without_a_run_dir(tmp_path):
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert bad.returncode != 0 and "oes.resume=auto needs run_dir=" in bad.stderr
     assert not (tmp_path / "demos").exists()  # before any work
+
+
+def test_a_failed_setup_closes_the_rollout_env_and_collector(tmp_path, sft_cache, monkeypatch):
+    # the first evaluation fails after the collector exists: the run shuts both down before it raises
+    from torchrl.collectors import Collector
+
+    from torchrl_oes import evaluation, online_es
+
+    made, shut = [], []
+    make_oes_env, shutdown = online_es.make_oes_env, Collector.shutdown
+
+    def recording_env(cfg, actor):
+        env, perturbation = make_oes_env(cfg, actor)
+        made.append(env)
+        return env, perturbation
+
+    def recording_shutdown(self, *args, **kwargs):
+        shut.append(self)
+        return shutdown(self, *args, **kwargs)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("evaluation broke")
+
+    monkeypatch.setattr(online_es, "make_oes_env", recording_env)
+    monkeypatch.setattr(Collector, "shutdown", recording_shutdown)
+    monkeypatch.setattr(evaluation, "evaluate_policy", broken)
+    cfg = _cfg(tmp_path, *QUIET_RUN, "eval.every=1", "eval.episodes=1", cache=sft_cache)
+    try:
+        run_online_es(cfg, run_dir=tmp_path / "run")
+    except RuntimeError as err:
+        # checked while the traceback still holds the run's frame (as a debugger or a logging
+        # handler would): closed by the run itself, not by the collector's __del__ later
+        assert "evaluation broke" in str(err)
+        assert len(made) == 1 and made[0].is_closed
+        assert len(shut) == 1
+    else:
+        pytest.fail("the broken evaluation did not raise")

@@ -771,210 +771,220 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             policy.mirror_noise = mirror
             eval_env.close()
 
-    # ---- 3-4. collector, replay buffer with the ratio-aware sampler, loss, optimizer
-    chunks_per_episode = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
-    collector = Collector(
-        env, actor, frames_per_batch=int(env_cfg.num_envs) * max(1, chunks_per_episode // 3),
-        total_frames=-1, auto_register_policy_transforms=False,
-    )
-    sampler = _make_sampler(cfg)
-    storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
-    rb = ReplayBuffer(storage=LazyTensorStorage(storage_size, device=device), sampler=sampler,
-                      batch_size=int(oes.omega_size))
-    loss_fn = make_oes_loss(cfg, actor, perturbation)
-    params = [p for p in loss_fn.parameters() if p.requires_grad]
-    if oes.optimizer == "adam":
-        optim = torch.optim.Adam(params, lr=float(oes.lr))
-    else:
-        optim = torch.optim.SGD(params, lr=float(oes.lr))
-    # cosine: lr decays from oes.lr to 0 over oes.num_updates; step: oes.lr times oes.lr_gamma after
-    # each of oes.lr_milestones updates (both stepped once per accepted update)
-    lr_schedule = oes.get("lr_schedule", "constant")
-    scheduler = None
-    if lr_schedule == "cosine":
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
-    elif lr_schedule == "step":
-        scheduler = torch.optim.lr_scheduler.MultiStepLR(optim, milestones=list(oes.lr_milestones),
-                                                         gamma=float(oes.lr_gamma))
-    # failure_rate: each step's lr is oes.lr scaled by its Omega's online failure rate relative to
-    # the first Omega's (failure_rate_lr); the reference is saved with the state
-    failure_scaled = lr_schedule == "failure_rate"
-    failure_reference = None
-    control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
-    check_settings = _step_check_settings(oes)
-    step_check = None if check_settings is None else SuccessStepCheck(params, **check_settings)
-    # plateau: the lr times oes.lr_gamma, from the best policy's weights, after oes.lr_patience
-    # judged policies without a new best online success
-    plateau = None if lr_schedule != "plateau" else PlateauRestart(
-        params, optim, patience=int(oes.get("lr_patience", 3)), gamma=float(oes.get("lr_gamma", 0.3)),
-        restore=bool(oes.get("lr_restore_best", True)))
-    optimizer_resets = [] if state is None else list(state.get("optimizer_resets", []))
-    lr_changes = [] if state is None else list(state.get("lr_changes", []))
-    if state is not None:
-        optim.load_state_dict(state["optimizer"])  # the lr (and a schedule's position) go on either way
-        saved_lr = float(state["config"]["oes"]["lr"])
-        if float(oes.lr) != saved_lr:  # a new lr for the resumed steps (constant / failure_rate schedules only)
-            for group in optim.param_groups:
-                group["lr"] = float(oes.lr)
-            lr_changes.append({"after_update": int(state["updates"]), "from": saved_lr, "to": float(oes.lr)})
-        if not oes.get("resume_optimizer", True):
-            # oes.resume_optimizer=false: Adam's moments and step count start from zero, as in a
-            # new run from this checkpoint; everything else (RNGs, sampler, check) goes on
-            optim.state.clear()
-            if optimizer_resets[-1:] != [int(state["updates"])]:
-                optimizer_resets.append(int(state["updates"]))
-        if step_check is not None and state.get("step_check") is not None:
-            step_check.load_state_dict(state["step_check"])
-        if plateau is not None and state.get("plateau") is not None:
-            plateau.load_state_dict(state["plateau"])
-        if scheduler is not None:
-            scheduler.load_state_dict(state["scheduler"])
-        failure_reference = state.get("failure_reference")
-        perturbation.load_state_dict(state["perturbation"])  # sigma and the schedule's position
-        sampler.update_policy_version(int(state.get("sampler_version", state["updates"])))
-        rng = state["rng"]
-        torch.set_rng_state(rng["torch"])  # the policy's latent draws
-        if rng.get("cuda") is not None and device.type == "cuda":
-            torch.cuda.set_rng_state(rng["cuda"], device)
-        if rng.get("perturbation") is not None:
-            perturbation._get_generator(device).set_state(rng["perturbation"])
-        control_rng.set_state(rng["control"])
-
-    # ---- 5. loop: collect until Omega fills, one update per Omega, evaluate on a schedule
-    curve: list[dict] = []
-    # eval.baseline=false skips the no-update control's evaluations (a caller that runs several
-    # configs at one eval seed evaluates it once; see benchmarks/oes_ablations.py)
-    with_baseline = bool(ev.get("baseline", True))
-
-    # The frozen baseline's evaluation is a function of (episodes, eval seed) alone: a fresh eval
-    # env each time makes it reproducible, so each episode count is run once and reused at every
-    # later point (eval.reuse_baseline=false runs it again each time, e.g. on a nondeterministic sim).
-    # Before the first update the adapted policy is the baseline, so that evaluation is shared too.
-    reuse_baseline = bool(ev.get("reuse_baseline", True))
-    baseline_results: dict[int, object] = {}
-
-    def evaluate_baseline(episodes: int, label: str):
-        if not reuse_baseline:
-            return evaluate(baseline, episodes, label)
-        if episodes not in baseline_results:
-            baseline_results[episodes] = evaluate(baseline, episodes, label)
-        return baseline_results[episodes]
-
-    def eval_point(update: int, episodes: int) -> dict:
-        point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
-                 "clip_actions": eval_clip, "train_s": train_clock()}  # read before this point's evaluations run
-        if update == 0 and reuse_baseline:  # no update yet: the adapted policy is the baseline
-            adapted = evaluate_baseline(episodes, f"{base_name}@{update}")
+    collector = None
+    try:
+        # ---- 3-4. collector, replay buffer with the ratio-aware sampler, loss, optimizer
+        chunks_per_episode = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
+        collector = Collector(
+            env, actor, frames_per_batch=int(env_cfg.num_envs) * max(1, chunks_per_episode // 3),
+            total_frames=-1, auto_register_policy_transforms=False,
+        )
+        sampler = _make_sampler(cfg)
+        storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
+        rb = ReplayBuffer(storage=LazyTensorStorage(storage_size, device=device), sampler=sampler,
+                          batch_size=int(oes.omega_size))
+        loss_fn = make_oes_loss(cfg, actor, perturbation)
+        params = [p for p in loss_fn.parameters() if p.requires_grad]
+        if oes.optimizer == "adam":
+            optim = torch.optim.Adam(params, lr=float(oes.lr))
         else:
-            adapted = evaluate(actor, episodes, f"adapted@{update}")
-        point["adapted"] = adapted.to_dict(episodes=False)
-        metrics = adapted.metrics("eval/")
-        if with_baseline:
-            base = evaluate_baseline(episodes, f"baseline@{update}")
-            point["baseline"] = base.to_dict(episodes=False)
-            metrics.update(base.metrics("eval_baseline/"))
-        log(metrics, update)
-        curve.append(point)
-        return point
+            optim = torch.optim.SGD(params, lr=float(oes.lr))
+        # cosine: lr decays from oes.lr to 0 over oes.num_updates; step: oes.lr times oes.lr_gamma after
+        # each of oes.lr_milestones updates (both stepped once per accepted update)
+        lr_schedule = oes.get("lr_schedule", "constant")
+        scheduler = None
+        if lr_schedule == "cosine":
+            scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=int(oes.num_updates))
+        elif lr_schedule == "step":
+            scheduler = torch.optim.lr_scheduler.MultiStepLR(optim, milestones=list(oes.lr_milestones),
+                                                             gamma=float(oes.lr_gamma))
+        # failure_rate: each step's lr is oes.lr scaled by its Omega's online failure rate relative to
+        # the first Omega's (failure_rate_lr); the reference is saved with the state
+        failure_scaled = lr_schedule == "failure_rate"
+        failure_reference = None
+        control_rng = torch.Generator().manual_seed(int(oes.seed) + 7919)
+        check_settings = _step_check_settings(oes)
+        step_check = None if check_settings is None else SuccessStepCheck(params, **check_settings)
+        # plateau: the lr times oes.lr_gamma, from the best policy's weights, after oes.lr_patience
+        # judged policies without a new best online success
+        plateau = None if lr_schedule != "plateau" else PlateauRestart(
+            params, optim, patience=int(oes.get("lr_patience", 3)), gamma=float(oes.get("lr_gamma", 0.3)),
+            restore=bool(oes.get("lr_restore_best", True)))
+        optimizer_resets = [] if state is None else list(state.get("optimizer_resets", []))
+        lr_changes = [] if state is None else list(state.get("lr_changes", []))
+        if state is not None:
+            optim.load_state_dict(state["optimizer"])  # the lr (and a schedule's position) go on either way
+            saved_lr = float(state["config"]["oes"]["lr"])
+            if float(oes.lr) != saved_lr:  # a new lr for the resumed steps (constant / failure_rate schedules only)
+                for group in optim.param_groups:
+                    group["lr"] = float(oes.lr)
+                lr_changes.append({"after_update": int(state["updates"]), "from": saved_lr, "to": float(oes.lr)})
+            if not oes.get("resume_optimizer", True):
+                # oes.resume_optimizer=false: Adam's moments and step count start from zero, as in a
+                # new run from this checkpoint; everything else (RNGs, sampler, check) goes on
+                optim.state.clear()
+                if optimizer_resets[-1:] != [int(state["updates"])]:
+                    optimizer_resets.append(int(state["updates"]))
+            if step_check is not None and state.get("step_check") is not None:
+                step_check.load_state_dict(state["step_check"])
+            if plateau is not None and state.get("plateau") is not None:
+                plateau.load_state_dict(state["plateau"])
+            if scheduler is not None:
+                scheduler.load_state_dict(state["scheduler"])
+            failure_reference = state.get("failure_reference")
+            perturbation.load_state_dict(state["perturbation"])  # sigma and the schedule's position
+            sampler.update_policy_version(int(state.get("sampler_version", state["updates"])))
+            rng = state["rng"]
+            torch.set_rng_state(rng["torch"])  # the policy's latent draws
+            if rng.get("cuda") is not None and device.type == "cuda":
+                torch.cuda.set_rng_state(rng["cuda"], device)
+            if rng.get("perturbation") is not None:
+                perturbation._get_generator(device).set_state(rng["perturbation"])
+            control_rng.set_state(rng["control"])
 
-    updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
-    judged = (0, 0)  # (episodes, online successes) when the last Omega was judged / used
-    pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
-    eval_time, t_train = 0.0, None
-    # earlier segments of a resumed run: their clocks, and the updates at which each resume began
-    offsets, resumed = {"train_s": 0.0, "eval_s": 0.0, "total_s": 0.0}, []
-    stats: list[dict] = []
-    rejections: list[dict] = []  # oes.step_check: the steps it rejected (not in stats: no update)
-    best = None  # oes.keep_best: the judged point with the highest online success so far
-    if state is not None:
-        best = state.get("best")
-        c = state["counters"]
-        updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
-        env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
-        judged = (int(c.get("judged_episodes", episodes_run)), int(c.get("judged_successes", successes_run)))
-        stats, curve, offsets = list(state["stats"]), list(state["curve"]), dict(state["time"])
-        rejections = list(state.get("rejections", []))
-        resumed = [*state["resumed"], updates]
-        # reused only when they ran the same execution (a resume may change eval.clip_actions;
-        # a state saved before that setting existed evaluated as _ADDED_DEFAULTS says)
-        saved_clip = state["config"].get("eval", {}).get("clip_actions", _ADDED_DEFAULTS["eval.clip_actions"])
-        same_clip = bool(saved_clip) == eval_clip
-        if ev.get("reuse_baseline", True) and same_clip:
-            baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
-        print(f"Online-ES: resumed from {state_path} after {updates} updates "
-              f"({episodes_run} episodes, {env_chunks} chunks)"
-              + ("; the optimizer's moments start from zero" if not oes.get("resume_optimizer", True) else "")
-              + (f"; lr {lr_changes[-1]['from']:g} -> {float(oes.lr):g}"
-                 if lr_changes and lr_changes[-1]["after_update"] == updates else "") + ".")
+        # ---- 5. loop: collect until Omega fills, one update per Omega, evaluate on a schedule
+        curve: list[dict] = []
+        # eval.baseline=false skips the no-update control's evaluations (a caller that runs several
+        # configs at one eval seed evaluates it once; see benchmarks/oes_ablations.py)
+        with_baseline = bool(ev.get("baseline", True))
 
-    def train_clock() -> float:
-        """Seconds spent collecting and updating so far (evaluations excluded)."""
-        return offsets["train_s"] + (0.0 if t_train is None else time.perf_counter() - t_train - eval_time)
+        # The frozen baseline's evaluation is a function of (episodes, eval seed) alone: a fresh eval
+        # env each time makes it reproducible, so each episode count is run once and reused at every
+        # later point (eval.reuse_baseline=false runs it again each time, e.g. on a nondeterministic sim).
+        # Before the first update the adapted policy is the baseline, so that evaluation is shared too.
+        reuse_baseline = bool(ev.get("reuse_baseline", True))
+        baseline_results: dict[int, object] = {}
 
-    every_save = int(oes.get("checkpoint_every", 1))
-    saved_config, saved_key = OmegaConf.to_container(cfg, resolve=True), cache_key(cfg.sft)
+        def evaluate_baseline(episodes: int, label: str):
+            if not reuse_baseline:
+                return evaluate(baseline, episodes, label)
+            if episodes not in baseline_results:
+                baseline_results[episodes] = evaluate(baseline, episodes, label)
+            return baseline_results[episodes]
 
-    def save_actor(path: Path, **extra) -> None:
-        """The adapted policy as a loadable checkpoint (``oes_actor.pt``; ``oes.actor_checkpoints``,
-        ``oes.keep_best``)."""
-        actor.save_checkpoint(path, extra={
-            **inherited_extra(actor),
-            "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
-            "sft_checkpoint": str(sft_path), **extra,
-        })
+        def eval_point(update: int, episodes: int) -> dict:
+            point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
+                     "clip_actions": eval_clip, "train_s": train_clock()}  # read before this point's evaluations run
+            if update == 0 and reuse_baseline:  # no update yet: the adapted policy is the baseline
+                adapted = evaluate_baseline(episodes, f"{base_name}@{update}")
+            else:
+                adapted = evaluate(actor, episodes, f"adapted@{update}")
+            point["adapted"] = adapted.to_dict(episodes=False)
+            metrics = adapted.metrics("eval/")
+            if with_baseline:
+                base = evaluate_baseline(episodes, f"baseline@{update}")
+                point["baseline"] = base.to_dict(episodes=False)
+                metrics.update(base.metrics("eval_baseline/"))
+            log(metrics, update)
+            curve.append(point)
+            return point
 
-    # oes.actor_checkpoints: update counts after which the policy is also saved on its own
-    # (run_dir/oes_actor_{N}.pt), to evaluate points of the run afterwards
-    actor_checkpoints = {int(u) for u in (oes.get("actor_checkpoints") or [])}
-    keep_best = bool(oes.get("keep_best", False))
+        updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
+        judged = (0, 0)  # (episodes, online successes) when the last Omega was judged / used
+        pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
+        eval_time, t_train = 0.0, None
+        # earlier segments of a resumed run: their clocks, and the updates at which each resume began
+        offsets, resumed = {"train_s": 0.0, "eval_s": 0.0, "total_s": 0.0}, []
+        stats: list[dict] = []
+        rejections: list[dict] = []  # oes.step_check: the steps it rejected (not in stats: no update)
+        best = None  # oes.keep_best: the judged point with the highest online success so far
+        if state is not None:
+            best = state.get("best")
+            c = state["counters"]
+            updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
+            env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
+            judged = (int(c.get("judged_episodes", episodes_run)), int(c.get("judged_successes", successes_run)))
+            stats, curve, offsets = list(state["stats"]), list(state["curve"]), dict(state["time"])
+            rejections = list(state.get("rejections", []))
+            resumed = [*state["resumed"], updates]
+            # reused only when they ran the same execution (a resume may change eval.clip_actions;
+            # a state saved before that setting existed evaluated as _ADDED_DEFAULTS says)
+            saved_clip = state["config"].get("eval", {}).get("clip_actions", _ADDED_DEFAULTS["eval.clip_actions"])
+            same_clip = bool(saved_clip) == eval_clip
+            if ev.get("reuse_baseline", True) and same_clip:
+                baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
+            print(f"Online-ES: resumed from {state_path} after {updates} updates "
+                  f"({episodes_run} episodes, {env_chunks} chunks)"
+                  + ("; the optimizer's moments start from zero" if not oes.get("resume_optimizer", True) else "")
+                  + (f"; lr {lr_changes[-1]['from']:g} -> {float(oes.lr):g}"
+                     if lr_changes and lr_changes[-1]["after_update"] == updates else "") + ".")
 
-    def save_state(train_s: float | None = None) -> None:
-        """The training state after ``updates`` updates, for ``oes.resume`` (atomic write)."""
-        gen = perturbation.generator
-        _atomic_torch_save({
-            "format": STATE_FORMAT, "config": saved_config,
-            "sft_cache_key": saved_key, "sft_fingerprint": sft_fingerprint,
-            "updates": updates, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
-            "scheduler": None if scheduler is None else scheduler.state_dict(),
-            "failure_reference": failure_reference,
-            "perturbation": perturbation.state_dict(),
-            "rng": {"torch": torch.get_rng_state(),
-                    "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-                    "perturbation": None if gen is None else gen.get_state(),
-                    "control": control_rng.get_state()},
-            "counters": {"episodes": episodes_run, "online_successes": successes_run,
-                         "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run,
-                         "judged_episodes": judged[0], "judged_successes": judged[1]},
-            "sampler_version": sampler.policy_version,
-            "step_check": None if step_check is None else step_check.state_dict(),
-            "plateau": None if plateau is None else plateau.state_dict(),
-            "final_verdict": final_verdict,
-            "stats": stats, "curve": curve, "rejections": rejections,
-            "baseline_results": {str(n): r.to_dict() for n, r in baseline_results.items()},
-            "time": {"train_s": train_clock() if train_s is None else train_s,
-                     "eval_s": offsets["eval_s"] + eval_time,
-                     "total_s": offsets["total_s"] + time.perf_counter() - t_start},
-            "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes, "best": best,
-        }, state_path)
+        def train_clock() -> float:
+            """Seconds spent collecting and updating so far (evaluations excluded)."""
+            return offsets["train_s"] + (0.0 if t_train is None else time.perf_counter() - t_train - eval_time)
 
-    if ev.every and state is None:
-        eval_point(0, int(ev.episodes))
-    bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
-               disable=not cfg.logger.progress)
-    max_chunks = oes.get("max_chunks", None)
-    control = oes.get("control", None)
-    # what the adapted policy is called in the table and plots: a control run is not the method
-    method = "Online-ES" if control is None else "outcome-blind control"
-    # oes.step_check.final: the last step is judged like the others before the run ends (one
-    # more Omega of episodes; rejected -> shortened / reverted, then judged again)
-    final_check = step_check is not None and bool((oes.get("step_check", None) or {}).get("final", False))
-    final_verdict = state.get("final_verdict") if state is not None else None
-    if state is not None and int(state["updates"]) < int(oes.num_updates):
-        final_verdict = None  # more updates: the new last step is the one to judge
+        every_save = int(oes.get("checkpoint_every", 1))
+        saved_config, saved_key = OmegaConf.to_container(cfg, resolve=True), cache_key(cfg.sft)
 
-    def collecting() -> bool:
-        """Whether the run still needs episodes: updates to make, or its last step to judge."""
-        return updates < int(oes.num_updates) or (final_check and final_verdict is None and updates > 0)
+        def save_actor(path: Path, **extra) -> None:
+            """The adapted policy as a loadable checkpoint (``oes_actor.pt``; ``oes.actor_checkpoints``,
+            ``oes.keep_best``)."""
+            actor.save_checkpoint(path, extra={
+                **inherited_extra(actor),
+                "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
+                "sft_checkpoint": str(sft_path), **extra,
+            })
+
+        # oes.actor_checkpoints: update counts after which the policy is also saved on its own
+        # (run_dir/oes_actor_{N}.pt), to evaluate points of the run afterwards
+        actor_checkpoints = {int(u) for u in (oes.get("actor_checkpoints") or [])}
+        keep_best = bool(oes.get("keep_best", False))
+
+        def save_state(train_s: float | None = None) -> None:
+            """The training state after ``updates`` updates, for ``oes.resume`` (atomic write)."""
+            gen = perturbation.generator
+            _atomic_torch_save({
+                "format": STATE_FORMAT, "config": saved_config,
+                "sft_cache_key": saved_key, "sft_fingerprint": sft_fingerprint,
+                "updates": updates, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
+                "scheduler": None if scheduler is None else scheduler.state_dict(),
+                "failure_reference": failure_reference,
+                "perturbation": perturbation.state_dict(),
+                "rng": {"torch": torch.get_rng_state(),
+                        "cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
+                        "perturbation": None if gen is None else gen.get_state(),
+                        "control": control_rng.get_state()},
+                "counters": {"episodes": episodes_run, "online_successes": successes_run,
+                             "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run,
+                             "judged_episodes": judged[0], "judged_successes": judged[1]},
+                "sampler_version": sampler.policy_version,
+                "step_check": None if step_check is None else step_check.state_dict(),
+                "plateau": None if plateau is None else plateau.state_dict(),
+                "final_verdict": final_verdict,
+                "stats": stats, "curve": curve, "rejections": rejections,
+                "baseline_results": {str(n): r.to_dict() for n, r in baseline_results.items()},
+                "time": {"train_s": train_clock() if train_s is None else train_s,
+                         "eval_s": offsets["eval_s"] + eval_time,
+                         "total_s": offsets["total_s"] + time.perf_counter() - t_start},
+                "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes, "best": best,
+            }, state_path)
+
+        if ev.every and state is None:
+            eval_point(0, int(ev.episodes))
+        bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
+                   disable=not cfg.logger.progress)
+        max_chunks = oes.get("max_chunks", None)
+        control = oes.get("control", None)
+        # what the adapted policy is called in the table and plots: a control run is not the method
+        method = "Online-ES" if control is None else "outcome-blind control"
+        # oes.step_check.final: the last step is judged like the others before the run ends (one
+        # more Omega of episodes; rejected -> shortened / reverted, then judged again)
+        final_check = step_check is not None and bool((oes.get("step_check", None) or {}).get("final", False))
+        final_verdict = state.get("final_verdict") if state is not None else None
+        if state is not None and int(state["updates"]) < int(oes.num_updates):
+            final_verdict = None  # more updates: the new last step is the one to judge
+
+        def collecting() -> bool:
+            """Whether the run still needs episodes: updates to make, or its last step to judge."""
+            return updates < int(oes.num_updates) or (final_check and final_verdict is None and updates > 0)
+    except BaseException:
+        # setup failed (a state that does not load, an interrupted first evaluation, ...): the
+        # rollout env and its workers do not outlive the call
+        if collector is not None:
+            collector.shutdown(raise_on_error=False)
+        elif not env.is_closed:
+            env.close()
+        raise
 
     t_train = t_postfix = time.perf_counter()
     try:
@@ -1071,12 +1081,13 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 if scheduler is not None:
                     scheduler.step()
                 sampler.update_policy_version()
-                sigma = perturbation.step_schedule()
+                # the sigma this Omega's policy ran at, and the next one's (an annealed schedule)
+                sigma, sigma_next = float(perturbation.sigma), perturbation.step_schedule()
                 collector.update_policy_weights_()
                 updates += 1
                 row = {k: float(v.detach()) for k, v in out.items()}
                 made_of = sampler.last_omega  # its staleness: trajectories in flight / left over
-                row.update(update=updates, sigma=float(sigma), episodes=episodes_run, lr=lr_used,
+                row.update(update=updates, sigma=sigma, sigma_next=float(sigma_next), episodes=episodes_run, lr=lr_used,
                            online_successes=successes_run, judged_episodes=n_new, judged_successes=s_new,
                            omega_in_flight=made_of["num_in_flight"], omega_left_over=made_of["num_left_over"],
                            omega_version=made_of["policy_version"], omega_oldest_version=made_of["oldest_version"],
