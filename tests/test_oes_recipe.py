@@ -1049,3 +1049,32 @@ def test_a_failed_setup_closes_the_rollout_env_and_collector(tmp_path, sft_cache
         assert len(shut) == 1
     else:
         pytest.fail("the broken evaluation did not raise")
+
+
+def test_keep_best_file_never_gets_ahead_of_the_saved_state(tmp_path, sft_cache, monkeypatch):
+    # A best found after the last state save goes to disk with the next save: a run that stops in
+    # between leaves the file its state describes, so a resume keeps (and reports) the right policy.
+    from torchrl_oes.modules import FlowMatchingActor
+    from torchrl_oes.objectives.online_es import OnlineESLoss
+    from torchrl_oes.online_es import BEST_ACTOR_FILE, STATE_FILE
+
+    run = tmp_path / "run"
+    keep = ("oes.keep_best=true", *QUIET_RUN)
+    first = run_online_es(_cfg(tmp_path, "oes.num_updates=1", *keep, cache=sft_cache), run_dir=run)
+    state = torch.load(run / STATE_FILE, weights_only=True)
+    assert state["best"]["update"] == 0
+    # any judged policy now beats the recorded best: the resumed run's first Omega finds a new one
+    state["best"]["online_success"] = -1.0
+    torch.save(state, run / STATE_FILE)
+
+    def crash(self, tensordict):
+        raise RuntimeError("stopped before the update")
+
+    monkeypatch.setattr(OnlineESLoss, "forward", crash)
+    with pytest.raises(RuntimeError, match="stopped before the update"):
+        run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", "oes.checkpoint_every=2", *keep,
+                           cache=sft_cache), run_dir=run)
+    saved = FlowMatchingActor.load_checkpoint(run / BEST_ACTOR_FILE)
+    assert saved.checkpoint_extra["oes_updates"] == 0 == torch.load(run / STATE_FILE, weights_only=True)["best"]["update"]
+    sft = torch.load(first["sft_checkpoint"], weights_only=False)["state_dict"]
+    assert all(torch.equal(v, sft[k]) for k, v in saved.state_dict().items())  # the policy before any update

@@ -916,12 +916,13 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         every_save = int(oes.get("checkpoint_every", 1))
         saved_config, saved_key = OmegaConf.to_container(cfg, resolve=True), cache_key(cfg.sft)
 
-        def save_actor(path: Path, **extra) -> None:
-            """The adapted policy as a loadable checkpoint (``oes_actor.pt``; ``oes.actor_checkpoints``,
-            ``oes.keep_best``)."""
-            actor.save_checkpoint(path, extra={
+        def save_actor(path: Path, model=None, num_updates: int | None = None, **extra) -> None:
+            """The adapted policy (or ``model``, a copy after ``num_updates``) as a loadable checkpoint
+            (``oes_actor.pt``; ``oes.actor_checkpoints``, ``oes.keep_best``)."""
+            (actor if model is None else model).save_checkpoint(path, extra={
                 **inherited_extra(actor),
-                "oes_config": OmegaConf.to_container(cfg.oes, resolve=True), "oes_updates": updates,
+                "oes_config": OmegaConf.to_container(cfg.oes, resolve=True),
+                "oes_updates": updates if num_updates is None else num_updates,
                 "sft_checkpoint": str(sft_path), **extra,
             })
 
@@ -929,9 +930,22 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         # (run_dir/oes_actor_{N}.pt), to evaluate points of the run afterwards
         actor_checkpoints = {int(u) for u in (oes.get("actor_checkpoints") or [])}
         keep_best = bool(oes.get("keep_best", False))
+        best_pending: dict = {}  # oes.keep_best: the best policy's weights, not yet on disk
+
+        def save_best() -> None:
+            """Writes the kept best policy when it changed. It goes to disk with the training state
+            that records it (or at once with oes.checkpoint_every=0, and before the final
+            evaluation), so a resumed run finds the file its state describes."""
+            weights = best_pending.pop("weights", None)
+            if weights is None:
+                return
+            kept = copy.deepcopy(actor)
+            kept.load_state_dict(weights)
+            save_actor(run_dir / BEST_ACTOR_FILE, model=kept, num_updates=best["update"], best=best)
 
         def save_state(train_s: float | None = None) -> None:
             """The training state after ``updates`` updates, for ``oes.resume`` (atomic write)."""
+            save_best()
             gen = perturbation.generator
             _atomic_torch_save({
                 "format": STATE_FORMAT, "config": saved_config,
@@ -1016,7 +1030,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     # the policy that filled this Omega (before any step or backtrack) is the best so far
                     best = {"update": updates, "online_success": s_new / n_new, "judged_episodes": n_new,
                             "judged_successes": s_new, "step_scale": None if step_check is None else step_check.scale}
-                    save_actor(run_dir / BEST_ACTOR_FILE, best=best)
+                    best_pending["weights"] = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+                    if not every_save:
+                        save_best()
                 if plateau is not None and n_new > 0:
                     restarts_before = len(plateau.restarts)
                     moved = plateau.observe(s_new, n_new, update=updates)
@@ -1134,6 +1150,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     train_time = train_clock()
     ckpt = run_dir / "oes_actor.pt"
     save_actor(ckpt)  # the trained policy on disk before the final evaluation (saved again after)
+    save_best()
 
     # ---- final before/after evaluation (same seed, same scenes) and outputs
     final = {}
