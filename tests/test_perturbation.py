@@ -240,6 +240,27 @@ def test_disabled_zero_noise():
     assert not off.enabled
 
 
+def test_a_deterministic_exploration_type_runs_the_chunk_as_is():
+    # TorchRL's convention (AdditiveGaussianModule): noise only under RANDOM / no exploration type
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    seeded = TrajectoryPerturbation(sigma=0.3, seed=0)
+    env = make_env(seeded, (4,))
+    for kind in (ExplorationType.DETERMINISTIC, ExplorationType.MODE, ExplorationType.MEAN):
+        with set_exploration_type(kind):
+            assert not seeded.perturbing
+            data = rollout(env, steps=2)
+        assert (data["next", "action_noise"] == 0).all()
+        torch.testing.assert_close(data["next", "action_executed"], data["action"].clamp(-1, 1))
+    with set_exploration_type(ExplorationType.RANDOM):
+        after = rollout(env, steps=2)["next", "action_noise"]
+    # the deterministic rollouts drew nothing: the noise is the one a fresh seeded run draws first
+    fresh = rollout(make_env(TrajectoryPerturbation(sigma=0.3, seed=0), (4,)), steps=2)["next", "action_noise"]
+    assert torch.count_nonzero(after) > 0 and torch.equal(after, fresh)
+    seeded.eval()  # the train / eval mode is not what switches it off
+    assert seeded.perturbing
+
+
 @pytest.mark.parametrize("sigma", [0.0, -0.1, float("nan"), float("inf")])
 def test_bad_sigma(sigma):
     with pytest.raises(ValueError, match="sigma"):

@@ -12,6 +12,7 @@ from tensordict.utils import expand_as_right, NestedKey, unravel_key
 from torchrl.data.tensor_specs import Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 __all__ = ["LinearSigma", "TrajectoryPerturbation"]
 
@@ -128,7 +129,10 @@ class TrajectoryPerturbation(Transform):
             they were reset together -- :class:`~torchrl_oes.data.SuccessRatioSampler` uses it to
             keep mirrored pairs together. Defaults to ``False``.
         enabled (bool, optional): if ``False`` the chunk runs unperturbed (``ε = 0`` is recorded,
-            no refit, only clipping). Defaults to ``True``.
+            no refit, only clipping). Defaults to ``True``. The chunk also runs unperturbed under a
+            non-random TorchRL exploration type (``set_exploration_type(DETERMINISTIC)``, see
+            :attr:`perturbing`); ``.eval()`` does not switch the noise off (TorchRL transforms do
+            not follow the train / eval mode).
         generator (torch.Generator, optional): RNG for ``ε`` (on the chunk's device).
         seed (int, optional): seeds a private generator (see :meth:`set_seed`).
         action_key (NestedKey, optional): the chunk ``τ``. Defaults to ``"action"``.
@@ -290,6 +294,18 @@ class TrajectoryPerturbation(Transform):
         """Whether chunks are perturbed (``False``: ``ε = 0``, for evaluation)."""
         return self._enabled
 
+    @property
+    def perturbing(self) -> bool:
+        """Whether the next chunk is perturbed: :attr:`enabled`, and TorchRL's exploration type is
+        ``RANDOM`` or unset (the collectors' default). Under ``DETERMINISTIC`` / ``MODE`` /
+        ``MEAN`` (``torchrl.envs.utils.set_exploration_type``) the chunk runs as is, as TorchRL's
+        exploration modules (``AdditiveGaussianModule``) leave the action alone there, and the
+        noise generator is not drawn from."""
+        if not self._enabled:
+            return False
+        kind = exploration_type()
+        return kind is None or kind == ExplorationType.RANDOM
+
     def set_enabled(self, enabled: bool = True) -> TrajectoryPerturbation:
         """Turns the perturbation on or off (off: the chunk runs as is, ``ε = 0`` recorded)."""
         self._enabled = bool(enabled)
@@ -419,7 +435,7 @@ class TrajectoryPerturbation(Transform):
             raise TypeError(f"TrajectoryPerturbation needs a float chunk, got {action.dtype}.")
         low = self.low.to(device=action.device, dtype=action.dtype)
         high = self.high.to(device=action.device, dtype=action.dtype)
-        if not self._enabled:
+        if not self.perturbing:
             noise = torch.zeros_like(action)
             return noise, action.clone(), torch.clamp(action, low, high)
         noise = self.draw_noise(action.shape, batch_dims, action.device, action.dtype, paired)
