@@ -297,7 +297,7 @@ class TrajectoryPerturbation(Transform):
     @property
     def perturbing(self) -> bool:
         """Whether the next chunk is perturbed: :attr:`enabled`, and TorchRL's exploration type is
-        ``RANDOM`` or unset (the collectors' default). Under ``DETERMINISTIC`` / ``MODE`` /
+        ``RANDOM`` or unset (the collectors' default). Under ``DETERMINISTIC`` / ``MODE`` / ``MEDIAN`` /
         ``MEAN`` (``torchrl.envs.utils.set_exploration_type``) the chunk runs as is, as TorchRL's
         exploration modules (``AdditiveGaussianModule``) leave the action alone there, and the
         noise generator is not drawn from."""
