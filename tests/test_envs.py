@@ -51,6 +51,49 @@ def test_obs_modes_state_dict_and_rgb():
     check_env_specs(env)
 
 
+def test_from_pixels_maps_one_camera_to_pixels():
+    state = ManiSkillEnv("PushCube-v1", scenes=0, **CPU)
+    env = ManiSkillEnv("PushCube-v1", scenes=0, from_pixels=True, **CPU)
+    check_env_specs(env)
+    td = env.reset()
+    assert td["pixels"].dtype == torch.uint8 and td["pixels"].shape == (1, 128, 128, 3)
+    assert "sensor_data" not in td.keys() and "sensor_param" not in td.keys()
+    # "observation" is the flat state, as in obs_mode="state": a state policy runs unchanged
+    torch.testing.assert_close(td["observation"], state.reset()["observation"])
+    frames = env.rollout(6)["next", "pixels"]
+    assert (frames[:, -1].float() - td["pixels"].float()).abs().mean() > 0.5  # the arm moved in the picture
+    only = ManiSkillEnv("PushCube-v1", from_pixels=True, pixels_only=True, **CPU)
+    check_env_specs(only)
+    assert "observation" not in only.reset().keys() and "pixels" in only.observation_spec.keys()
+    # CPU workers stack their frames into the batch, chunks included
+    batched = make_maniskill_env("PushCube-v1", num_envs=2, parallel=False, chunk_size=4, from_pixels=True, **CPU)
+    assert batched.rollout(2, break_when_any_done=False)["next", "pixels"].shape == (2, 2, 128, 128, 3)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(obs_mode="state", from_pixels=True), "observes no camera"),
+        (dict(obs_mode="rgb", from_pixels=True), "no flat state"),
+        (dict(from_pixels=True, camera="hand_camera"), "not one of the task's cameras"),
+        (dict(pixels_only=True), "options of from_pixels"),
+    ],
+)
+def test_from_pixels_bad_config(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        ManiSkillEnv("PushCube-v1", **CPU, **kwargs)
+
+
+def test_reset_seed_seeds_the_scene_draws_and_other_kwargs_are_refused():
+    a = ManiSkillEnv("PushCube-v1", scenes="random", **CPU)
+    b = ManiSkillEnv("PushCube-v1", scenes="random", **CPU)
+    b.set_seed(7)
+    torch.testing.assert_close(a.reset(seed=7)["observation"], b.reset()["observation"])
+    torch.testing.assert_close(a.reset()["observation"], b.reset()["observation"])  # and go on alike
+    with pytest.raises(TypeError, match=r"unsupported keyword arguments \['options'\]"):
+        a.reset(options={"env_idx": [0]})
+
+
 def test_fixed_scene_same_initial_observation():
     env = ManiSkillEnv("PickCube-v1", scenes=7, **CPU)
     first = env.reset()["observation"]

@@ -142,18 +142,31 @@ class ManiSkillWrapper(_EnvWrapper):
             as ManiSkill's evaluation reports them. Defaults to ``False``: an episode terminates on
             success or failure.
         validate_actions: check the action's shape and finiteness each step (one clear error
-            instead of a simulator crash). Defaults to ``True``.
+            instead of a simulator crash). On the GPU sim the finiteness check reads one flag back
+            from the device, a host synchronisation per step (not measured here: ManiSkill's GPU
+            step fetches the sim's data each step too); ``False`` skips it. Defaults to ``True``.
         worker_index / num_workers: position of this env among the workers of a
             :class:`~torchrl.envs.ParallelEnv` (CPU sim), so that cycled scene pools are spread
             evenly across workers, and unseeded workers draw different random scenes (the scene
             RNG starts from ``worker_index`` until :meth:`set_seed`). Defaults to ``0`` / ``1``.
+        from_pixels: if ``True``, one camera's RGB image goes to ``"pixels"`` (uint8
+            ``[*B, H, W, 3]``, as TorchRL's pixel envs write it) instead of ManiSkill's nested
+            sensor entries. The env must observe that camera: ManiSkill's ``obs_mode="state+rgb"``
+            (``"observation"`` is then the flat state, as in ``obs_mode="state"``) or, with
+            ``pixels_only=True``, ``"rgb"``. Defaults to ``False``.
+        pixels_only: with ``from_pixels``, ``"pixels"`` is the only observation (no state).
+            Defaults to ``False``.
+        camera: the camera ``"pixels"`` comes from (a key of ManiSkill's ``sensor_data``, e.g.
+            ``"base_camera"``); defaults to the task's only camera (an error lists them when it
+            has several).
         allow_done_after_reset: passed to :class:`~torchrl.envs.EnvBase`.
 
     Output entries (besides the observation): ``"reward"``, ``"done"``, ``"terminated"``,
     ``"truncated"``, ``"success"``, ``"fail"`` (when the task defines it), ``"scene_id"``,
     ``"scene_seed"``, and with ``ignore_terminations`` ``"success_once"`` / ``"success_at_end"``.
     State observations go to ``"observation"``; dict observations (``rgb``, ``depth``,
-    ``state_dict``, ...) keep ManiSkill's nesting (e.g. ``("sensor_data", "base_camera", "rgb")``).
+    ``state_dict``, ...) keep ManiSkill's nesting (e.g. ``("sensor_data", "base_camera", "rgb")``)
+    unless ``from_pixels`` maps one camera to ``"pixels"``.
 
     Partial steps: when TorchRL passes a ``"_step"`` mask (e.g. :class:`MultiAction` stopping
     the envs whose episode ended mid-chunk), the rows outside the mask keep their previous outputs
@@ -200,6 +213,9 @@ class ManiSkillWrapper(_EnvWrapper):
         validate_actions: bool = True,
         worker_index: int = 0,
         num_workers: int = 1,
+        from_pixels: bool = False,
+        pixels_only: bool = False,
+        camera: str | None = None,
         allow_done_after_reset: bool = False,
         **kwargs,
     ) -> None:
@@ -265,6 +281,9 @@ class ManiSkillWrapper(_EnvWrapper):
                 "state would keep the previous episode's.",
                 stacklevel=2,
             )
+        if (pixels_only or camera is not None) and not from_pixels:
+            raise ValueError("pixels_only / camera are options of from_pixels=True.")
+        self._from_pixels, self._pixels_only, self._camera = bool(from_pixels), bool(pixels_only), camera
         self._scene_reset = scene_reset
         self._ignore_terminations = bool(ignore_terminations)
         self._validate_actions = bool(validate_actions)
@@ -323,9 +342,13 @@ class ManiSkillWrapper(_EnvWrapper):
         base = env.unwrapped
         n = self.batch_size
         obs_space = base.single_observation_space
-        obs_spec = _space_to_spec(obs_space, n, self.device)
-        self._dict_obs = isinstance(obs_spec, Composite)
-        if not self._dict_obs:
+        if self._from_pixels:
+            obs_spec = self._pixel_specs(obs_space, n, base)
+            self._dict_obs = False
+        else:
+            obs_spec = _space_to_spec(obs_space, n, self.device)
+            self._dict_obs = isinstance(obs_spec, Composite)
+        if not self._dict_obs and not isinstance(obs_spec, Composite):
             obs_spec = Composite(observation=obs_spec, shape=n, device=self.device)
         bool_spec = Categorical(n=2, shape=(*n, 1), dtype=torch.bool, device=self.device)
         self._row_batch = torch.Size([self._num_rows])
@@ -357,6 +380,48 @@ class ManiSkillWrapper(_EnvWrapper):
             shape=n,
             device=self.device,
         )
+
+    def _pixel_specs(self, space: Any, n: torch.Size, base: Any) -> Composite:
+        """``"pixels"`` (and the flat state as ``"observation"``) for ``from_pixels``."""
+        import gymnasium as gym
+
+        mode = getattr(base, "obs_mode", None)
+        need = "'rgb'" if self._pixels_only else "'state+rgb'"
+        sensors = space.spaces.get("sensor_data") if isinstance(space, gym.spaces.Dict) else None
+        if sensors is None or not len(sensors.spaces):
+            raise ValueError(
+                f"from_pixels=True: the env (obs_mode={mode!r}) observes no camera; build it with "
+                f"obs_mode={need} (ManiSkillEnv(..., from_pixels=True) does)."
+            )
+        cameras = list(sensors.spaces)
+        camera = self._camera
+        if camera is None:
+            if len(cameras) > 1:
+                raise ValueError(f"from_pixels=True: the task has cameras {cameras}; pick one with camera=.")
+            camera = cameras[0]
+        elif camera not in cameras:
+            raise ValueError(f"camera={camera!r} is not one of the task's cameras {cameras}.")
+        if "rgb" not in sensors[camera].spaces:
+            raise ValueError(
+                f"from_pixels=True: camera {camera!r} records {sorted(sensors[camera].spaces)}, no "
+                f"'rgb' (obs_mode={mode!r}); build the env with obs_mode={need}."
+            )
+        self._camera = camera
+        spec = Composite(pixels=_space_to_spec(sensors[camera]["rgb"], n, self.device), shape=n, device=self.device)
+        if not self._pixels_only:
+            if "state" not in space.spaces:
+                raise ValueError(
+                    f"from_pixels=True, pixels_only=False: the env (obs_mode={mode!r}) has no flat "
+                    "state for 'observation'; build it with obs_mode='state+rgb', or pass pixels_only=True."
+                )
+            spec["observation"] = _space_to_spec(space["state"], n, self.device)
+        return spec
+
+    def _pixel_obs(self, obs: Mapping) -> dict:
+        source = {"pixels": obs["sensor_data"][self._camera]["rgb"]}
+        if not self._pixels_only:
+            source["observation"] = obs["state"]
+        return source
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -401,6 +466,17 @@ class ManiSkillWrapper(_EnvWrapper):
 
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if kwargs:
+            # gymnasium's reset(seed=...): seeds the scene draws, then resets (as set_seed + reset)
+            seed = kwargs.pop("seed", None)
+            if kwargs:
+                raise TypeError(
+                    f"{type(self).__name__}.reset() got unsupported keyword arguments {sorted(kwargs)}: "
+                    "scenes come from scenes= and set_seed() / reset(seed=...), and ManiSkill's reset "
+                    "options (env_idx, reset_to_env_states) are driven by TorchRL's '_reset' mask."
+                )
+            if seed is not None:
+                self._set_seed(int(seed))
         n = self._num_rows
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         if reset is not None:
@@ -445,7 +521,10 @@ class ManiSkillWrapper(_EnvWrapper):
         """One step's (or reset's) output; ``entries`` are extra ``[rows, 1]`` columns."""
         n = self._num_rows
         success = _flat_bool(info["success"], n, self.device)
-        source = {} if self._dict_obs else {"observation": obs}
+        if self._from_pixels:
+            source = self._pixel_obs(obs)
+        else:
+            source = {} if self._dict_obs else {"observation": obs}
         source["success"] = success
         if self._has_fail:
             source["fail"] = _flat_bool(info["fail"], n, self.device)
@@ -561,7 +640,8 @@ class ManiSkillEnv(ManiSkillWrapper):
             ``num_envs=1`` and vectorise with :func:`make_maniskill_env` (``num_workers``) or
             :class:`~torchrl.envs.ParallelEnv`. Defaults to 1.
         obs_mode: ManiSkill observation mode (``"state"`` default, ``"state_dict"``, ``"rgb"``,
-            ``"depth"``, ``"rgbd"``, ...).
+            ``"depth"``, ``"rgbd"``, ``"state+rgb"``, ...). With ``from_pixels=True`` it defaults to
+            ``"state+rgb"`` (``"rgb"`` with ``pixels_only=True``).
         control_mode: ManiSkill controller (e.g. ``"pd_ee_delta_pos"``, ``"pd_joint_pos"``);
             defaults to the task's.
         sim_backend: ``"auto"`` (default: ``physx_cuda`` when CUDA is available, else ``cpu``),
@@ -587,7 +667,7 @@ class ManiSkillEnv(ManiSkillWrapper):
         env_id: str,
         *,
         num_envs: int = 1,
-        obs_mode: str = "state",
+        obs_mode: str | None = None,
         control_mode: str | None = None,
         sim_backend: str = "auto",
         reward_mode: str | None = None,
@@ -612,6 +692,10 @@ class ManiSkillEnv(ManiSkillWrapper):
                 "num_workers=N) (TorchRL ParallelEnv / SerialEnv), or use sim_backend='physx_cuda' "
                 "on a GPU."
             )
+        if obs_mode is None:
+            obs_mode = "state"
+            if kwargs.get("from_pixels", False):
+                obs_mode = "rgb" if kwargs.get("pixels_only", False) else "state+rgb"
         make_kwargs = dict(gym_kwargs or {})
         make_kwargs.update(num_envs=num_envs, obs_mode=obs_mode, sim_backend=sim_backend)
         for key, value in (
