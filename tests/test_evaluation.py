@@ -287,9 +287,10 @@ def test_cli_runs_on_checkpoint(tmp_path, capsys):
     assert data["clip_actions"] is True  # the default: executed as the Online-ES rollout env does
     assert "success_at_end" in capsys.readouterr().out
     assert main(["--checkpoint", str(ckpt), "--episodes", "1", "--scenes", "fixed", "--no-clip-actions",
-                 "--no-progress", "--json", str(out)]) == 0
+                 "--no-progress", "--json", str(out), "--frames", str(tmp_path / "f.png"), "--num-frames", "2"]) == 0
     data = json.loads(out.read_text())
     assert data["clip_actions"] is False
+    assert (tmp_path / "f.png").is_file() and "(2 of 3 frames)" in capsys.readouterr().out
     # what it was computed with: the checkpoint's weights and the software stack
     from importlib.metadata import version
 
@@ -455,3 +456,37 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
             tool.main([f"a={tmp_path / 'a.json'}", arg])
         captured = capsys.readouterr()
         assert captured.out == "" and re.search(match, captured.err)
+
+
+def test_recorded_frames_are_the_evaluations_first_episode(tmp_path):
+    # the episode in the picture is the one evaluate_policy counts first (one env, same seed)
+    from torchrl_oes.evaluation import record_episode_frames
+
+    actor = _actor()
+    chunks = []
+
+    def spy(td):
+        out = actor(td)
+        chunks.append(out["action"].reshape(H, -1).clone())
+        return out
+
+    kwargs = dict(scenes="fixed", control_mode=CM, max_episode_steps=HORIZON)
+    env = make_policy_env(actor, ENV_ID, **kwargs)
+    res = evaluate_policy(spy, env, num_episodes=1, seed=3, progress=False)
+    env.close()
+    kwargs["seed"] = 3
+    record = record_episode_frames(actor, ENV_ID, tmp_path / "frames.png", num_frames=3, **kwargs)
+    assert len(record["actions"]) == res.episodes[0]["num_chunks"] == HORIZON // H
+    for mine, theirs in zip(record["actions"], chunks):
+        torch.testing.assert_close(mine, theirs, rtol=0, atol=0)
+    assert record["success_once"] == res.episodes[0]["success_once"]
+    frames = record["frames"]
+    assert frames.dtype == torch.uint8 and frames.shape == (HORIZON // H + 1, 128, 128, 3)
+    assert (frames[-1].float() - frames[0].float()).abs().mean() > 0.5  # the arm moved
+    assert record["shown"] == [0, 1, 2]
+    import matplotlib.image
+
+    picture = matplotlib.image.imread(record["path"])
+    assert picture.shape[1] > picture.shape[0] > 100  # a row of frames
+    with pytest.raises(ValueError, match="num_frames"):
+        record_episode_frames(actor, ENV_ID, num_frames=0, **kwargs)

@@ -50,6 +50,7 @@ __all__ = [
     "evaluate_policy",
     "make_policy_env",
     "paired_comparison",
+    "record_episode_frames",
     "scene_config",
     "wilson_interval",
 ]
@@ -697,6 +698,104 @@ def _run(
 
 
 # --------------------------------------------------------------------------------------------- #
+# pictures of an episode
+# --------------------------------------------------------------------------------------------- #
+def record_episode_frames(
+    policy: Any,
+    env_id: str,
+    path: str | Path | None = None,
+    *,
+    scenes: str | int | Mapping | SceneConfig | None = "random",
+    seed: int = 0,
+    num_frames: int = 8,
+    exploration_type: ExplorationType | str = ExplorationType.RANDOM,
+    camera: str | None = None,
+    title: str = "",
+    max_chunk_steps: int = 1000,
+    **env_kwargs: Any,
+) -> dict:
+    """Runs one episode with a camera and saves ``num_frames`` of its frames side by side as a PNG.
+
+    The episode is :func:`evaluate_policy`'s first one with the same ``seed``, scenes, exploration
+    type, env options and a single env (``num_envs=1``): the env is built by
+    :func:`make_policy_env` with ``from_pixels=True`` (the policy still reads the flat state), and
+    seeded, and the policy's latents drawn, the same way. Each frame is the camera image at the end
+    of a chunk (the first: after the reset), marked where the task reports success.
+
+    Returns ``{"frames": uint8 [T + 1, H, W, 3], "success": [T + 1] bools, "actions": the T
+    normalized chunks, "success_once", "success_at_end", "shown": the frame indices in the
+    picture, "path"}``.
+    """
+    if isinstance(num_frames, bool) or int(num_frames) != num_frames or num_frames < 1:
+        raise ValueError(f"num_frames must be a positive integer, got {num_frames!r}.")
+    env = make_policy_env(policy, env_id, num_envs=1, scenes=scenes, parallel=False, from_pixels=True,
+                          camera=camera, **env_kwargs)
+    was_training = getattr(policy, "training", None)
+    if isinstance(policy, torch.nn.Module):
+        policy.eval()
+    frames, success, actions = [], [], []
+    try:
+        with torch.random.fork_rng(), torch.no_grad(), set_exploration_type(_exploration(exploration_type)):
+            torch.manual_seed(int(seed))
+            env.set_seed(int(seed))
+            td = env.reset()
+            frames.append(td["pixels"].reshape(td["pixels"].shape[-3:]).clone())
+            success.append(bool(td["success"].any()))
+            once = at_end = None
+            for _ in range(int(max_chunk_steps)):
+                td = policy(td)
+                actions.append(td["action"].reshape(td["action"].shape[-2:]).clone())
+                td, root = env.step_and_maybe_reset(td)
+                nxt = td["next"]
+                frames.append(nxt["pixels"].reshape(nxt["pixels"].shape[-3:]).clone())
+                success.append(bool(nxt["success"].any()))
+                if bool(nxt["done"].any()):
+                    once = bool(nxt.get("success_once", torch.tensor(any(success))).any())
+                    at_end = bool(nxt.get("success_at_end", nxt["success"]).any())
+                    break
+                td = root
+            else:
+                raise RuntimeError(f"record_episode_frames: no episode end after {max_chunk_steps} chunks.")
+    finally:
+        if isinstance(policy, torch.nn.Module) and was_training:
+            policy.train()
+        env.close()
+    count = len(frames)
+    shown = sorted({round(i * (count - 1) / max(int(num_frames) - 1, 1)) for i in range(min(int(num_frames), count))})
+    out = {"frames": torch.stack(frames), "success": success, "actions": actions, "success_once": once,
+           "success_at_end": at_end, "shown": shown, "path": None}
+    if path is not None:
+        out["path"] = str(_plot_frames(out, Path(path), title or env_id))
+    return out
+
+
+def _plot_frames(record: dict, path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = record["shown"]
+    fig, axes = plt.subplots(1, len(shown), figsize=(2.0 * len(shown), 2.5), squeeze=False)
+    for ax, i in zip(axes[0], shown):
+        ax.imshow(record["frames"][i].cpu().numpy())
+        ok = record["success"][i]
+        ax.set_title("reset" if i == 0 else f"chunk {i}" + (" (success)" if ok else ""), fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for spine in ax.spines.values():
+            spine.set_color("tab:green" if ok else "0.6")
+            spine.set_linewidth(3 if ok else 1)
+    fig.suptitle(f"{title}: success_once={record['success_once']}, success_at_end={record['success_at_end']}",
+                 fontsize=9)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------------------------- #
 # CLI
 # --------------------------------------------------------------------------------------------- #
 def _parser() -> argparse.ArgumentParser:
@@ -731,6 +830,9 @@ def _parser() -> argparse.ArgumentParser:
                         "--no-clip-actions: only the simulator's action bounds, ~ +-4.6 normalized, "
                         "how the results in docs/experiments.md before 2026-12-16 were measured)")
     p.add_argument("--json", default=None, metavar="PATH", help="write the result as json")
+    p.add_argument("--frames", default=None, metavar="PNG",
+                   help="also save frames of the first episode (with one env: the evaluation's own) as a PNG")
+    p.add_argument("--num-frames", type=int, default=8, help="frames in the --frames picture (default 8)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -747,11 +849,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.num_envs < 1:
         parser.error(f"--num-envs must be >= 1, got {args.num_envs}")
+    if args.num_frames < 1:
+        parser.error(f"--num-frames must be >= 1, got {args.num_frames}")
     try:
         actor = FlowMatchingActor.load_checkpoint(path)
     except Exception as err:  # noqa: BLE001  (unreadable / foreign file: one clear message)
         parser.error(f"--checkpoint: cannot load {path} as a FlowMatchingActor checkpoint: {err}")
     extra = dict(getattr(actor, "checkpoint_extra", {}) or {})
+    if args.frames and extra.get("obs_mode", "state") != "state":
+        parser.error(f"--frames records beside the flat state; {path} reads obs_mode={extra['obs_mode']!r}")
     env_id = args.env_id or extra.get("env_id")
     if env_id is None:
         parser.error(f"{path} has no env_id in its extra metadata: pass --env-id")
@@ -796,6 +902,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             "checkpoint_fingerprint": weights_fingerprint(actor.state_dict()), "provenance": provenance(),
         }, indent=2))
         print(f"wrote {args.json}")
+    if args.frames:
+        record = record_episode_frames(
+            actor, env_id, args.frames, scenes=scenes, seed=args.seed, num_frames=args.num_frames,
+            exploration_type="deterministic" if args.deterministic else "random",
+            control_mode=control_mode, max_episode_steps=horizon, sim_backend=extra.get("sim_backend", "cpu"),
+            clip_actions=(-1.0, 1.0) if args.clip_actions else None,
+            title=f"{path.name}, {env_id}, first episode",
+        )
+        print(f"wrote {record['path']} ({len(record['shown'])} of {len(record['frames'])} frames)")
     return 0
 
 
