@@ -383,15 +383,114 @@ def test_in_flight_only_keeps_a_mirrored_pair_together_across_an_update(version_
 
 
 def test_mirrored_singletons_and_missing_key():
-    sampler = SuccessRatioSampler(num_trajectories=3, success_fraction=1.0, mirrored=True)
+    sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=1.0, mirrored=True)
     rb = make_rb(sampler)
-    rb.extend(chunks([(0, 1, True), (1, 1, True), (2, 1, True)], pair=[0, 1, 1]))
-    assert sorted(traj_summary(rb.sample())) == [0, 1, 2]
-    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0, mirrored=True)
+    rb.extend(chunks([(0, 1, True), (1, 1, True), (2, 1, True), (3, 1, True)], pair=[0, 1, 1, 2]))
+    assert sorted(traj_summary(rb.sample())) == [0, 1, 2, 3]
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, mirrored=True)
     rb = make_rb(sampler)
-    rb.extend(chunks([(0, 1, True)]))
+    rb.extend(chunks([(0, 1, True), (1, 1, True)]))
     with pytest.raises(KeyError, match="mirror_pair_id"):
         rb.sample()
+    with pytest.raises(ValueError, match="num_trajectories=5 is odd"):
+        SuccessRatioSampler(num_trajectories=6 - 1, success_fraction=1.0, mirrored=True)
+
+
+def test_a_pair_fills_omega_when_the_greedy_pick_ends_one_short():
+    # successes: pairs (0, 1) and (2, 3), then a newer single 4; the newest-first pick takes 4 and
+    # one pair (3 of 4) and the other pair no longer fits: the single makes way for it
+    sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=1.0, mirrored=True)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 1, True), (1, 1, True), (2, 1, True), (3, 1, True), (4, 1, True)],
+                     pair=[10, 10, 11, 11, 12]))
+    assert rb.can_sample()
+    assert sorted(traj_summary(rb.sample())) == [0, 1, 2, 3]
+    # ten successful pairs and a failed single, |Omega| = 10 with room for 2 failures
+    sampler = SuccessRatioSampler(num_trajectories=10, success_fraction=0.8, mirrored=True)
+    rb = make_rb(sampler)
+    trajs = [(t, 1, True) for t in range(20)] + [(20, 1, False)]
+    rb.extend(chunks(trajs, pair=[t // 2 for t in range(20)] + [99]))
+    omega = traj_summary(rb.sample())
+    assert len(omega) == 10 and 20 not in omega  # five whole pairs
+
+
+def test_a_broken_member_takes_its_partner_with_it():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, mirrored=True)
+    rb = make_rb(sampler, size=3)
+    for tid in (0, 1, 0):  # slots 0, 1, 2: trajectory 0 around its partner 1 (pair 7)
+        rb.extend(chunks([(tid, 1, None)], pair=[7]))
+    assert sampler.omega_status(rb.storage)["num_incomplete"] == 2
+    rb.extend(chunks([(1, 1, True)], pair=[7]))  # slot 0: 1 ends whole, 0 loses its first chunk
+    status = sampler.omega_status(rb.storage)
+    # 0 is broken, and 1 goes with it instead of standing alone as a split pair
+    assert status["num_dropped_broken"] == 2 and status["num_successes"] == 0
+
+
+def test_a_running_trajectory_overwritten_whole_is_broken():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler, size=4)
+    scan = lambda: sampler.omega_status(rb.storage)  # noqa: E731  (a full scan after each write)
+    rb.extend(chunks([(0, 2, None)]))  # slots 0, 1
+    scan()
+    rb.extend(chunks([(1, 2, None)]))  # slots 2, 3
+    scan()
+    rb.extend(chunks([(2, 2, None)]))  # slots 0, 1: every chunk of trajectory 0 is gone
+    assert scan()["num_dropped_broken"] == 1
+    rb.extend(chunks([(0, 1, True)]))  # slot 2: its tail ends, not a whole trajectory (and 1 loses its start)
+    with pytest.raises(OmegaNotReady):
+        rb.sample()
+    assert scan()["num_dropped_broken"] == 2
+
+
+def test_an_overwrite_no_scan_saw_warns():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler, size=6)
+    rb.extend(chunks([(0, 4, None), (1, 2, None)]))
+    with pytest.warns(UserWarning, match="no can_sample / sample had seen"):
+        rb.extend(chunks([(2, 2, None)]))
+
+
+def test_collector_batches_must_be_flattened_before_extend():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler)
+    data = chunks([(0, 3, True), (1, 3, True)]).reshape(2, 3)  # [envs, T], not reshaped
+    rb.extend(data)
+    with pytest.raises(ValueError, match=r"extend the buffer with data.reshape\(-1\)"):
+        rb.sample()
+    assert sampler.state_dict()["num_consumed"] == 0  # refused before anything was consumed
+
+
+def test_a_reused_trajectory_id_is_refused():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, False)]))
+    rb.extend(chunks([(0, 3, True)]))  # another episode under the same id
+    with pytest.raises(ValueError, match="trajectory id 0 has chunks stored after its done chunk"):
+        rb.can_sample()
+
+
+def test_prefetching_buffer_draws_omega_only_when_asked():
+    # a prefetched Omega would be drawn before the update it should follow
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, max_staleness=0)
+    rb = ReplayBuffer(storage=LazyTensorStorage(100), sampler=sampler, batch_size=2, prefetch=1)
+    rb.extend(chunks([(t, 1, True) for t in range(4)]))
+    assert sorted(traj_summary(rb.sample())) == [2, 3]
+    sampler.update_policy_version()
+    rb.extend(chunks([(4, 1, True), (5, 1, True)]))
+    assert sorted(traj_summary(rb.sample())) == [4, 5]  # the current policy's, not 0 and 1
+
+
+def test_discard_stored_with_versions_from_the_data():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0, max_staleness=1,
+                                  version_key="policy_version")
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 1, True), (1, 1, None)], version=[0, 0]))
+    assert sampler.discard_stored() == 0  # the version is the collector's: it stays
+    rb.extend(chunks([(1, 1, True)], version=[0]))  # started before the call: dropped
+    assert not rb.can_sample()
+    sampler.update_policy_version(1)
+    rb.extend(chunks([(2, 2, True)], version=[0]))  # ran across one update: kept as usual
+    assert sorted(traj_summary(rb.sample())) == [2]
 
 
 def test_success_only_feedback():
@@ -493,6 +592,11 @@ def test_state_dict_round_trip(tmp_path):
         SuccessRatioSampler(num_trajectories=3, success_fraction=1.0).load_state_dict(
             sampler.state_dict()
         )
+    for other in (dict(max_staleness=0), dict(in_flight_only=True), dict(success_fraction=0.9)):
+        name = next(iter(other))
+        with pytest.raises(ValueError, match=name):
+            SuccessRatioSampler(num_trajectories=2, **{"success_fraction": 1.0, **other}).load_state_dict(
+                sampler.state_dict())
 
 
 def test_empty_buffer():

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Literal
@@ -156,6 +157,11 @@ class SuccessRatioSampler(Sampler):
         1
     """
 
+    # Omega depends on the policy version and the data at the moment it is drawn: a replay buffer
+    # built with prefetch=N must not draw the next one ahead, before the update it follows
+    # (TorchRL's prefetch queue is bounded by this count).
+    _remaining_batches = 0
+
     def __init__(
         self,
         num_trajectories: int = 10,
@@ -217,6 +223,11 @@ class SuccessRatioSampler(Sampler):
                 "max_episodes_without_fill must be an int >= 1 or None, got "
                 f"{max_episodes_without_fill!r}."
             )
+        if mirrored and num_trajectories % 2:
+            raise ValueError(
+                f"SuccessRatioSampler(mirrored=True) takes whole pairs: num_trajectories={num_trajectories} "
+                "is odd, so Omega could only fill with a pair split by a reset. Use an even num_trajectories."
+            )
         self.num_trajectories = num_trajectories
         self.success_fraction = float(success_fraction)
         self.num_successes_target = n_s
@@ -257,8 +268,15 @@ class SuccessRatioSampler(Sampler):
         jumps past ``max_staleness``, so those trajectories -- and episodes still running, whose
         first chunks are already stored -- are dropped as stale; trajectories that start after
         the call are eligible as usual. Returns the new policy version. Needs a bounded
-        ``max_staleness`` (with ``None`` nothing is ever stale).
+        ``max_staleness`` (with ``None`` nothing is ever stale). With ``version_key`` (versions
+        read from the data) the version stays and every trajectory with a chunk written before
+        the call is dropped instead.
         """
+        if self.version_key is not None:
+            # versions come from the data (the collector's counter): jumping the sampler's version
+            # would leave it ahead of every later chunk; drop by write order instead
+            self._discard_before = self._write_count
+            return self._policy_version
         if self.max_staleness is None:
             raise ValueError(
                 "SuccessRatioSampler.discard_stored needs a bounded max_staleness (it drops the "
@@ -288,6 +306,18 @@ class SuccessRatioSampler(Sampler):
             return
         self._grow(int(index.max()) + 1)
         n = index.numel()
+        if not self._warned_unscanned and bool(
+            (self._live[index] & (self._stamp[index] >= self._checked_write_count)).any()
+        ):
+            # chunks overwritten before any scan saw them: a trajectory that lost its first
+            # chunks this way can't be told from a whole one
+            self._warned_unscanned = True
+            warnings.warn(
+                "SuccessRatioSampler: the storage overwrote chunks that no can_sample / sample had "
+                "seen yet; a trajectory cut this way may be returned without its first chunks. "
+                "Check the buffer after every extend, or give the storage more room.",
+                stacklevel=2,
+            )
         self._stamp[index] = torch.arange(self._write_count, self._write_count + n)
         self._version[index] = self._policy_version
         self._live[index] = True
@@ -330,6 +360,12 @@ class SuccessRatioSampler(Sampler):
                     f"Stored keys: {sorted(map(str, data.keys(True, True)))}."
                 )
             value = value[sl].reshape(n, -1).cpu()
+            if key == self.traj_key and value.shape[1] != 1:
+                raise ValueError(
+                    f"SuccessRatioSampler: each stored element must be one chunk, but {key!r} has "
+                    f"{value.shape[1]} entries per element (storage of shape {tuple(value.shape)}): "
+                    "extend the buffer with data.reshape(-1)."
+                )
             if key in (self.done_key, self.success_key):
                 value = value.bool().any(-1)
             else:
@@ -376,6 +412,16 @@ class SuccessRatioSampler(Sampler):
         )
         ends = counts.cumsum(0)
         starts = ends - counts
+        early_done = cols[self.done_key][live].clone()
+        early_done[ends - 1] = False
+        if early_done.any():
+            tid = int(traj[early_done][0])
+            raise ValueError(
+                f"SuccessRatioSampler: trajectory id {tid} has chunks stored after its done chunk: "
+                "two episodes share an id (two collectors without a shared trajectory-id pool, or "
+                "data from another run extended into this buffer?). Each episode needs its own "
+                f"{self.traj_key!r}."
+            )
         last_slot = live[ends - 1]
         done = cols[self.done_key][last_slot]
         success = cols[self.success_key][last_slot]
@@ -407,12 +453,21 @@ class SuccessRatioSampler(Sampler):
             if self.mirrored and self.in_flight_only
             else set()
         )
+        present = set(tids)
+        for tid in list(self._first_stamp):
+            if tid not in present and tid not in self._seen_complete and tid not in self._broken_ids:
+                # a running trajectory whose every stored chunk was overwritten: what it goes on
+                # with is not a whole trajectory either
+                self._broken_ids.add(tid)
+                self._num_dropped_broken += 1
         keep_first, seen, incomplete_pairs, groups = {}, set(), set(), {}
         for j, tid in enumerate(tids):
             slots = live[starts[j] : ends[j]]
             if tid in self._broken_ids:
                 # more chunks of a trajectory already dropped as broken: dropped too
                 self._live[slots] = False
+                if self.mirrored:
+                    self._broken_pairs.add(pair[j])
                 if done[j]:
                     self._broken_ids.discard(tid)  # it ended: nothing more of it will come
                 continue
@@ -422,6 +477,8 @@ class SuccessRatioSampler(Sampler):
                 # neither is what it goes on with (remembered until it ends)
                 self._live[slots] = False
                 self._num_dropped_broken += 1
+                if self.mirrored:
+                    self._broken_pairs.add(pair[j])  # its partner goes too: pairs stay whole
                 if not done[j]:
                     self._broken_ids.add(tid)
                 continue
@@ -436,6 +493,8 @@ class SuccessRatioSampler(Sampler):
             if (
                 self.max_staleness is not None
                 and self._policy_version - min_version[j] > self.max_staleness
+            ) or (
+                self._discard_before is not None and keep_first[tid] < self._discard_before
             ) or (
                 self.in_flight_only
                 and end_version[j] < self._policy_version
@@ -455,6 +514,17 @@ class SuccessRatioSampler(Sampler):
                 "versions": (min_version[j], end_version[j]),
             }
             groups.setdefault(pair[j] if self.mirrored else tid, []).append(traj_info)
+        if self.mirrored and self._broken_pairs:
+            # the finished partners of broken members: dropped (a pair is never split)
+            for key in [k for k in groups if k in self._broken_pairs]:
+                for t in groups.pop(key):
+                    self._live[t["slots"]] = False
+                    self._num_dropped_broken += 1
+                    seen.discard(t["tid"])
+                    keep_first.pop(t["tid"], None)
+                    status["successes" if t["success"] else "failures"].remove(t["tid"])
+                if key not in incomplete_pairs:
+                    self._broken_pairs.discard(key)
         self._first_stamp = keep_first
         self._seen_complete = seen
         self._last_counts = (len(status["successes"]), len(status["failures"]), status["incomplete"])
@@ -479,6 +549,21 @@ class SuccessRatioSampler(Sampler):
             if all(t["success"] for t in g) and size + len(g) <= n:
                 chosen.append(g)
                 size += len(g)
+        if size == n - 1:
+            # one short because the next group that fits is a pair: swap the oldest chosen single
+            # trajectory (a success if there is one) for the most recent pair that then fits
+            singles = sorted((g for g in chosen if len(g) == 1),
+                             key=lambda g: (not g[0]["success"], g[0]["last"]))
+            if singles:
+                out = singles[0]
+                out_f = 0 if out[0]["success"] else 1
+                taken = {id(g) for g in chosen}
+                for g in groups:
+                    gf = sum(not t["success"] for t in g)
+                    if len(g) == 2 and id(g) not in taken and fails - out_f + gf <= n_f_max:
+                        chosen = [c for c in chosen if c is not out] + [g]
+                        size, fails = n, fails - out_f + gf
+                        break
         if size != n:
             return None
         trajs = [t for g in chosen for t in g]
@@ -731,6 +816,9 @@ class SuccessRatioSampler(Sampler):
         self._first_stamp: dict[int, int] = {}
         self._seen_complete: set[int] = set()
         self._broken_ids: set[int] = set()  # dropped as broken and still running
+        self._broken_pairs: set[int] = set()  # mirrored pairs with a broken member (partner waits)
+        self._discard_before: int | None = None  # discard_stored with version_key: write count
+        self._warned_unscanned = False
         self._episodes_since_fill = 0
         self._num_consumed = 0
         self._last_omega = None
@@ -764,11 +852,14 @@ class SuccessRatioSampler(Sampler):
             ),
             seen_complete=torch.as_tensor(sorted(self._seen_complete), dtype=torch.long),
             broken_ids=torch.as_tensor(sorted(self._broken_ids), dtype=torch.long),
+            broken_pairs=torch.as_tensor(sorted(self._broken_pairs), dtype=torch.long),
+            discard_before=-(2**62) if self._discard_before is None else self._discard_before,
         )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        for name in ("num_trajectories", "feedback", "mirrored"):
-            if name in state_dict and _plain(state_dict[name]) != getattr(self, name):
+        mine = {"max_staleness": -1 if self.max_staleness is None else self.max_staleness}
+        for name in ("num_trajectories", "success_fraction", "feedback", "max_staleness", "in_flight_only", "mirrored"):
+            if name in state_dict and _plain(state_dict[name]) != mine.get(name, getattr(self, name)):
                 raise ValueError(
                     f"SuccessRatioSampler.load_state_dict: {name}={_plain(state_dict[name])!r} in "
                     f"the state dict, {getattr(self, name)!r} in this sampler."
@@ -788,6 +879,11 @@ class SuccessRatioSampler(Sampler):
         self._seen_complete = set(torch.as_tensor(state_dict["seen_complete"]).tolist())
         broken = state_dict.get("broken_ids")  # absent in state dicts saved before it existed
         self._broken_ids = set() if broken is None else set(torch.as_tensor(broken).tolist())
+        pairs = state_dict.get("broken_pairs")
+        self._broken_pairs = set() if pairs is None else set(torch.as_tensor(pairs).tolist())
+        before = int(_plain(state_dict.get("discard_before", -(2**62))))
+        self._discard_before = None if before == -(2**62) else before
+        self._last_omega, self._last_counts = None, (0, 0, 0)  # logging: as of the next scan
         self._pending = None
         self._checked_write_count = 0  # finished trajectories already counted are in seen_complete
 
