@@ -490,3 +490,16 @@ def test_recorded_frames_are_the_evaluations_first_episode(tmp_path):
     assert picture.shape[1] > picture.shape[0] > 100  # a row of frames
     with pytest.raises(ValueError, match="num_frames"):
         record_episode_frames(actor, ENV_ID, num_frames=0, **kwargs)
+
+
+def test_long_episodes_are_counted_and_an_endless_one_raises():
+    # 150 one-step chunks per episode: past the old total limit of 100 policy calls per episode
+    from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
+
+    env = ToyChunkEnv(batch_size=[1], chunk_size=1, max_chunks=150)
+    policy = ToyChunkPolicy(env.observation_spec["observation"].shape[-1], 1, env.action_spec.shape[-1])
+    res = evaluate_policy(policy, env, num_episodes=3, progress=False, success_once_key="none",
+                          success_at_end_key="none")
+    assert [e["num_chunks"] for e in res.episodes] == [150, 150, 150]  # the toy policy never succeeds
+    with pytest.raises(RuntimeError, match="without ending"):
+        evaluate_policy(policy, env, num_episodes=1, progress=False, max_episode_chunks=20)

@@ -90,6 +90,9 @@ def test_cache_key_tracks_training_sections_only(dirs):
         ({"eval": {"final_scenes": ["fixed", "moon"]}}, "eval scenes"),
         ({"logger": {"backend": "paper"}}, "logger.backend"),
         ({"train": {"stepz": 3}}, "invalid SFT config"),
+        ({"eval": {"seed": None}}, "eval.seed"),
+        ({"eval": {"fixed_scene_seed": -1}}, "eval scenes 'fixed'"),
+        ({"eval": {"final_scenes": ["pool"], "num_scenes": 0}}, "eval scenes 'pool'"),
     ],
 )
 def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):
@@ -104,6 +107,19 @@ def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):
         sft.train_sft(cfg)
     with pytest.raises(ValueError, match=match):
         sft.load_or_train_sft(cfg)
+
+
+def test_a_failing_final_evaluation_keeps_the_trained_policy(dirs, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("evaluation broke")
+
+    monkeypatch.setattr(sft, "_evaluate", broken)
+    cfg = _tiny(dirs, "evalfails", train={"steps": 5}, eval={"every": 0})
+    with pytest.raises(RuntimeError, match="evaluation broke"):
+        sft.train_sft(cfg)
+    saved = FlowMatchingActor.load_checkpoint(dirs["runs"] / "evalfails" / "actor.pt")
+    assert saved.checkpoint_extra["train_steps"] == 5 and saved.checkpoint_extra["eval"] == {}
+    assert sft.cache_path(sft.make_config(cfg)).is_file()  # the next call loads it instead of training
 
 
 # ----------------------------------------------------------------------------- end to end

@@ -509,6 +509,7 @@ def evaluate_policy(
     success_at_end_key: NestedKey = "success_at_end",
     success_key: NestedKey = "success",
     max_chunk_steps: int | None = None,
+    max_episode_chunks: int = 10_000,
     **env_kwargs: Any,
 ) -> EvalResult:
     """Runs ``policy`` for exactly ``num_episodes`` episodes and reports its success rates.
@@ -551,8 +552,10 @@ def evaluate_policy(
             ``ignore_terminations=True``). When the env lacks them they are computed from
             ``success_key`` at chunk boundaries (any / last), which can miss a success reached
             and lost inside a chunk.
-        max_chunk_steps: safety limit on policy calls (default ``100 * num_episodes``: an env
-            without a time limit raises instead of running forever).
+        max_chunk_steps: a limit on policy calls in all (default: none). An env without a time
+            limit raises anyway: no episode may run past ``max_episode_chunks``.
+        max_episode_chunks: the longest episode, in chunks, before it is taken for an env without
+            a time limit (default ``10_000``).
         **env_kwargs: options for :func:`make_policy_env` or the factory.
 
     Returns:
@@ -595,7 +598,7 @@ def evaluate_policy(
             "env_or_factory must be a TorchRL env, a callable returning one, or an env id, got "
             f"{type(env_or_factory).__name__}."
         )
-    max_chunk_steps = 100 * num_episodes if max_chunk_steps is None else int(max_chunk_steps)
+    max_chunk_steps = None if max_chunk_steps is None else int(max_chunk_steps)
 
     was_training = getattr(policy, "training", None)
     rng_devices = []  # the policy's latent draws use its device's RNG: fork (and restore) that one too
@@ -611,7 +614,7 @@ def evaluate_policy(
             episodes, chunk_steps = _run(
                 policy, env, num_episodes, progress=progress, label=label,
                 keys=(success_once_key, success_at_end_key, success_key),
-                max_chunk_steps=max_chunk_steps,
+                max_chunk_steps=max_chunk_steps, max_episode_chunks=int(max_episode_chunks),
             )
     finally:
         if isinstance(policy, torch.nn.Module) and was_training:
@@ -631,7 +634,8 @@ def evaluate_policy(
 
 
 def _run(
-    policy, env: EnvBase, num_episodes: int, *, progress: bool, label: str, keys, max_chunk_steps
+    policy, env: EnvBase, num_episodes: int, *, progress: bool, label: str, keys, max_chunk_steps,
+    max_episode_chunks: int = 10_000,
 ) -> tuple[list[dict], int]:
     from tqdm.auto import tqdm
 
@@ -649,10 +653,16 @@ def _run(
     try:
         td = env.reset()
         while len(records) < num_episodes:
-            if steps >= max_chunk_steps:
+            if max_chunk_steps is not None and steps >= max_chunk_steps:
                 raise RuntimeError(
                     f"evaluate_policy: {len(records)}/{num_episodes} episodes finished after "
-                    f"{steps} policy calls; does the env have a time limit (max_episode_steps)?"
+                    f"{steps} policy calls (max_chunk_steps={max_chunk_steps})."
+                )
+            if int(num_chunks.max()) >= max_episode_chunks:
+                raise RuntimeError(
+                    f"evaluate_policy: an episode has run {int(num_chunks.max())} chunks without "
+                    f"ending ({len(records)}/{num_episodes} episodes finished); does the env have a "
+                    "time limit (max_episode_steps)? (max_episode_chunks sets this limit)"
                 )
             td = policy(td)
             td, root = env.step_and_maybe_reset(td)

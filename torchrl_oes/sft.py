@@ -167,6 +167,14 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
         raise ValueError(
             f"eval.exploration must be 'random' or 'deterministic', got {ev.exploration!r}."
         )
+    _positive_int(ev.seed, "eval.seed", minimum=0)
+    used = {ev.scenes} if ev.every else set()
+    used |= set(ev.final_scenes) if ev.final_episodes else set()
+    for name in sorted(used):
+        try:  # the scene settings the evaluations will use, built now rather than after training
+            _scenes(cfg, name)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"eval scenes {name!r}: {err}") from None
     backend = "none" if cfg.logger.backend is None else str(cfg.logger.backend)
     if backend not in _LOGGERS:
         raise ValueError(f"logger.backend must be one of {list(_LOGGERS)}, got {backend!r}.")
@@ -525,6 +533,13 @@ def train_sft(
     timings["time/train_s"] = train_time
     timings["time/train_steps_per_s"] = steps / train_time if train_time > 0 else float("nan")
 
+    # ---- the trained policy on disk (and in the cache) before the final evaluation: a failing
+    # evaluation does not lose the training; saved again below with its results
+    extra = _checkpoint_extra(cfg, horizon, steps, last_loss, demos, lengths, {}, history, timings)
+    ckpt = run_dir / "actor.pt"
+    _atomic_save(actor, ckpt, extra)
+    _atomic_save(actor, cache_path(cfg), extra)
+
     # ---- final evaluation
     results: dict = {}
     t0 = time.perf_counter()
@@ -543,8 +558,23 @@ def train_sft(
     timings["time/total_s"] = time.perf_counter() - t_start
     log(timings, steps)
 
-    # ---- checkpoint
-    extra = {
+    # ---- checkpoint, with the final evaluation
+    extra = _checkpoint_extra(cfg, horizon, steps, last_loss, demos, lengths, results, history, timings)
+    _atomic_save(actor, ckpt, extra)
+    _atomic_save(actor, cache_path(cfg), extra)
+    actor.checkpoint_extra = extra  # as load_checkpoint sets it: callers see the same metadata either way
+    if logger is not None and hasattr(logger, "log_hparams"):
+        try:
+            logger.log_hparams(cfg)
+        except Exception:  # noqa: BLE001  (some backends reject nested hparams; not fatal)
+            pass
+    return actor, ckpt, results
+
+
+def _checkpoint_extra(cfg, horizon, steps, last_loss, demos, lengths, results, history, timings) -> dict:
+    """The SFT checkpoint's ``extra``: what the policy is for, how it was trained, its evaluation."""
+    env_cfg = cfg.env
+    return {
         "env_id": env_cfg.env_id,
         "control_mode": env_cfg.control_mode,
         "obs_mode": env_cfg.obs_mode,
@@ -568,16 +598,6 @@ def train_sft(
         "timings": dict(timings),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
     }
-    ckpt = run_dir / "actor.pt"
-    _atomic_save(actor, ckpt, extra)
-    _atomic_save(actor, cache_path(cfg), extra)
-    actor.checkpoint_extra = extra  # as load_checkpoint sets it: callers see the same metadata either way
-    if logger is not None and hasattr(logger, "log_hparams"):
-        try:
-            logger.log_hparams(cfg)
-        except Exception:  # noqa: BLE001  (some backends reject nested hparams; not fatal)
-            pass
-    return actor, ckpt, results
 
 
 def inherited_extra(actor) -> dict:
