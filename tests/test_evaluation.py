@@ -503,3 +503,15 @@ def test_long_episodes_are_counted_and_an_endless_one_raises():
     assert [e["num_chunks"] for e in res.episodes] == [150, 150, 150]  # the toy policy never succeeds
     with pytest.raises(RuntimeError, match="without ending"):
         evaluate_policy(policy, env, num_episodes=1, progress=False, max_episode_chunks=20)
+
+
+def test_cli_pool_default_is_the_pool_the_checkpoint_was_adapted_on(tmp_path):
+    ckpt = tmp_path / "actor.pt"
+    _actor().save_checkpoint(ckpt, extra={
+        "env_id": ENV_ID, "control_mode": CM, "chunk_size": H, "max_episode_steps": HORIZON,
+        "train_scenes": {"mode": "pool", "seed": 1000, "num_scenes": 50, "order": "random"},
+    })
+    out = tmp_path / "res.json"
+    assert main(["--checkpoint", str(ckpt), "--episodes", "2", "--scenes", "pool", "--no-progress",
+                 "--json", str(out)]) == 0
+    assert [e["scene_seed"] for e in json.loads(out.read_text())["episodes"]] == [1000, 1001]

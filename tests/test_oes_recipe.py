@@ -166,6 +166,9 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     # the SFT metadata travels on whether the baseline was trained here (first use of the module's
     # cache) or loaded: the adapted checkpoint can be evaluated on its own
     assert ckpt["extra"]["env_id"] == "PushCube-v1" and ckpt["extra"]["chunk_size"] == cfg.sft.policy.chunk_size
+    # the scene it was adapted on: the evaluation CLI's default "fixed" scene for this checkpoint
+    assert ckpt["extra"]["train_scenes"] == {"mode": "fixed", "seed": cfg.env.scenes.seed}
+    assert ckpt["extra"]["eval_fixed_scene_seed"] == cfg.env.scenes.seed
     # every Omega is judged on episodes of the policy that filled it, never on left-overs alone
     assert all(r["judged_episodes"] >= 1 for r in summary["train_stats"])
     first = summary["train_stats"][0]

@@ -177,6 +177,10 @@ def test_second_call_hits_cache(dirs, trained, monkeypatch):
     for p, q in zip(actor.state_dict().values(), again.state_dict().values()):
         assert torch.equal(p, q)
     assert res["fixed"].to_dict() == results["fixed"].to_dict()
+    # the "fixed" scene its users (and the checkpoints they derive) mean is the current config's
+    moved, _, _ = sft.load_or_train_sft(_tiny(dirs, "moved", eval={"fixed_scene_seed": 7}))
+    assert moved.checkpoint_extra["eval_fixed_scene_seed"] == 7
+    assert again.checkpoint_extra["eval_fixed_scene_seed"] == 1000
     # a training change is a miss
     with pytest.raises(AssertionError, match="cache miss"):
         sft.load_or_train_sft(_tiny(dirs, "third", train={"steps": 7}))

@@ -820,7 +820,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="fixed scene, a pool of scenes, or fresh random scenes (default random)")
     p.add_argument("--scene-seed", type=int, default=None,
                    help="seed of the fixed scene / first seed of the pool (default: the "
-                   "checkpoint's eval fixed scene, else 0)")
+                   "checkpoint's fixed scene, resp. the pool it was adapted on, else 0)")
     p.add_argument("--num-scenes", type=int, default=50, help="pool size (--scenes pool)")
     p.add_argument("--order", choices=["cycle", "random"], default="cycle", help="pool order")
     p.add_argument("--num-envs", type=int, default=1, help="envs in the batch (CPU: processes)")
@@ -880,6 +880,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     scene_seed = args.scene_seed
     if scene_seed is None and args.scenes == "fixed":
         scene_seed = extra.get("eval_fixed_scene_seed", 0)
+    if scene_seed is None and args.scenes == "pool":
+        trained_on = extra.get("train_scenes") or {}  # an Online-ES checkpoint adapted on a pool
+        scene_seed = int(trained_on["seed"]) if trained_on.get("mode") == "pool" else 0
     scenes = scene_config(args.scenes, scene_seed=scene_seed, num_scenes=args.num_scenes,
                           order=args.order)
     torch.set_num_threads(1)

@@ -921,6 +921,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             (``oes_actor.pt``; ``oes.actor_checkpoints``, ``oes.keep_best``)."""
             (actor if model is None else model).save_checkpoint(path, extra={
                 **inherited_extra(actor),
+                # the scenes it was adapted on (the evaluation CLI's default --scene-seed)
+                "train_scenes": dict(scenes),
+                **({"eval_fixed_scene_seed": int(scenes["seed"])} if scenes["mode"] == "fixed" else {}),
                 "oes_config": OmegaConf.to_container(cfg.oes, resolve=True),
                 "oes_updates": updates if num_updates is None else num_updates,
                 "sft_checkpoint": str(sft_path), **extra,

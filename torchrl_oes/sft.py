@@ -628,7 +628,8 @@ def load_or_train_sft(
 
     The cache is keyed by :func:`cache_key` (env, demos, policy and train sections). On a hit
     nothing is trained or evaluated: the returned evaluation is the one stored with the
-    checkpoint (from the run that produced it, whatever the current ``eval`` section says).
+    checkpoint (from the run that produced it, whatever the current ``eval`` section says); the
+    returned actor's ``checkpoint_extra["eval_fixed_scene_seed"]`` is the current config's.
     ``cache.use=false`` always trains.
 
     Returns:
@@ -644,6 +645,9 @@ def load_or_train_sft(
             warnings.warn(f"ignoring unreadable cached SFT checkpoint {path}: {err}", stacklevel=2)
         else:
             if actor.checkpoint_extra.get("cache_key") == cache_key(cfg):
+                # the entry may come from a run with another eval section: the scene the caller
+                # (and the checkpoints it derives) calls "fixed" is the current config's
+                actor.checkpoint_extra["eval_fixed_scene_seed"] = int(cfg.eval.fixed_scene_seed)
                 return actor, path, results
     return train_sft(cfg, run_dir=run_dir)
 
