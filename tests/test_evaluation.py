@@ -515,3 +515,32 @@ def test_cli_pool_default_is_the_pool_the_checkpoint_was_adapted_on(tmp_path):
     assert main(["--checkpoint", str(ckpt), "--episodes", "2", "--scenes", "pool", "--no-progress",
                  "--json", str(out)]) == 0
     assert [e["scene_seed"] for e in json.loads(out.read_text())["episodes"]] == [1000, 1001]
+
+
+def test_cli_refuses_an_output_folder_that_does_not_exist_before_evaluating(tmp_path, capsys):
+    ckpt = tmp_path / "actor.pt"
+    _actor().save_checkpoint(ckpt, extra={"env_id": ENV_ID, "control_mode": CM, "chunk_size": H,
+                                          "max_episode_steps": HORIZON})
+    for flag in ("--json", "--frames"):
+        with pytest.raises(SystemExit):
+            main(["--checkpoint", str(ckpt), "--episodes", "1", "--no-progress", flag, str(tmp_path / "no" / "x")])
+        assert "does not exist" in capsys.readouterr().err
+
+
+def test_make_policy_env_closes_what_it_built_when_scaling_fails(monkeypatch):
+    import torchrl_oes.envs as envs
+
+    from torchrl_oes import evaluation
+
+    built = []
+    make = envs.make_maniskill_env
+
+    def recording(*args, **kwargs):
+        built.append(make(*args, **kwargs))
+        return built[-1]
+
+    monkeypatch.setattr(envs, "make_maniskill_env", recording)  # make_policy_env imports it per call
+    wrong = make_flow_actor(35, 3, H, hidden=16, depth=1, num_steps=2)  # 3 actions, PushCube takes 4
+    with pytest.raises(ValueError):
+        evaluation.make_policy_env(wrong, ENV_ID, scenes="fixed", control_mode=CM, max_episode_steps=HORIZON)
+    assert len(built) == 1 and built[0].is_closed, "the env built before the failure was left open"

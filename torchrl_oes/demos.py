@@ -372,7 +372,12 @@ def _read_h5(h5_path: Path) -> dict[int, dict]:
             actions = np.asarray(g["actions"][:], dtype=np.float32)
             obs = np.asarray(g["obs"][:], dtype=np.float32)
             success = np.asarray(g["success"][:], dtype=bool) if "success" in g else np.zeros(T, bool)
-            assert actions.shape[0] == T and obs.shape[0] == T + 1, (actions.shape, obs.shape, T)
+            if actions.shape[0] != T or obs.shape[0] != T + 1:
+                raise ValueError(
+                    f"{h5_path}: episode {ep.get('episode_id', '?')} records {T} steps but has "
+                    f"{actions.shape[0]} actions and {obs.shape[0]} observations (expected {T} and "
+                    f"{T + 1}): the trajectory file is damaged or from another writer."
+                )
             out[int(ep["episode_seed"])] = dict(obs=obs, actions=actions, success=success)
     return out
 

@@ -455,12 +455,16 @@ def make_policy_env(
         ignore_terminations=ignore_terminations,
         **kwargs,
     )
-    env = add_action_scaling(env, actor)
-    if clip_actions is not None:
-        from torchrl.envs.transforms import ClipTransform
+    try:
+        env = add_action_scaling(env, actor)
+        if clip_actions is not None:
+            from torchrl.envs.transforms import ClipTransform
 
-        # outermost: its inverse runs first, on the policy's normalized chunk
-        env.append_transform(ClipTransform(in_keys_inv=["action"], low=low, high=high))
+            # outermost: its inverse runs first, on the policy's normalized chunk
+            env.append_transform(ClipTransform(in_keys_inv=["action"], low=low, high=high))
+    except BaseException:
+        env.close()  # e.g. an action size that does not match the actor: no workers left behind
+        raise
     return env
 
 
@@ -861,6 +865,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--num-envs must be >= 1, got {args.num_envs}")
     if args.num_frames < 1:
         parser.error(f"--num-frames must be >= 1, got {args.num_frames}")
+    for flag, out in (("--json", args.json), ("--frames", args.frames)):
+        if out and not Path(out).expanduser().resolve().parent.is_dir():
+            parser.error(f"{flag}: the folder of {out} does not exist (checked before the evaluation runs)")
     try:
         actor = FlowMatchingActor.load_checkpoint(path)
     except Exception as err:  # noqa: BLE001  (unreadable / foreign file: one clear message)

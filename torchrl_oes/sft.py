@@ -202,7 +202,13 @@ def cache_key(cfg: Mapping | DictConfig) -> str:
 
 
 def weights_fingerprint(state_dict: Mapping[str, torch.Tensor]) -> str:
-    """A short hash of a state dict's names and values (same weights = same fingerprint)."""
+    """A short hash of a state dict's names and values (same weights = same fingerprint).
+
+    Only names and raw bytes are hashed (kept so, since results cite these fingerprints): two
+    state dicts whose tensors differ only in shape or dtype with the same bytes would collide,
+    which cannot happen between checkpoints of one actor architecture. Dtypes numpy lacks
+    (bfloat16) are not supported.
+    """
     digest = hashlib.sha256()
     for key in sorted(state_dict):
         digest.update(key.encode())
