@@ -55,9 +55,10 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.data.replay_buffers import SamplerWithoutReplacement
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.objectives import ClipPPOLoss
     from torchrl_oes.rl import (
-        RunRecorder, budget_bar, clipped_policy_epochs, episode_returns, group_ids_for_rollout,
+        RunRecorder, budget_bar, clipped_policy_epochs, reseed_after_sft, episode_returns, group_ids_for_rollout,
         group_normalized_advantages,
         group_scene_config, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
         valid_steps,
@@ -74,6 +75,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     # ---- 1. models: the SFT flow policy (cached) and its SDE sampler (same weights); no critic
     actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+    reseed_after_sft(int(grpo.seed), sft_path)  # a baseline trained here just now reseeded torch
     policy = make_sde_actor(actor, cfg.sde).to(device)
 
     # ---- 2. envs: G consecutive episodes per scene (training), evaluation as Online-ES
@@ -100,7 +102,9 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         """``rounds`` synchronous rounds (every row runs one episode); chunks with advantages."""
         chunks, returns, groups, seeds, successes = [], [], [], [], []
         for r in range(rounds):
-            with torch.no_grad():
+            # RANDOM as a TorchRL collector would: a caller's DETERMINISTIC context would give
+            # every episode of a group the same chunks (all advantages 0)
+            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
                 data = env.rollout(max_chunks + 1, policy, break_when_any_done=False,
                                    break_when_all_done=True, auto_reset=True)
             valid = valid_steps(data)

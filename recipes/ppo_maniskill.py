@@ -52,7 +52,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
     from torchrl_oes.rl import (
-        RunRecorder, budget_bar, clipped_policy_epochs, make_critic, make_optimizer, make_sde_actor,
+        RunRecorder, budget_bar, clipped_policy_epochs, reseed_after_sft, make_critic, make_optimizer, make_sde_actor,
         make_train_env, scenes_from_cfg,
     )
     from torchrl_oes.sft import load_sft_baseline, validate_config
@@ -66,6 +66,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     # ---- 1. models: the SFT flow policy (cached), its SDE sampler (same weights), a critic
     actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+    reseed_after_sft(int(ppo.seed), sft_path)  # a baseline trained here just now reseeded torch
     policy = make_sde_actor(actor, cfg.sde).to(device)
     critic = make_critic(actor, hidden=int(ppo.critic_hidden), depth=int(ppo.critic_depth)).to(device)
 

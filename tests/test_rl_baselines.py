@@ -305,10 +305,20 @@ def test_default_configs_compose():
         ("grpo_maniskill", "grpo.group_size=1", "group_size must be >= 2"),
         ("grpo_maniskill", "grpo.group_size=3", "must divide"),
         ("grpo_maniskill", "eval.policy=both", "eval.policy must be"),
+        ("ppo_maniskill", "ppo.grad_clip=-1", "ppo.grad_clip must be null or > 0"),
+        ("grpo_maniskill", "grpo.grad_clip=0", "grpo.grad_clip must be null or > 0"),
+        ("ppo_maniskill", "sde.sigma=[0.1,0.1]", "one per denoising step"),
+        ("ppo_maniskill", "sde.sigma_min=0.6", "0 < min < max"),
+        ("ppo_maniskill", "sde.learn_sigma=true sde.sigma=0.6", "outside"),
+        ("ppo_maniskill", "ppo.loss_critic_type=l3", "loss_critic_type"),
+        ("ppo_maniskill", "ppo.critic_depth=0", "critic_depth"),
+        ("ppo_maniskill", "eval.every_chunks=-5", "every_chunks"),
+        ("ppo_maniskill", "ppo.max_chunks=0", "max_chunks"),
+        ("grpo_maniskill", "grpo.adv_eps=-1", "adv_eps"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, name, override, match):
-    cfg = _cfg(name, tmp_path, "env.num_envs=2", override)
+    cfg = _cfg(name, tmp_path, "env.num_envs=2", *override.split())
     run = getattr(_recipe(name), "run_ppo" if name.startswith("ppo") else "run_grpo")
     with pytest.raises(ValueError, match=match):
         run(cfg, run_dir=tmp_path / "run")
@@ -421,3 +431,22 @@ def test_compare_benchmark_smoke(caches, tmp_path):
     assert agg["ppo"]["chunks_used"] == [20] and agg["grpo"]["chunks_used"][0] >= 20
     assert "SFT-only" in result["table"] and Path(result["plot"]).is_file()
     assert (tmp_path / "results.json").is_file() and (tmp_path / "table.txt").is_file()
+
+
+def test_reseed_after_sft_leaves_the_rng_where_a_cache_hit_does(tmp_path):
+    # a cache miss trains the SFT in-process and reseeds torch; afterwards the training seed must
+    # count again, with the state a cache hit (seed, then the checkpoint's load) leaves
+    from torchrl_oes.rl import reseed_after_sft
+    from torchrl_oes.sft import load_sft_checkpoint
+
+    path = tmp_path / "actor.pt"
+    make_flow_actor(3, 2, 4, hidden=16, depth=1, num_steps=3).save_checkpoint(path, extra={})
+    torch.manual_seed(5)
+    load_sft_checkpoint(path)
+    hit = torch.randn(4)
+    torch.manual_seed(123)  # what an in-process SFT training leaves behind, whatever the seed
+    torch.randn(10)
+    reseed_after_sft(5, path)
+    assert torch.equal(torch.randn(4), hit)
+    reseed_after_sft(6, path)
+    assert not torch.equal(torch.randn(4), hit)

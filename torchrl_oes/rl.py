@@ -246,14 +246,59 @@ def validate_rl_common(cfg: DictConfig) -> None:
         raise ValueError(f"env.reward_mode must be one of {REWARD_MODES}, got {env.reward_mode!r}.")
     if env.scenes.mode not in ("fixed", "pool", "random"):
         raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {env.scenes.mode!r}.")
-    sigma = cfg.sde.sigma
+    sde = cfg.sde
+    sigma = sde.sigma
     values = list(sigma) if OmegaConf.is_list(sigma) else [sigma]
     if not all(float(s) > 0 for s in values):
         raise ValueError(f"sde.sigma must be > 0, got {sigma!r}.")
+    steps = int(cfg.sft.policy.num_steps)
+    if len(values) not in (1, steps):
+        raise ValueError(f"sde.sigma has {len(values)} values: give one, or one per denoising step "
+                         f"(sft.policy.num_steps = {steps}).")
+    if not 0 < float(sde.sigma_min) < float(sde.sigma_max):
+        raise ValueError(f"sde.sigma_min / sigma_max must satisfy 0 < min < max, got "
+                         f"{sde.sigma_min!r} / {sde.sigma_max!r}.")
+    if sde.learn_sigma and not all(float(sde.sigma_min) <= float(s) <= float(sde.sigma_max) for s in values):
+        raise ValueError(f"sde.learn_sigma: sde.sigma={sigma!r} lies outside [sigma_min, sigma_max] = "
+                         f"[{sde.sigma_min}, {sde.sigma_max}] (it would be clamped).")
     if cfg.eval.policy not in ("ode", "sde"):
         raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+    every_chunks = cfg.eval.get("every_chunks", None)
+    if every_chunks is not None and int(every_chunks) < 1:
+        raise ValueError(f"eval.every_chunks must be null or >= 1, got {every_chunks!r}.")
+    section = cfg.get("ppo", None) or cfg.get("grpo", None)
+    name = "ppo" if cfg.get("ppo", None) is not None else "grpo"
+    if section is not None:
+        clip = section.get("grad_clip", None)
+        if clip is not None and not float(clip) > 0:
+            raise ValueError(f"{name}.grad_clip must be null or > 0, got {clip!r} (<= 0 would flip or "
+                             "zero the gradient).")
+        budget = section.get("max_chunks", None)
+        if budget is not None and int(budget) < 1:
+            raise ValueError(f"{name}.max_chunks must be null or >= 1, got {budget!r}.")
+        if "adv_eps" in section and not float(section.adv_eps) > 0:
+            raise ValueError(f"{name}.adv_eps must be > 0, got {section.adv_eps!r}.")
+        if "loss_critic_type" in section and section.loss_critic_type not in ("l1", "l2", "smooth_l1"):
+            raise ValueError(f"{name}.loss_critic_type must be l1, l2 or smooth_l1, got {section.loss_critic_type!r}.")
+        for key in ("critic_hidden", "critic_depth"):
+            if key in section and int(section[key]) < 1:
+                raise ValueError(f"{name}.{key} must be >= 1, got {section[key]!r}.")
+
+
+def reseed_after_sft(seed: int, sft_path) -> None:
+    """Puts torch's RNG where a cache hit of the SFT baseline leaves it: seeded with ``seed``, then
+    the checkpoint's load (its module construction draws from the RNG).
+
+    A cache miss trains the baseline in this process and reseeds torch with the SFT's own seed,
+    so without this every training seed would draw the same critic and exploration noise then.
+    On a hit it changes nothing: the state is the one the hit left.
+    """
+    from torchrl_oes.sft import load_sft_checkpoint
+
+    torch.manual_seed(int(seed))
+    load_sft_checkpoint(sft_path)
 
 
 def clipped_policy_epochs(
