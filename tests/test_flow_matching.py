@@ -208,13 +208,21 @@ def test_deterministic_uses_zero_latent():
         assert td["flow_noise"].abs().sum() > 0
 
 
+def test_regenerate_names_a_latent_of_the_wrong_dtype():
+    actor = _actor()
+    td = actor(_td(3))
+    with pytest.raises(ValueError, match="noise 'flow_noise' is torch.float64 on cpu, the actor is torch.float32"):
+        actor.regenerate(td.set("flow_noise", td["flow_noise"].double()))
+
+
 def test_mirror_noise_pairs_rows():
     actor = _actor(mirror_noise=True)
     z = actor(_td(6))["flow_noise"]
     assert torch.equal(z[0::2], z[1::2])
     assert not torch.equal(z[0], z[2])
-    z = actor(_td(4, 3))["flow_noise"]  # pairs along the first (env) dim
-    assert torch.equal(z[0::2], z[1::2])
+    z = actor(_td(4, 3))["flow_noise"].reshape(12, H, ACT)  # rows 2i, 2i + 1 of the flattened batch,
+    assert torch.equal(z[0::2], z[1::2])  # the rows TrajectoryPerturbation(mirrored=True) pairs
+    assert not torch.equal(z[0], z[2])
     z = actor(_td(5))["flow_noise"]  # odd: the last row has its own z
     assert torch.equal(z[0:4:2], z[1:4:2]) and not torch.equal(z[4], z[3])
     assert actor(_td())["flow_noise"].shape == (H, ACT)
@@ -334,7 +342,9 @@ def test_bc_loss_nested_keys_and_padding():
     encoder_free = [p for p in actor.parameters() if p.requires_grad]
     loss_fn = FlowMatchingBCLoss(actor)
     loss_fn.set_keys(observation=("data", "obs"), action=("data", "chunk"), action_is_pad=("data", "pad"))
-    assert loss_fn.in_keys == [("data", "obs"), ("data", "chunk"), ("data", "pad")]
+    assert loss_fn.in_keys == [("data", "obs"), ("data", "chunk")]  # the pad mask is optional
+    unpadded = _bc_data().exclude(("data", "pad"))
+    assert torch.isfinite(loss_fn(unpadded.select(*loss_fn.in_keys))["loss_flow"])
     td = _bc_data()
     torch.manual_seed(1)
     loss = loss_fn(td)["loss_flow"]

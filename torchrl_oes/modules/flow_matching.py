@@ -601,7 +601,9 @@ class FlowMatchingActor(TensorDictModuleBase):
         """Latent ``z`` of shape ``[*batch_shape, H, action_dim]`` for the current interaction type.
 
         ``z = 0`` under ``DETERMINISTIC`` / ``MODE`` / ``MEAN`` / ``MEDIAN``, ``N(0, I)`` otherwise;
-        with ``mirror_noise`` rows ``2i`` and ``2i + 1`` of the first batch dim are equal.
+        with ``mirror_noise`` rows ``2i`` and ``2i + 1`` of the flattened batch are equal (the rows
+        :class:`~torchrl_oes.transforms.TrajectoryPerturbation` mirrors; for a 1-D batch, of the
+        batch dim).
         """
         batch_shape = tuple(batch_shape)
         event = (self.chunk_size, self.action_dim)
@@ -611,12 +613,9 @@ class FlowMatchingActor(TensorDictModuleBase):
             return torch.zeros(*batch_shape, *event, dtype=dtype, device=device)
         generator = self.generator if generator is None else generator
         if self.mirror_noise and batch_shape:
-            rows = batch_shape[0]
-            half = torch.randn(
-                (rows + 1) // 2, *batch_shape[1:], *event,
-                dtype=dtype, device=device, generator=generator,
-            )
-            return half.repeat_interleave(2, dim=0)[:rows]
+            rows = math.prod(batch_shape)
+            half = torch.randn((rows + 1) // 2, *event, dtype=dtype, device=device, generator=generator)
+            return half.repeat_interleave(2, dim=0)[:rows].reshape(*batch_shape, *event)
         return torch.randn(
             *batch_shape, *event, dtype=dtype, device=device, generator=generator
         )
@@ -676,6 +675,12 @@ class FlowMatchingActor(TensorDictModuleBase):
             raise ValueError(
                 f"FlowMatchingActor.regenerate: noise {self.noise_key!r} has shape "
                 f"{tuple(noise.shape)}, expected {expected} ([*batch, chunk_size, action_dim])."
+            )
+        ref = self.action_loc
+        if noise.dtype != ref.dtype or noise.device != ref.device:
+            raise ValueError(
+                f"FlowMatchingActor.regenerate: noise {self.noise_key!r} is {noise.dtype} on "
+                f"{noise.device}, the actor is {ref.dtype} on {ref.device}: move one to the other."
             )
         return self._chunk_from_noise(noise, features, batch_shape)
 

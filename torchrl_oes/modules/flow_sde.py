@@ -219,7 +219,7 @@ class FlowSDEActor(TensorDictModuleBase):
                 f"FlowSDEActor wraps a FlowMatchingActor, got {type(actor).__name__}."
             )
         num_steps = actor.num_steps
-        sigma_t = torch.as_tensor(sigma, dtype=actor.action_loc.dtype).flatten()
+        sigma_t = torch.as_tensor(sigma, dtype=actor.action_loc.dtype, device=actor.action_loc.device).flatten()
         if sigma_t.numel() == 1:
             sigma_t = sigma_t.expand(num_steps).clone()
         if sigma_t.numel() != num_steps:

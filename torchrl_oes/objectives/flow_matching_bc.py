@@ -122,10 +122,11 @@ class FlowMatchingBCLoss(LossModule):
         self.reduction = reduction
 
     def _set_in_keys(self) -> None:
+        # the required keys only (as OnlineESLoss): action_is_pad is read when present, so data
+        # without a pad mask still passes td.select(*loss.in_keys)
         self._in_keys = [
             *self._observation_keys(),
             self.tensor_keys.action,
-            self.tensor_keys.action_is_pad,
         ]
 
     def _observation_keys(self) -> list[NestedKey]:
