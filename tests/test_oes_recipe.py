@@ -1019,27 +1019,31 @@ def test_the_recipe_refuses_a_resume_without_a_run_dir(tmp_path):
 
 def test_a_failed_setup_closes_the_rollout_env_and_collector(tmp_path, sft_cache, monkeypatch):
     # the first evaluation fails after the collector exists: the run shuts both down before it raises
+    import weakref
+
+    import torchrl.collectors
     from torchrl.collectors import Collector
 
     from torchrl_oes import evaluation, online_es
 
-    made, shut = [], []
-    make_oes_env, shutdown = online_es.make_oes_env, Collector.shutdown
+    made, collectors = [], []  # (weak references: nothing here keeps a collector alive)
+    make_oes_env = online_es.make_oes_env
 
     def recording_env(cfg, actor):
         env, perturbation = make_oes_env(cfg, actor)
-        made.append(env)
+        made.append(weakref.ref(env))
         return env, perturbation
 
-    def recording_shutdown(self, *args, **kwargs):
-        shut.append(self)
-        return shutdown(self, *args, **kwargs)
+    class RecordingCollector(Collector):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            collectors.append(weakref.ref(self))
 
     def broken(*args, **kwargs):
         raise RuntimeError("evaluation broke")
 
     monkeypatch.setattr(online_es, "make_oes_env", recording_env)
-    monkeypatch.setattr(Collector, "shutdown", recording_shutdown)
+    monkeypatch.setattr(torchrl.collectors, "Collector", RecordingCollector)  # run_online_es imports it per call
     monkeypatch.setattr(evaluation, "evaluate_policy", broken)
     cfg = _cfg(tmp_path, *QUIET_RUN, "eval.every=1", "eval.episodes=1", cache=sft_cache)
     try:
@@ -1048,8 +1052,8 @@ def test_a_failed_setup_closes_the_rollout_env_and_collector(tmp_path, sft_cache
         # checked while the traceback still holds the run's frame (as a debugger or a logging
         # handler would): closed by the run itself, not by the collector's __del__ later
         assert "evaluation broke" in str(err)
-        assert len(made) == 1 and made[0].is_closed
-        assert len(shut) == 1
+        assert len(made) == len(collectors) == 1
+        assert made[0]().is_closed and collectors[0]().closed
     else:
         pytest.fail("the broken evaluation did not raise")
 
