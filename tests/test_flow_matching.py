@@ -208,6 +208,16 @@ def test_deterministic_uses_zero_latent():
         assert td["flow_noise"].abs().sum() > 0
 
 
+def test_checkpoint_keeps_the_saved_dtype(tmp_path):
+    actor = _actor().double()
+    actor.save_checkpoint(tmp_path / "a.pt")
+    loaded = FlowMatchingActor.load_checkpoint(tmp_path / "a.pt")
+    assert all(p.dtype == torch.float64 for p in loaded.parameters())
+    for k, v in actor.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k]), k  # exactly, not through float32
+    assert [p.requires_grad for p in loaded.parameters()] == [p.requires_grad for p in actor.parameters()]
+
+
 def test_regenerate_names_a_latent_of_the_wrong_dtype():
     actor = _actor()
     td = actor(_td(3))

@@ -791,6 +791,11 @@ class FlowMatchingActor(TensorDictModuleBase):
                 "encoder=..."
             )
         actor = cls(velocity_network, encoder=encoder, **config)
+        ref = ckpt["state_dict"].get("action_loc")
+        if isinstance(ref, torch.Tensor):
+            # built in the default dtype on the CPU: take the saved weights' dtype and the device
+            # map_location put them on (a float64 actor stays float64, "cuda" gives a CUDA actor)
+            actor.to(device=ref.device, dtype=ref.dtype)
         actor.load_state_dict(ckpt["state_dict"])
         actor.checkpoint_extra = ckpt.get("extra", {})
         return actor
