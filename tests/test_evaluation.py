@@ -490,6 +490,8 @@ def test_recorded_frames_are_the_evaluations_first_episode(tmp_path):
     assert picture.shape[1] > picture.shape[0] > 100  # a row of frames
     with pytest.raises(ValueError, match="num_frames"):
         record_episode_frames(actor, ENV_ID, num_frames=0, **kwargs)
+    # more frames asked for than the episode has: every frame, the last one included
+    assert record_episode_frames(actor, ENV_ID, num_frames=8, **kwargs)["shown"] == [0, 1, 2]
 
 
 def test_long_episodes_are_counted_and_an_endless_one_raises():

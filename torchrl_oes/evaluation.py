@@ -775,7 +775,8 @@ def record_episode_frames(
             policy.train()
         env.close()
     count = len(frames)
-    shown = sorted({round(i * (count - 1) / max(int(num_frames) - 1, 1)) for i in range(min(int(num_frames), count))})
+    k = min(int(num_frames), count)  # evenly spaced, first and last frame included
+    shown = sorted({round(i * (count - 1) / max(k - 1, 1)) for i in range(k)})
     out = {"frames": torch.stack(frames), "success": success, "actions": actions, "success_once": once,
            "success_at_end": at_end, "shown": shown, "path": None}
     if path is not None:

@@ -467,7 +467,9 @@ class ManiSkillWrapper(_EnvWrapper):
     # ------------------------------------------------------------------ reset / step
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         if kwargs:
-            # gymnasium's reset(seed=...): seeds the scene draws, then resets (as set_seed + reset)
+            # gymnasium's reset(seed=...): seeds the scene draws, then resets (as set_seed + reset
+            # on one env; TorchRL's batched envs give every worker the same seed, so worker i
+            # draws from seed + i, where the batched set_seed chains the workers' seeds)
             seed = kwargs.pop("seed", None)
             if kwargs:
                 raise TypeError(
