@@ -76,9 +76,9 @@ oes:
                                # 0.823 / 0.853 / 0.513 (seeds 0-2, 4; seed 3 unchanged; fresh; docs/experiments.md
                                # "Dropping the previous policy's left-overs"); on +experiment=long_centered (seeds
                                # 0, 3) success_once 0.980 / 0.963, success_at_end 0.643 -> 0.705, 0.912 -> 0.918;
-                               # with env.num_envs=8 (seeds 0-3) success_at_end higher on 4 of 4, success_once
-                               # higher on 3 (0.767 -> 0.846, 0.834 -> 0.866, 0.855 -> 0.919) and lower on seed 1
-                               # (0.917 -> 0.876) ("Eight rollout envs")
+                               # with env.num_envs=8 (seeds 0-4) success_at_end higher on 5 of 5, success_once
+                               # higher on 3 (0.767 -> 0.846, 0.834 -> 0.866, 0.855 -> 0.919) and lower on seeds 1
+                               # and 4 (0.917 -> 0.876, 0.941 -> 0.912) ("Eight rollout envs")
   max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
   sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
                                # pairs disagree at 0.02: the outcome still varies smoothly with eps
