@@ -24,6 +24,7 @@ read from the checkpoint's ``extra``)::
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -604,25 +605,15 @@ def evaluate_policy(
         )
     max_chunk_steps = None if max_chunk_steps is None else int(max_chunk_steps)
 
-    was_training = getattr(policy, "training", None)
-    rng_devices = []  # the policy's latent draws use its device's RNG: fork (and restore) that one too
-    if isinstance(policy, torch.nn.Module):
-        policy.eval()
-        rng_devices = sorted({p.device.index or 0 for p in policy.parameters() if p.device.type == "cuda"})
     start = time.perf_counter()
     try:
-        with torch.random.fork_rng(devices=rng_devices), torch.no_grad(), set_exploration_type(etype):
-            if seed is not None:
-                torch.manual_seed(int(seed))
-                env.set_seed(int(seed))
+        with _seeded_rollouts(policy, env, seed, etype):
             episodes, chunk_steps = _run(
                 policy, env, num_episodes, progress=progress, label=label,
                 keys=(success_once_key, success_at_end_key, success_key),
                 max_chunk_steps=max_chunk_steps, max_episode_chunks=int(max_episode_chunks),
             )
     finally:
-        if isinstance(policy, torch.nn.Module) and was_training:
-            policy.train()
         if own_env:
             env.close()
     n_rows = int(env.batch_size.numel()) if len(env.batch_size) else 1
@@ -635,6 +626,27 @@ def evaluate_policy(
         num_chunk_steps=chunk_steps,
         label=label,
     )
+
+
+@contextlib.contextmanager
+def _seeded_rollouts(policy, env: EnvBase, seed: int | None, etype: ExplorationType):
+    """The context every evaluation rollout runs in: the policy in eval mode (its mode restored
+    after), no grad, ``etype``, and, with a ``seed``, the env and the policy's latent draws seeded
+    under a fork of the caller's RNG (the policy's CUDA devices too), left as it was afterwards."""
+    was_training = getattr(policy, "training", None)
+    rng_devices = []  # the policy's latent draws use its device's RNG: fork (and restore) that one too
+    if isinstance(policy, torch.nn.Module):
+        policy.eval()
+        rng_devices = sorted({p.device.index or 0 for p in policy.parameters() if p.device.type == "cuda"})
+    try:
+        with torch.random.fork_rng(devices=rng_devices), torch.no_grad(), set_exploration_type(etype):
+            if seed is not None:
+                torch.manual_seed(int(seed))
+                env.set_seed(int(seed))
+            yield
+    finally:
+        if isinstance(policy, torch.nn.Module) and was_training:
+            policy.train()
 
 
 def _run(
@@ -744,14 +756,9 @@ def record_episode_frames(
         raise ValueError(f"num_frames must be a positive integer, got {num_frames!r}.")
     env = make_policy_env(policy, env_id, num_envs=1, scenes=scenes, parallel=False, from_pixels=True,
                           camera=camera, **env_kwargs)
-    was_training = getattr(policy, "training", None)
-    if isinstance(policy, torch.nn.Module):
-        policy.eval()
     frames, success, actions = [], [], []
     try:
-        with torch.random.fork_rng(), torch.no_grad(), set_exploration_type(_exploration(exploration_type)):
-            torch.manual_seed(int(seed))
-            env.set_seed(int(seed))
+        with _seeded_rollouts(policy, env, int(seed), _exploration(exploration_type)):  # as evaluate_policy
             td = env.reset()
             frames.append(td["pixels"].reshape(td["pixels"].shape[-3:]).clone())
             success.append(bool(td["success"].any()))
@@ -771,8 +778,6 @@ def record_episode_frames(
             else:
                 raise RuntimeError(f"record_episode_frames: no episode end after {max_chunk_steps} chunks.")
     finally:
-        if isinstance(policy, torch.nn.Module) and was_training:
-            policy.train()
         env.close()
     count = len(frames)
     k = min(int(num_frames), count)  # evenly spaced, first and last frame included
