@@ -937,8 +937,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
         def save_best() -> None:
             """Writes the kept best policy when it changed. It goes to disk with the training state
-            that records it (or at once with oes.checkpoint_every=0, and before the final
-            evaluation), so a resumed run finds the file its state describes."""
+            that records it, and before the final evaluation, so a resumed run finds the file its
+            state describes (with oes.checkpoint_every=0 the loop writes it at once instead)."""
             weights = best_pending.pop("weights", None)
             if weights is None:
                 return
@@ -1033,9 +1033,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     # the policy that filled this Omega (before any step or backtrack) is the best so far
                     best = {"update": updates, "online_success": s_new / n_new, "judged_episodes": n_new,
                             "judged_successes": s_new, "step_scale": None if step_check is None else step_check.scale}
-                    best_pending["weights"] = {k: v.detach().clone() for k, v in actor.state_dict().items()}
-                    if not every_save:
-                        save_best()
+                    if every_save:  # held until the state that records it is saved
+                        best_pending["weights"] = {k: v.detach().clone() for k, v in actor.state_dict().items()}
+                    else:  # no state is saved: the file at once, from the policy itself
+                        save_actor(run_dir / BEST_ACTOR_FILE, best=best)
                 if plateau is not None and n_new > 0:
                     restarts_before = len(plateau.restarts)
                     moved = plateau.observe(s_new, n_new, update=updates)

@@ -268,8 +268,8 @@ def validate_rl_common(cfg: DictConfig) -> None:
     every_chunks = cfg.eval.get("every_chunks", None)
     if every_chunks is not None and int(every_chunks) < 1:
         raise ValueError(f"eval.every_chunks must be null or >= 1, got {every_chunks!r}.")
-    section = cfg.get("ppo", None) or cfg.get("grpo", None)
-    name = "ppo" if cfg.get("ppo", None) is not None else "grpo"
+    name = "ppo" if "ppo" in cfg else "grpo"
+    section = cfg.get(name, None)
     if section is not None:
         clip = section.get("grad_clip", None)
         if clip is not None and not float(clip) > 0:
