@@ -488,6 +488,10 @@ def test_discard_stored_with_versions_from_the_data():
     assert sampler.discard_stored() == 0  # the version is the collector's: it stays
     rb.extend(chunks([(1, 1, True)], version=[0]))  # started before the call: dropped
     assert not rb.can_sample()
+    restored = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0, max_staleness=1,
+                                   version_key="policy_version")
+    restored.load_state_dict(sampler.state_dict())
+    assert restored.state_dict()["discard_before"] == sampler.state_dict()["discard_before"] == 2
     sampler.update_policy_version(1)
     rb.extend(chunks([(2, 2, True)], version=[0]))  # ran across one update: kept as usual
     assert sorted(traj_summary(rb.sample())) == [2]

@@ -853,7 +853,8 @@ class SuccessRatioSampler(Sampler):
             seen_complete=torch.as_tensor(sorted(self._seen_complete), dtype=torch.long),
             broken_ids=torch.as_tensor(sorted(self._broken_ids), dtype=torch.long),
             broken_pairs=torch.as_tensor(sorted(self._broken_pairs), dtype=torch.long),
-            discard_before=-(2**62) if self._discard_before is None else self._discard_before,
+            # discard_stored with version_key: the write count before which trajectories are dropped
+            **({} if self._discard_before is None else {"discard_before": self._discard_before}),
         )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
@@ -881,8 +882,8 @@ class SuccessRatioSampler(Sampler):
         self._broken_ids = set() if broken is None else set(torch.as_tensor(broken).tolist())
         pairs = state_dict.get("broken_pairs")
         self._broken_pairs = set() if pairs is None else set(torch.as_tensor(pairs).tolist())
-        before = int(_plain(state_dict.get("discard_before", -(2**62))))
-        self._discard_before = None if before == -(2**62) else before
+        before = state_dict.get("discard_before")
+        self._discard_before = None if before is None else int(_plain(before))
         self._last_omega, self._last_counts = None, (0, 0, 0)  # logging: as of the next scan
         self._pending = None
         self._checked_write_count = 0  # finished trajectories already counted are in seen_complete
