@@ -126,6 +126,10 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("oes.noise=smoth", "invalid perturbation settings"),
         ("oes.smoothing=cubic", "invalid perturbation settings"),
         ("oes.sigma_end=0.01 oes.anneal_updates=0", "invalid perturbation settings"),
+        ("oes.sigma_steps=[0.01] oes.sigma_end=0.01", "two sigma schedules"),
+        ("oes.sigma_steps=[0.01,0]", "oes.sigma_steps must be null or a non-empty list"),
+        ("oes.sigma_steps=[]", "oes.sigma_steps must be null or a non-empty list"),
+        ("oes.sigma_steps=0.01", "oes.sigma_steps must be null or a non-empty list"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, override, match):
@@ -301,6 +305,33 @@ def test_resume_can_restart_the_optimizer_moments_and_change_the_lr(tmp_path, sf
     cosine = _cfg(tmp_path, "oes.lr=3e-5", "oes.lr_schedule=cosine", *args)
     saved = {**sb, "config": {**sb["config"], "oes": {**sb["config"]["oes"], "lr_schedule": "cosine"}}}
     assert [p for p in online_es.resume_mismatches(saved, cosine) if p.startswith("oes.lr:")]
+
+
+def test_sigma_steps_run_each_update_at_its_own_sigma(tmp_path, sft_cache):
+    """oes.sigma_steps: update k at the k-th sigma; up to where they agree, the linear anneal's run bit for bit."""
+    from torchrl_oes import online_es
+    from torchrl_oes.online_es import STATE_FILE
+
+    steps = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.sigma=0.02", "oes.sigma_steps=[0.01,0.005]",
+                               *QUIET_RUN, cache=sft_cache), run_dir=tmp_path / "steps")
+    assert [r["sigma"] for r in steps["train_stats"]] == pytest.approx([0.02, 0.01, 0.005])  # a float32 buffer
+    assert [r["sigma_next"] for r in steps["train_stats"]] == pytest.approx([0.01, 0.005, 0.005])
+    # LinearSigma(0.02, 0.01, 1) runs 0.02 then 0.01 exactly: the same two updates
+    linear = run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.sigma=0.02", "oes.sigma_end=0.01",
+                                "oes.anneal_updates=1", *QUIET_RUN, cache=sft_cache), run_dir=tmp_path / "linear")
+    assert linear["train_stats"][0] == steps["train_stats"][0]
+    # the second update too; only the sigma after it differs (0.01 held vs the next step's 0.005)
+    assert {**linear["train_stats"][1], "sigma_next": None} == {**steps["train_stats"][1], "sigma_next": None}
+    # the schedule is part of the method: a resume with other steps is refused, one without the key is sigma_steps=null
+    saved = torch.load(tmp_path / "steps" / STATE_FILE, weights_only=True)
+    other = _cfg(tmp_path, "oes.num_updates=4", "oes.sigma=0.02", "oes.sigma_steps=[0.01,0.002]", *QUIET_RUN,
+                 cache=sft_cache)
+    assert [p for p in online_es.resume_mismatches(saved, other) if p.startswith("oes.sigma_steps")]
+    old_state = torch.load(tmp_path / "linear" / STATE_FILE, weights_only=True)
+    del old_state["config"]["oes"]["sigma_steps"]
+    same = _cfg(tmp_path, "oes.num_updates=3", "oes.sigma=0.02", "oes.sigma_end=0.01", "oes.anneal_updates=1",
+                *QUIET_RUN, cache=sft_cache)
+    assert not online_es.resume_mismatches(old_state, same)
 
 
 def test_step_lr_schedule_is_the_constant_run_resumed_at_the_lower_lr(tmp_path, sft_cache):

@@ -11,7 +11,7 @@ from torchrl.envs.transforms import ActionScaling
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
-from torchrl_oes.transforms import LinearSigma, TrajectoryPerturbation
+from torchrl_oes.transforms import LinearSigma, StepwiseSigma, TrajectoryPerturbation
 
 H, A = 6, 2
 
@@ -303,6 +303,15 @@ def test_schedule_values_and_state_dict():
     # any callable works
     t3 = TrajectoryPerturbation(sigma_schedule=lambda k: 0.1 / (1 + k))
     assert t3.step_schedule() == pytest.approx(0.05)
+    # piecewise constant: one sigma per update, the last held; a checkpoint resumes it
+    t5 = TrajectoryPerturbation(sigma_schedule=StepwiseSigma([0.02, 0.01, 0.005]))
+    assert [float(t5.sigma)] + [t5.step_schedule() for _ in range(3)] == pytest.approx([0.02, 0.01, 0.005, 0.005])
+    t6 = TrajectoryPerturbation(sigma_schedule=StepwiseSigma([0.02, 0.01, 0.005]))
+    t6.load_state_dict(t5.state_dict())
+    assert float(t6.sigma) == pytest.approx(0.005) and int(t6.update_idx) == 3
+    for bad in ([], [0.01, 0.0], [float("nan")], 0.01, ["x"]):
+        with pytest.raises(ValueError, match="StepwiseSigma"):
+            StepwiseSigma(bad)
     # constant sigma: only update_idx moves
     t4 = TrajectoryPerturbation(sigma=0.03)
     assert t4.step_schedule() == pytest.approx(0.03) and int(t4.update_idx) == 1

@@ -50,7 +50,7 @@ _FREE_ON_RESUME = (
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
                    "oes.in_flight_only": False, "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
                    "oes.lr_milestones": [], "oes.lr_gamma": 0.3, "oes.lr_patience": 3, "oes.lr_restore_best": True,
-                   "oes.feedback_baseline": None}
+                   "oes.feedback_baseline": None, "oes.sigma_steps": None}
 
 
 # Every result measured before 2026-12-16 evaluated the chunks unclipped (only the simulator's
@@ -95,6 +95,15 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.sigma must be > 0, got {oes.sigma!r}.")
     if oes.sigma_end is not None and not float(oes.sigma_end) > 0:
         raise ValueError(f"oes.sigma_end must be > 0 or null, got {oes.sigma_end!r}.")
+    sigma_steps = oes.get("sigma_steps", None)
+    if sigma_steps is not None:
+        if oes.sigma_end is not None:
+            raise ValueError("oes.sigma_steps and oes.sigma_end are two sigma schedules: set one of them "
+                             f"(got sigma_steps={list(sigma_steps)!r}, sigma_end={oes.sigma_end!r}).")
+        if isinstance(sigma_steps, (str, int, float)) or not len(sigma_steps) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and 0 < v < float("inf") for v in sigma_steps):
+            raise ValueError("oes.sigma_steps must be null or a non-empty list of sigmas > 0 (updates 2, 3, ... "
+                             f"after oes.sigma; the last is held), got {sigma_steps!r}.")
     if oes.feedback not in ("failure_aware", "success_only"):
         raise ValueError(f"oes.feedback must be failure_aware or success_only, got {oes.feedback!r}.")
     if oes.get("feedback_baseline", None) not in (None, "none", "mean"):
@@ -508,12 +517,15 @@ def _make_sampler(cfg: DictConfig):
 
 
 def _make_perturbation(cfg: DictConfig):
-    from torchrl_oes.transforms import LinearSigma, TrajectoryPerturbation
+    from torchrl_oes.transforms import LinearSigma, StepwiseSigma, TrajectoryPerturbation
 
     oes = cfg.oes
     kwargs: dict[str, Any] = dict(
         noise=oes.noise, smoothing=oes.smoothing, mirrored=bool(oes.mirrored), seed=int(oes.seed)
     )
+    if oes.get("sigma_steps", None) is not None:
+        schedule = StepwiseSigma([float(oes.sigma), *(float(v) for v in oes.sigma_steps)])
+        return TrajectoryPerturbation(sigma_schedule=schedule, **kwargs)
     if oes.sigma_end is None:
         return TrajectoryPerturbation(float(oes.sigma), **kwargs)
     schedule = LinearSigma(float(oes.sigma), float(oes.sigma_end), int(oes.anneal_updates))

@@ -84,6 +84,8 @@ oes:
                                # pairs disagree at 0.02: the outcome still varies smoothly with eps
   sigma_end: null              # set to anneal linearly from sigma to sigma_end over anneal_updates
   anneal_updates: 2500         # length of the linear anneal (paper: 0.3 -> 0.03 over 2,500 updates)
+  sigma_steps: null            # or a list: the sigma of updates 2, 3, ... in turn after oes.sigma (update 1), the
+                               # last one held, e.g. oes.sigma=0.02 'oes.sigma_steps=[0.01,0.005]' (not with sigma_end)
   noise: iid                   # iid or smooth (temporally correlated along the chunk)
   smoothing: null              # null, poly or spline: refit the perturbed chunk (real robots)
   mirrored: false              # antithetic pairs (+eps / -eps on env pairs sharing scene and z)

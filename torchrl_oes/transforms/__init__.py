@@ -1,6 +1,6 @@
 """Env-side transforms: the Online-ES trajectory perturbation."""
 from __future__ import annotations
 
-from torchrl_oes.transforms.perturbation import LinearSigma, TrajectoryPerturbation
+from torchrl_oes.transforms.perturbation import LinearSigma, StepwiseSigma, TrajectoryPerturbation
 
-__all__ = ["LinearSigma", "TrajectoryPerturbation"]
+__all__ = ["LinearSigma", "StepwiseSigma", "TrajectoryPerturbation"]

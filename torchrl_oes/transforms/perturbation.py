@@ -62,6 +62,39 @@ class LinearSigma:
         )
 
 
+class StepwiseSigma:
+    """Piecewise-constant σ: ``σ(k) = values[min(k, len(values) - 1)]``, the last value held.
+
+    For a few large updates (e.g. |Ω| = 2,500 on a scene pool), where each update should run at
+    its own σ: ``StepwiseSigma([0.02, 0.01, 0.005])`` runs update 1 at 0.02, update 2 at 0.01
+    and every later one at 0.005.
+
+    Args:
+        values (sequence of float): ``σ`` of updates ``0, 1, ...``; each ``> 0``, at least one.
+
+    Examples:
+        >>> from torchrl_oes.transforms import StepwiseSigma
+        >>> schedule = StepwiseSigma([0.02, 0.01, 0.005])
+        >>> schedule(0), schedule(1), schedule(2), schedule(100)
+        (0.02, 0.01, 0.005, 0.005)
+    """
+
+    def __init__(self, values) -> None:
+        try:
+            values = [float(v) for v in values]
+        except (TypeError, ValueError):
+            raise ValueError(f"StepwiseSigma: values must be a sequence of numbers, got {values!r}.") from None
+        if not values or not all(v > 0 and math.isfinite(v) for v in values):
+            raise ValueError(f"StepwiseSigma: values must be a non-empty list of finite sigmas > 0, got {values!r}.")
+        self.values = values
+
+    def __call__(self, update_idx: int) -> float:
+        return self.values[min(max(int(update_idx), 0), len(self.values) - 1)]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(values={self.values})"
+
+
 class TrajectoryPerturbation(Transform):
     r"""Executes a Gaussian-perturbed action chunk ``τ̂ = τ + ε``, ``ε ~ N(0, σ² I)``, and records it.
 
