@@ -9,6 +9,7 @@ tests run that path here; the CUDA tests in test_envs.py / test_oes_recipe.py ch
 from __future__ import annotations
 
 import torch
+from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.envs import ActionScaling, Compose, TransformedEnv
@@ -191,3 +192,27 @@ def test_a_task_without_success_gets_one_clear_error():
 
     with pytest.raises(ValueError, match="no 'success' entry.*'elapsed_steps', 'fail'"):
         ManiSkillWrapper(NoSuccess(2), scenes=3)
+
+
+def test_rows_outside_the_step_mask_keep_their_last_output_across_resets():
+    """A row outside ``"_step"`` reports its previous output: after a reset, the reset's (no reward,
+    not done); after a partial reset, a row that was not reset keeps its last step's. (The sim
+    steps every row; here the masked row's zero-action step reaches the time limit, which a
+    fresh output would report as truncated.)"""
+    env = ManiSkillWrapper(FakeManiSkillEnv(2, max_episode_steps=1), scenes="fixed")
+    first = env.reset()
+    out = env.step(TensorDict({"action": torch.ones(2, 2), "_step": torch.tensor([True, False])},
+                              batch_size=[2]))["next"]
+    torch.testing.assert_close(out["observation"][1], first["observation"][1])
+    assert float(out["reward"][1]) == 0.0 and not bool(out["done"][1]) and not bool(out["truncated"][1])
+    assert bool(out["truncated"][0])  # the active row's own step did reach the limit
+    # two full steps, a partial reset of row 0, then a step of row 0 only: row 1 keeps its last output
+    env = ManiSkillWrapper(FakeManiSkillEnv(2, max_episode_steps=3), scenes="fixed")
+    env.reset()
+    env.step(TensorDict({"action": torch.ones(2, 2)}, batch_size=[2]))
+    last_row1 = env.step(TensorDict({"action": torch.ones(2, 2)}, batch_size=[2]))["next"][1].clone()
+    assert not bool(last_row1["truncated"])
+    env.reset(TensorDict({"_reset": torch.tensor([[True], [False]])}, batch_size=[2]))
+    masked = env.step(TensorDict({"action": torch.ones(2, 2), "_step": torch.tensor([True, False])},
+                                 batch_size=[2]))["next"]
+    assert (masked[1] == last_row1).all()

@@ -546,3 +546,20 @@ def test_make_policy_env_closes_what_it_built_when_scaling_fails(monkeypatch):
     with pytest.raises(ValueError):
         evaluation.make_policy_env(wrong, ENV_ID, scenes="fixed", control_mode=CM, max_episode_steps=HORIZON)
     assert len(built) == 1 and built[0].is_closed, "the env built before the failure was left open"
+
+
+def test_a_policy_on_another_device_than_the_sim_is_refused_before_any_env(monkeypatch):
+    import torchrl_oes.envs as envs
+
+    from torchrl_oes import evaluation
+
+    def no_env(*args, **kwargs):
+        raise AssertionError("an env was built before the device check")
+
+    monkeypatch.setattr(envs, "make_maniskill_env", no_env)
+    elsewhere = make_flow_actor(35, 4, H, hidden=16, depth=1, num_steps=2).to("meta")  # not the CPU sim's device
+    with pytest.raises(ValueError, match=r"the policy is on meta but sim_backend='cpu' steps on cpu"):
+        evaluation.make_policy_env(elsewhere, ENV_ID, scenes="fixed", control_mode=CM, max_episode_steps=HORIZON)
+    with pytest.raises(ValueError, match="the policy is on meta"):
+        evaluation.evaluate_policy(elsewhere, ENV_ID, num_episodes=1, scenes="fixed", control_mode=CM,
+                                   max_episode_steps=HORIZON, progress=False)

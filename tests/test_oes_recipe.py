@@ -127,6 +127,10 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("oes.smoothing=cubic", "invalid perturbation settings"),
         ("oes.sigma_end=0.01 oes.anneal_updates=0", "invalid perturbation settings"),
         ("oes.sigma_steps=[0.01] oes.sigma_end=0.01", "two sigma schedules"),
+        ("oes.lr_schedule=plateau oes.max_staleness=null oes.step_check.z=null",
+         "oes.lr_schedule=plateau with oes.lr_restore_best=true needs a bounded"),
+        ("oes.smoothing=poly sft.policy.chunk_size=3", "needs a chunk of more than 3 steps, got H=3"),
+        ("oes.smoothing=spline sft.policy.chunk_size=3", "num_knots=4 needs H >= num_knots, got H=3"),
         ("oes.sigma_steps=[0.01,0]", "oes.sigma_steps must be null or a non-empty list"),
         ("oes.sigma_steps=[]", "oes.sigma_steps must be null or a non-empty list"),
         ("oes.sigma_steps=0.01", "oes.sigma_steps must be null or a non-empty list"),
@@ -254,6 +258,8 @@ def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache)
     assert [float(line.split(",")[1]) for line in sigma_log] == pytest.approx([schedule(u) for u in (0, 1, 2)])
     saved = torch.load(run / STATE_FILE, weights_only=True)
     assert int(saved["perturbation"]["update_idx"]) == 3
+    # the sampler's totals went on too: three one-trajectory Omegas over the two segments
+    assert saved["sampler_counters"]["num_consumed"] == 3
     assert {int(s["step"]) for s in saved["optimizer"]["state"].values()} == {3}
     # the frozen baseline's final evaluation was reused, not run again
     assert second["final"]["baseline"] == first["final"]["baseline"]
@@ -305,6 +311,25 @@ def test_resume_can_restart_the_optimizer_moments_and_change_the_lr(tmp_path, sf
     cosine = _cfg(tmp_path, "oes.lr=3e-5", "oes.lr_schedule=cosine", *args)
     saved = {**sb, "config": {**sb["config"], "oes": {**sb["config"]["oes"], "lr_schedule": "cosine"}}}
     assert [p for p in online_es.resume_mismatches(saved, cosine) if p.startswith("oes.lr:")]
+
+
+def test_a_resume_with_other_eval_envs_evaluates_the_baseline_again(tmp_path, sft_cache, monkeypatch):
+    """The saved baseline results are reused only on the same episodes: same clip, same eval.num_envs."""
+    from torchrl_oes import evaluation
+
+    one = ("oes.num_updates=1", *RESUME_RUN)
+    run_online_es(_cfg(tmp_path, *one, cache=sft_cache), run_dir=tmp_path / "run")
+    calls = []
+    real = evaluation.evaluate_policy
+    monkeypatch.setattr(evaluation, "evaluate_policy", lambda *a, **k: calls.append(k.get("num_envs")) or real(*a, **k))
+    # nothing left to train: the final evaluation alone, the baseline's reused
+    run_online_es(_cfg(tmp_path, *one, "oes.resume=true", cache=sft_cache), run_dir=tmp_path / "run")
+    reused = len(calls)
+    calls.clear()
+    again = run_online_es(_cfg(tmp_path, *one, "oes.resume=true", "eval.num_envs=2", cache=sft_cache),
+                          run_dir=tmp_path / "run")
+    assert len(calls) == reused + 1  # the baseline is evaluated again, on the new env count's episodes
+    assert again["final"]["baseline"]["num_episodes"] == 1
 
 
 def test_sigma_steps_run_each_update_at_its_own_sigma(tmp_path, sft_cache):
@@ -859,6 +884,21 @@ def test_unknown_control_is_rejected(tmp_path):
         validate_oes_config(_cfg(tmp_path, "oes.control=shuffle"))
 
 
+def test_make_oes_env_closes_what_it_built_when_the_stack_fails(tmp_path, monkeypatch):
+    import torchrl_oes.envs as envs
+
+    from torchrl_oes.modules import make_flow_actor
+    from torchrl_oes.online_es import make_oes_env
+
+    built = []
+    make = envs.make_maniskill_env
+    monkeypatch.setattr(envs, "make_maniskill_env", lambda *a, **k: built.append(make(*a, **k)) or built[-1])
+    wrong = make_flow_actor(35, 3, 8, hidden=16, depth=1, num_steps=2)  # 3 actions, PushCube takes 4
+    with pytest.raises(ValueError, match="action"):
+        make_oes_env(_cfg(tmp_path, "env.num_envs=1"), wrong)
+    assert len(built) == 1 and built[0].is_closed, "the rollout env built before the failure was left open"
+
+
 def test_success_at_end_feedback_runs_episodes_to_the_horizon(tmp_path, sft_cache):
     from torchrl_oes.online_es import feedback_success_key, make_oes_env
     from torchrl_oes.sft import load_sft_baseline
@@ -955,6 +995,15 @@ def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
     )
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
     assert summary["updates"] == 1
+    # the saved policy draws its own latents per env: the run's pairing is not part of it
+    from torchrl_oes.modules import FlowMatchingActor
+
+    assert FlowMatchingActor.load_checkpoint(summary["checkpoint"]).mirror_noise is False
+    # a second fresh run in the same run_dir is refused before any work, the first run's files untouched
+    before = {f.name: f.read_bytes() for f in (tmp_path / "run").iterdir() if f.is_file()}
+    with pytest.raises(FileExistsError, match="already holds a run"):
+        run_online_es(cfg, run_dir=tmp_path / "run")
+    assert {f.name: f.read_bytes() for f in (tmp_path / "run").iterdir() if f.is_file()} == before
     # every finished episode belongs to a pair that finished with it
     assert summary["pairs"] >= 1 and 2 * summary["pairs"] == summary["episodes"]
     assert 0 <= summary["discordant_pairs"] <= summary["pairs"]

@@ -93,6 +93,7 @@ def test_cache_key_tracks_training_sections_only(dirs):
         ({"eval": {"seed": None}}, "eval.seed"),
         ({"eval": {"fixed_scene_seed": -1}}, "eval scenes 'fixed'"),
         ({"eval": {"final_scenes": ["pool"], "num_scenes": 0}}, "eval scenes 'pool'"),
+        ({"env": {"sim_backend": "physx_cuda"}}, "the SFT step trains its policy on the CPU"),
     ],
 )
 def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):

@@ -563,6 +563,23 @@ def test_overwritten_start_is_dropped():
         rb.sample()
 
 
+def test_counters_carry_over_to_a_new_sampler():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 2, True), (2, 2, True)]))
+    rb.sample()
+    assert sampler.counters() == {"num_consumed": 2, "num_dropped_stale": 0, "num_dropped_broken": 0}
+    fresh = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    fresh.load_counters(sampler.counters())
+    assert fresh.counters() == sampler.counters()
+    rb2 = make_rb(fresh)
+    rb2.extend(chunks([(5, 2, True), (6, 2, True)]))
+    rb2.sample()
+    assert fresh.counters()["num_consumed"] == 4  # counted on from the loaded totals
+    fresh.load_counters({"num_dropped_stale": 7})  # a name left out stays as it is
+    assert fresh.counters() == {"num_consumed": 4, "num_dropped_stale": 7, "num_dropped_broken": 0}
+
+
 def test_state_dict_round_trip(tmp_path):
     def build():
         sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)

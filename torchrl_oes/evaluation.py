@@ -435,11 +435,21 @@ def make_policy_env(
         **kwargs: forwarded to :func:`~torchrl_oes.envs.make_maniskill_env`.
     """
     from torchrl_oes.envs import make_maniskill_env
+    from torchrl_oes.envs.maniskill import _sim_device
 
     if clip_actions is not None:
         low, high = (float(v) for v in clip_actions)
         if not low < high:
             raise ValueError(f"clip_actions=(low, high) needs low < high, got {clip_actions!r}.")
+    # the policy computes on the sim's data (cuda for the GPU sim): checked before any env is built
+    if isinstance(actor, torch.nn.Module):
+        devices = {p.device for p in actor.parameters()} | {b.device for b in actor.buffers()}
+        sim_device = _sim_device(sim_backend)
+        if devices and devices != {sim_device}:
+            raise ValueError(
+                f"the policy is on {', '.join(sorted(map(str, devices)))} but sim_backend={sim_backend!r} "
+                f"steps on {sim_device}: move it first (policy.to({str(sim_device)!r}))."
+            )
     if chunk_size is None:
         chunk_size = getattr(actor, "chunk_size", None)
         if chunk_size is None:
@@ -879,6 +889,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except Exception as err:  # noqa: BLE001  (unreadable / foreign file: one clear message)
         parser.error(f"--checkpoint: cannot load {path} as a FlowMatchingActor checkpoint: {err}")
     extra = dict(getattr(actor, "checkpoint_extra", {}) or {})
+    from torchrl_oes.envs.maniskill import _sim_device
+
+    try:  # the policy runs on the device of the sim it was trained on (cuda for the GPU sim)
+        actor = actor.to(_sim_device(extra.get("sim_backend", "cpu")))
+    except ValueError as err:  # e.g. a GPU-sim checkpoint on a machine without CUDA
+        parser.error(f"{path}: {err}")
     if args.frames and extra.get("obs_mode", "state") != "state":
         parser.error(f"--frames records beside the flat state; {path} reads obs_mode={extra['obs_mode']!r}")
     env_id = args.env_id or extra.get("env_id")

@@ -159,6 +159,11 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.resume must be false, true or auto, got {resume!r}.")
     if oes.get("resume_optimizer", True) not in (False, True):
         raise ValueError(f"oes.resume_optimizer must be true or false, got {oes.resume_optimizer!r}.")
+    if (oes.get("lr_schedule", "constant") == "plateau" and oes.get("lr_restore_best", True)
+            and oes.max_staleness is None):
+        raise ValueError("oes.lr_schedule=plateau with oes.lr_restore_best=true needs a bounded "
+                         "oes.max_staleness: the episodes of the abandoned policy are discarded as stale "
+                         "when the weights go back to the best policy's.")
     check = _step_check_settings(oes)
     if check is not None:
         SuccessStepCheck.check_settings(**check, prefix="oes.step_check.")
@@ -181,9 +186,19 @@ def validate_oes_config(cfg: DictConfig) -> None:
     # S:F ratio, the fill limit), here rather than after the demos and the SFT step
     for what, build in (("perturbation", _make_perturbation), ("sampler", _make_sampler)):
         try:
-            build(cfg)
+            built = build(cfg)
+            if what == "perturbation" and oes.smoothing is not None:
+                built.projection(_chunk_size(cfg))  # the refit's degree / knots against H
         except (ValueError, TypeError) as err:
             raise ValueError(f"oes: invalid {what} settings: {err}") from None
+
+
+def _chunk_size(cfg: DictConfig) -> int:
+    """H of the policy the run adapts: the base checkpoint's, else the SFT config's."""
+    base = cfg.get("base_checkpoint", None)
+    if base is not None:
+        return int(torch.load(Path(str(base)).expanduser(), map_location="cpu", weights_only=True)["config"]["chunk_size"])
+    return int(cfg.sft.policy.chunk_size)
 
 
 def feedback_success_key(oes: DictConfig) -> tuple[str, str]:
@@ -478,8 +493,10 @@ def _step_check_settings(oes: DictConfig) -> dict | None:
 def make_oes_loss(cfg: DictConfig, actor, perturbation):
     """The recipe's :class:`~torchrl_oes.objectives.OnlineESLoss`, reading the chunk ``oes.target`` names.
 
-    ``executed`` (default): ``("next", perturbation.executed_key)``, ``clip(refit(τ + ε))``.
-    ``perturbed``: ``("next", perturbation.perturbed_key)``, ``τ + ε``: ``τ̂ - τ`` is then exactly
+    ``executed`` (the loss's own default, and the recipe's when the key is absent):
+    ``("next", perturbation.executed_key)``, ``clip(refit(τ + ε))``.
+    ``perturbed`` (``recipes/config/oes_maniskill.yaml``'s default): ``("next",
+    perturbation.perturbed_key)``, ``τ + ε``: ``τ̂ - τ`` is then exactly
     the drawn ``ε``, the clip being part of the black box ``J(clip(τ + ε))``; with ``executed``,
     a policy output outside the bounds turns ``τ̂ - τ`` into a clipping correction that does not
     average to zero and, weighted by ``Σ J > 0``, pulls the policy whatever the outcomes were.
@@ -661,11 +678,15 @@ def make_oes_env(cfg: DictConfig, actor):
         control_mode=sft_env.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
         ignore_terminations=bool(oes.mirrored) or oes.get("success", "once") == "at_end",
     )
-    env = add_action_scaling(env, actor)
-    actor.mirror_noise = bool(oes.mirrored)
-    perturbation = _make_perturbation(cfg)
-    env.append_transform(perturbation)
-    env.set_seed(int(oes.seed))
+    try:
+        env = add_action_scaling(env, actor)
+        actor.mirror_noise = bool(oes.mirrored)
+        perturbation = _make_perturbation(cfg)
+        env.append_transform(perturbation)
+        env.set_seed(int(oes.seed))
+    except BaseException:
+        env.close()  # no workers left behind (e.g. an actor whose action size the env does not take)
+        raise
     return env, perturbation
 
 
@@ -707,6 +728,14 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             f"oes.resume=true, but there is no training state {state_path}: point run_dir at the "
             "run to resume, or use oes.resume=auto (resume if it is there, else start fresh)."
         )
+    if not resume:
+        earlier = [f for f in (STATE_FILE, "summary.json") if (run_dir / f).is_file()]
+        if earlier:
+            raise FileExistsError(
+                f"run_dir {run_dir} already holds a run ({', '.join(earlier)}); a fresh run would overwrite "
+                "its training state and checkpoints and append to its logs. Resume it (oes.resume=true or "
+                "auto), or choose another run_dir."
+            )
     if resume and state_path.is_file():
         state = torch.load(state_path, map_location="cpu", weights_only=True)
         problems = resume_mismatches(state, cfg)
@@ -846,6 +875,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             failure_reference = state.get("failure_reference")
             perturbation.load_state_dict(state["perturbation"])  # sigma and the schedule's position
             sampler.update_policy_version(int(state.get("sampler_version", state["updates"])))
+            sampler.load_counters(state.get("sampler_counters", {}))  # the logged totals go on
             rng = state["rng"]
             torch.set_rng_state(rng["torch"])  # the policy's latent draws
             if rng.get("cuda") is not None and device.type == "cuda":
@@ -913,7 +943,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             # a state saved before that setting existed evaluated as _ADDED_DEFAULTS says)
             saved_clip = state["config"].get("eval", {}).get("clip_actions", _ADDED_DEFAULTS["eval.clip_actions"])
             same_clip = bool(saved_clip) == eval_clip
-            if ev.get("reuse_baseline", True) and same_clip:
+            # and on the same episodes: the latents and the workers' seeds follow eval.num_envs
+            same_envs = state["config"].get("eval", {}).get("num_envs") == ev.num_envs
+            if ev.get("reuse_baseline", True) and same_clip and same_envs:
                 baseline_results.update({int(n): EvalResult.from_dict(d) for n, d in state["baseline_results"].items()})
             print(f"Online-ES: resumed from {state_path} after {updates} updates "
                   f"({episodes_run} episodes, {env_chunks} chunks)"
@@ -931,15 +963,22 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         def save_actor(path: Path, model=None, num_updates: int | None = None, **extra) -> None:
             """The adapted policy (or ``model``, a copy after ``num_updates``) as a loadable checkpoint
             (``oes_actor.pt``; ``oes.actor_checkpoints``, ``oes.keep_best``)."""
-            (actor if model is None else model).save_checkpoint(path, extra={
-                **inherited_extra(actor),
-                # the scenes it was adapted on (the evaluation CLI's default --scene-seed)
-                "train_scenes": dict(scenes),
-                **({"eval_fixed_scene_seed": int(scenes["seed"])} if scenes["mode"] == "fixed" else {}),
-                "oes_config": OmegaConf.to_container(cfg.oes, resolve=True),
-                "oes_updates": updates if num_updates is None else num_updates,
-                "sft_checkpoint": str(sft_path), **extra,
-            })
+            model = actor if model is None else model
+            # the policy without the run's mirrored latents (oes.mirrored): an evaluation of the
+            # file would otherwise run each pair of envs on one latent sequence, counting episodes twice
+            mirror, model.mirror_noise = model.mirror_noise, False
+            try:
+                model.save_checkpoint(path, extra={
+                    **inherited_extra(actor),
+                    # the scenes it was adapted on (the evaluation CLI's default --scene-seed)
+                    "train_scenes": dict(scenes),
+                    **({"eval_fixed_scene_seed": int(scenes["seed"])} if scenes["mode"] == "fixed" else {}),
+                    "oes_config": OmegaConf.to_container(cfg.oes, resolve=True),
+                    "oes_updates": updates if num_updates is None else num_updates,
+                    "sft_checkpoint": str(sft_path), **extra,
+                })
+            finally:
+                model.mirror_noise = mirror
 
         # oes.actor_checkpoints: update counts after which the policy is also saved on its own
         # (run_dir/oes_actor_{N}.pt), to evaluate points of the run afterwards
@@ -976,7 +1015,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                 "counters": {"episodes": episodes_run, "online_successes": successes_run,
                              "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run,
                              "judged_episodes": judged[0], "judged_successes": judged[1]},
-                "sampler_version": sampler.policy_version,
+                "sampler_version": sampler.policy_version, "sampler_counters": sampler.counters(),
                 "step_check": None if step_check is None else step_check.state_dict(),
                 "plateau": None if plateau is None else plateau.state_dict(),
                 "final_verdict": final_verdict,

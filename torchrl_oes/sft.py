@@ -127,6 +127,13 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             f"{sorted(SUPPORTED_TASKS)}."
         )
     _positive_int(env.max_episode_steps, "env.max_episode_steps")
+    backend = str(env.get("sim_backend", "cpu"))
+    if backend in ("physx_cuda", "gpu", "cuda") or (backend == "auto" and torch.cuda.is_available()):
+        raise ValueError(
+            f"env.sim_backend={backend!r} (the GPU sim): the SFT step trains its policy on the CPU and "
+            "evaluates it on the CPU sim (the demos come from it too). Keep sft.env.sim_backend=cpu and "
+            "put the Online-ES / PPO / GRPO rollouts on the GPU sim with env.sim_backend=physx_cuda."
+        )
     _positive_int(cfg.demos.num_demos, "demos.num_demos")
     pol = cfg.policy
     if pol.net not in _NETS:

@@ -38,7 +38,7 @@ sft:
 env:
   num_envs: 2                  # rollout envs (CPU sim: one worker process each; GPU: one batched env)
   parallel: true               # ParallelEnv (true) or SerialEnv (false) on the CPU sim
-  sim_backend: ${sft.env.sim_backend}   # cpu or physx_cuda
+  sim_backend: ${sft.env.sim_backend}   # cpu or physx_cuda: set env.sim_backend=physx_cuda (the SFT step stays on cpu)
   max_episode_steps: ${sft.env.max_episode_steps}  # horizon (env steps); episodes end at first success
   scenes:                      # the adaptation scenes (see torchrl_oes.envs.SceneConfig)
     mode: fixed                # fixed (one scene), pool (num_scenes scenes) or random
@@ -149,8 +149,8 @@ oes:
   checkpoint_every: 1          # save the training state (policy, optimizer, sigma schedule, RNGs, curve)
                                # to run_dir/oes_state.pt every this many updates; 0 = never
   resume: false                # true: continue the run in run_dir from its oes_state.pt (error if absent);
-                               # auto: resume if it is there, else start fresh. It may raise num_updates,
-                               # change env.num_envs / eval.* / logger and oes.lr (not with the cosine / step schedules);
+                               # auto: resume if it is there, else start fresh (false in a run_dir that holds a run: refused). It may raise num_updates,
+                               # change env.num_envs / eval.* but eval.seed / logger and oes.lr (not with the cosine / step schedules);
                                # the rest must match (checked first)
   resume_optimizer: true       # false: a resumed run starts Adam's moments and step count from zero (as a new run
                                # from the checkpoint would) while the lr, sigma, RNGs, sampler and check go on

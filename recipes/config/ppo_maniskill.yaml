@@ -18,7 +18,7 @@ defaults:
 env:
   num_envs: 2                  # rollout envs (CPU sim: one worker process each; GPU: one batched env)
   parallel: true               # ParallelEnv (true) or SerialEnv (false) on the CPU sim
-  sim_backend: ${sft.env.sim_backend}   # cpu or physx_cuda
+  sim_backend: ${sft.env.sim_backend}   # cpu or physx_cuda: set env.sim_backend=physx_cuda (the SFT step stays on cpu)
   max_episode_steps: ${sft.env.max_episode_steps}  # horizon (env steps); episodes end at first success
   reward_mode: sparse          # sparse (1 at success, the signal Online-ES gets), dense or normalized_dense
   scenes:                      # the training / evaluation scenes (as in oes_maniskill.yaml)

@@ -29,7 +29,8 @@ env:
   env_id: PushCube-v1          # ManiSkill task id (needs a motion-planning solver in torchrl_oes.demos)
   control_mode: pd_ee_delta_pos # controller of the demos and of the policy's actions
   obs_mode: state              # observation mode (flat state vector)
-  sim_backend: cpu             # ManiSkill sim: cpu (one env per process) or physx_cuda
+  sim_backend: cpu             # ManiSkill sim of the SFT evaluations: cpu (one env per process; the GPU sim is refused:
+                               # the SFT policy trains on the CPU)
   max_episode_steps: 100       # evaluation horizon in env steps; PushCube demos are 61-78 steps
 
 demos:

@@ -4,6 +4,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections import OrderedDict
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
@@ -259,6 +260,20 @@ class SuccessRatioSampler(Sampler):
         """Bumps (``version=None``) or sets the policy version. Call after each optimizer step."""
         self._policy_version = self._policy_version + 1 if version is None else int(version)
         return self._policy_version
+
+    _COUNTERS = ("num_consumed", "num_dropped_stale", "num_dropped_broken")
+
+    def counters(self) -> dict[str, int]:
+        """The running totals (trajectories returned, dropped as stale, dropped as broken): what a
+        training loop that saves its own state, not the buffer's, carries over a resume (the
+        storage-bound part of :meth:`state_dict` would not match a new buffer)."""
+        return {name: int(getattr(self, f"_{name}")) for name in self._COUNTERS}
+
+    def load_counters(self, counters: Mapping[str, int]) -> None:
+        """Sets the totals of :meth:`counters` (e.g. after a resume); missing names stay as they are."""
+        for name in self._COUNTERS:
+            if name in counters:
+                setattr(self, f"_{name}", int(counters[name]))
 
     def discard_stored(self) -> int:
         """Makes every trajectory with a chunk stored so far ineligible: it is never returned.

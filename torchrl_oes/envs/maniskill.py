@@ -516,7 +516,17 @@ class ManiSkillWrapper(_EnvWrapper):
         if self._ignore_terminations:
             # a scene already solved at reset counts for success_once from the start
             self._success_once = self._success_once | _flat_bool(info["success"], n, self.device)
-        self._last_next = None
+        # what a row outside a later step's "_step" mask reports: a reset row its fresh episode
+        # (no reward, not done), any other row its last step's output
+        column = (*td.batch_size, 1)
+        fresh = td.clone(recurse=False)
+        fresh.update({"reward": torch.zeros(column, dtype=torch.float32, device=self.device),
+                      **{k: torch.zeros(column, dtype=torch.bool, device=self.device)
+                         for k in ("terminated", "truncated", "done")}})
+        if self._last_next is not None and rows.numel() < n:
+            reset = torch.zeros(n, dtype=torch.bool, device=self.device).index_fill(0, rows_d, True)
+            fresh = _masked_merge(fresh, self._last_next, reset)
+        self._last_next = fresh
         return td
 
     def _make_output(self, obs: Any, info: Mapping, **entries: torch.Tensor) -> TensorDictBase:
@@ -609,7 +619,7 @@ class ManiSkillWrapper(_EnvWrapper):
         base = self._env.unwrapped
         return (
             f"{type(self).__name__}(env_id={base.spec.id if base.spec else None!r}, "
-            f"num_envs={self.batch_size[0]}, device={self.device}, "
+            f"num_envs={self._num_rows}, device={self.device}, "
             f"scenes={self._scene_config.mode!r}, ignore_terminations={self._ignore_terminations})"
         )
 

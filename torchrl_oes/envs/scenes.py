@@ -100,7 +100,12 @@ class SceneScheduler:
 
     Rows are the ``num_envs`` rows of a batched env (GPU sim), or the single row of a CPU env in
     worker ``worker_index`` of ``num_workers``: with ``order="cycle"`` worker / row ``i`` starts at
-    scene ``i`` and advances by the total number of rows, so K scenes are covered evenly.
+    scene ``i`` and advances by the total number of rows ``N``. Rows that reset in lock step (an
+    evaluation running every episode to the time limit) then cover the K scenes evenly, but row
+    ``i`` only ever visits the scenes ``≡ i (mod gcd(N, K))`` (with ``N = 2``, ``K = 50``: row 0
+    the even ones): where episodes end at different times (at the first success), the scenes of
+    the faster rows come up more often. ``order="random"`` (the Online-ES recipe's training
+    default) draws every row's scene from the whole pool.
     """
 
     def __init__(
