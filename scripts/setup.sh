@@ -4,10 +4,14 @@
 #   bash scripts/setup.sh            # creates .venv at the repo root and installs everything
 #
 # What it does, in order (each step is skipped when already satisfied):
-#   1. creates .venv (python3 -m venv) at the repository root;
+#   1. creates .venv (python3 -m venv) at the repository root; on Debian/Ubuntu without a working
+#      `venv` module it installs python3-venv first, and a half-made .venv is made again;
 #   2. installs the project with its `dev` extra into it. torch is pinned to 2.13.0: on a machine
-#      without a GPU that resolves to a CPU wheel (no multi-GB CUDA download); on Linux with an
-#      NVIDIA GPU the same pin takes PyPI's CUDA build. Override with TORCH_SPEC="torch==X".
+#      without an NVIDIA GPU the PyTorch CPU index is added (download.pytorch.org/whl/cpu), so the
+#      pin takes the CPU wheel (no multi-GB CUDA download; a local wheel directory of pip's config
+#      is used first); with an NVIDIA GPU the same pin takes PyPI's CUDA build. Override with
+#      TORCH_SPEC="torch==X". The system libraries OpenCV needs (mani_skill imports cv2: libGL,
+#      GLib) are installed with apt when missing.
 #      Every other package is held to the version the README's results were measured with
 #      (scripts/constraints.txt); TORCHRL_OES_CONSTRAINTS=none installs the newest allowed instead.
 #   3. checks that SAPIEN can open a Vulkan device (it needs one even for state observations).
@@ -29,12 +33,40 @@ as_root() {
     log "need root to run: $*  (re-run as root or install it yourself)"; return 1; fi
 }
 
+apt_install() {  # Debian/Ubuntu packages, one apt-get update per run
+  command -v apt-get >/dev/null || { log "no apt-get: install $* yourself"; return 1; }
+  if [ -z "${APT_UPDATED:-}" ]; then as_root apt-get update -qq; APT_UPDATED=1; fi
+  as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
+}
+
 # ---------------------------------------------------------------- 1. virtual environment
+if [ -x "$VENV/bin/python" ] && ! "$VENV/bin/python" -m pip --version >/dev/null 2>&1; then
+  log "$VENV has no pip (a venv made without ensurepip): making it again"
+  rm -rf "$VENV"
+fi
 if [ ! -x "$VENV/bin/python" ]; then
+  if ! "$PY" -c "import ensurepip, venv" >/dev/null 2>&1; then
+    log "$PY cannot make a venv with pip (Debian splits it out): installing python3-venv"
+    apt_install python3-venv
+  fi
   log "creating $VENV"
   "$PY" -m venv "$VENV"
 fi
 VPY="$VENV/bin/python"
+
+# ---------------------------------------------------------------- system libraries of OpenCV
+# mani_skill imports cv2 (opencv-python), which links the system libGL and GLib
+missing_libs=()
+LDCONFIG="$(command -v ldconfig || echo /sbin/ldconfig)"
+if [ -x "$LDCONFIG" ]; then
+  libs="$("$LDCONFIG" -p 2>/dev/null || true)"
+  grep -q "libGL.so.1 " <<<"$libs" || missing_libs+=(libgl1)
+  grep -q "libglib-2.0.so.0 " <<<"$libs" || missing_libs+=(libglib2.0-0)
+fi
+if [ "${#missing_libs[@]}" -gt 0 ]; then
+  log "installing ${missing_libs[*]} (OpenCV's system libraries)"
+  apt_install "${missing_libs[@]}" || log "could not install ${missing_libs[*]}: the import check below will say what is missing"
+fi
 
 # ---------------------------------------------------------------- 2. python packages
 stamp="$VENV/.torchrl_oes-installed"
@@ -46,7 +78,11 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
       | grep -v -e "^WARNING: Location" -e "BuildBackendWarning" || true; }
   pipq --upgrade pip
   # torch first and pinned, so nothing later pulls a different (CUDA) build on a CPU machine.
-  pipq "$TORCH_SPEC"
+  torch_index=()
+  if ! command -v nvidia-smi >/dev/null 2>&1; then
+    torch_index=(--extra-index-url https://download.pytorch.org/whl/cpu)
+  fi
+  pipq "$TORCH_SPEC" "${torch_index[@]}"
   pipq -e ".[dev]" "$TORCH_SPEC" "${pins[@]}"
   "$VPY" -c "import torch, torchrl, tensordict, mani_skill, sapien, hydra" \
     || { log "python packages failed to install (see above)"; exit 1; }
@@ -78,12 +114,10 @@ else
     if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
       echo "deb http://deb.debian.org/debian bookworm-backports main" | as_root tee "$list" >/dev/null
     fi
-    as_root apt-get update -qq
-    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq -t bookworm-backports \
-      mesa-vulkan-drivers libvulkan1 >/dev/null
+    APT_UPDATED=  # the new suite's lists
+    apt_install -t bookworm-backports mesa-vulkan-drivers libvulkan1
   else
-    as_root apt-get update -qq
-    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null
+    apt_install mesa-vulkan-drivers libvulkan1
   fi
   if vulkan_ok; then log "Vulkan OK"; else
     log "SAPIEN still cannot open a Vulkan device; see README 'Troubleshooting'"; exit 1; fi
