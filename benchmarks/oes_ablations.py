@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> dict:
         else:
             if saved is not None:
                 print(f"{name}: the run in {record.parent} used another config; running it again", flush=True)
-            summary = run_online_es(cfg, run_dir=out / name)
+            summary = run_online_es(cfg, run_dir=out / name, overwrite=True)  # a changed variant is run again
             summary["oes_config"] = OmegaConf.to_container(cfg.oes, resolve=True)
             record.write_text(json.dumps({"config": config, "summary": summary}, indent=1, default=str))
         baseline = baseline or summary["final"].get("baseline")

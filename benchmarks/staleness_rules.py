@@ -44,7 +44,7 @@ def run_rule(name: str, args, extra: list[str]) -> dict:
                  *RULES[name], *extra, f"run_dir={args.out / name}"]
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
         cfg = compose(config_name="oes_maniskill", overrides=overrides)
-    summary = run_online_es(cfg, run_dir=args.out / name)
+    summary = run_online_es(cfg, run_dir=args.out / name, overwrite=True)  # a rerun replaces the rule's run
     # per Omega, from the sampler's record of it (SuccessRatioSampler.last_omega, one row per update):
     # trajectories that started / ended under an older policy, its oldest chunk's version
     omegas = [{"version": r["omega_version"], "trajectories": int(r["num_trajectories"]),

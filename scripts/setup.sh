@@ -35,14 +35,18 @@ as_root() {
 
 apt_install() {  # Debian/Ubuntu packages, one apt-get update per run
   command -v apt-get >/dev/null || { log "no apt-get: install $* yourself"; return 1; }
-  if [ -z "${APT_UPDATED:-}" ]; then as_root apt-get update -qq; APT_UPDATED=1; fi
+  if [ -z "${APT_UPDATED:-}" ]; then as_root apt-get update -qq || return 1; APT_UPDATED=1; fi
   as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$@" >/dev/null
 }
 
 # ---------------------------------------------------------------- 1. virtual environment
 if [ -x "$VENV/bin/python" ] && ! "$VENV/bin/python" -m pip --version >/dev/null 2>&1; then
-  log "$VENV has no pip (a venv made without ensurepip): making it again"
-  rm -rf "$VENV"
+  # a venv without pip: give it one; one that cannot have it and was never installed into
+  # (a python3 -m venv that failed halfway, before python3-venv was there) is made again
+  if ! "$VENV/bin/python" -m ensurepip --upgrade >/dev/null 2>&1 && [ ! -f "$VENV/.torchrl_oes-installed" ]; then
+    log "$VENV has no pip and was never set up: making it again"
+    rm -rf "$VENV"
+  fi
 fi
 if [ ! -x "$VENV/bin/python" ]; then
   if ! "$PY" -c "import ensurepip, venv" >/dev/null 2>&1; then
@@ -54,19 +58,22 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 VPY="$VENV/bin/python"
 
-# ---------------------------------------------------------------- system libraries of OpenCV
-# mani_skill imports cv2 (opencv-python), which links the system libGL and GLib
-missing_libs=()
-LDCONFIG="$(command -v ldconfig || echo /sbin/ldconfig)"
-if [ -x "$LDCONFIG" ]; then
-  libs="$("$LDCONFIG" -p 2>/dev/null || true)"
-  grep -q "libGL.so.1 " <<<"$libs" || missing_libs+=(libgl1)
-  grep -q "libglib-2.0.so.0 " <<<"$libs" || missing_libs+=(libglib2.0-0)
-fi
-if [ "${#missing_libs[@]}" -gt 0 ]; then
-  log "installing ${missing_libs[*]} (OpenCV's system libraries)"
-  apt_install "${missing_libs[@]}" || log "could not install ${missing_libs[*]}: the import check below will say what is missing"
-fi
+# mani_skill imports cv2 (opencv-python), which links the system libGL and GLib: installed with
+# apt when cv2 cannot be imported and the ld cache lacks them
+opencv_libs() {
+  "$VPY" -c "import cv2" >/dev/null 2>&1 && return 0
+  local missing_libs=() libs LDCONFIG
+  LDCONFIG="$(command -v ldconfig || echo /sbin/ldconfig)"
+  if [ -x "$LDCONFIG" ]; then
+    libs="$("$LDCONFIG" -p 2>/dev/null || true)"
+    grep -q "libGL.so.1 " <<<"$libs" || missing_libs+=(libgl1)
+    grep -q "libglib-2.0.so.0 " <<<"$libs" || missing_libs+=(libglib2.0-0)
+  fi
+  if [ "${#missing_libs[@]}" -gt 0 ]; then
+    log "installing ${missing_libs[*]} (OpenCV's system libraries)"
+    apt_install "${missing_libs[@]}" || log "could not install ${missing_libs[*]}: the import check below says what is missing"
+  fi
+}
 
 # ---------------------------------------------------------------- 2. python packages
 stamp="$VENV/.torchrl_oes-installed"
@@ -84,6 +91,7 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   fi
   pipq "$TORCH_SPEC" "${torch_index[@]}"
   pipq -e ".[dev]" "$TORCH_SPEC" "${pins[@]}"
+  opencv_libs
   "$VPY" -c "import torch, torchrl, tensordict, mani_skill, sapien, hydra" \
     || { log "python packages failed to install (see above)"; exit 1; }
   echo "$want" > "$stamp"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import types
 from pathlib import Path
 
 import pytest
@@ -546,6 +547,39 @@ def test_make_policy_env_closes_what_it_built_when_scaling_fails(monkeypatch):
     with pytest.raises(ValueError):
         evaluation.make_policy_env(wrong, ENV_ID, scenes="fixed", control_mode=CM, max_episode_steps=HORIZON)
     assert len(built) == 1 and built[0].is_closed, "the env built before the failure was left open"
+
+
+def test_the_device_check_takes_cuda_as_the_current_cuda_device(monkeypatch):
+    """A policy moved with .to("cuda") reports cuda:0, the GPU sim's device is "cuda": the same device."""
+    import torchrl_oes.envs as envs
+    import torchrl_oes.envs.maniskill as maniskill
+
+    from torchrl_oes import evaluation
+
+    class Built(Exception):
+        pass
+
+    def built(*args, **kwargs):
+        raise Built
+
+    class OnCuda0(torch.nn.Module):  # reports cuda:0 without a GPU
+        chunk_size = H
+
+        def parameters(self, recurse=True):
+            return iter([types.SimpleNamespace(device=torch.device("cuda", 0))])
+
+        def buffers(self, recurse=True):
+            return iter([])
+
+    monkeypatch.setattr(envs, "make_maniskill_env", built)
+    monkeypatch.setattr(maniskill, "_sim_device", lambda backend: torch.device("cuda"))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 0)
+    with pytest.raises(Built):  # passed the check, on to building the env
+        evaluation.make_policy_env(OnCuda0(), ENV_ID, sim_backend="physx_cuda", control_mode=CM)
+    monkeypatch.setattr(torch.cuda, "current_device", lambda: 1)  # "cuda" is another GPU now
+    with pytest.raises(ValueError, match="the policy is on cuda:0"):
+        evaluation.make_policy_env(OnCuda0(), ENV_ID, sim_backend="physx_cuda", control_mode=CM)
 
 
 def test_a_policy_on_another_device_than_the_sim_is_refused_before_any_env(monkeypatch):

@@ -682,15 +682,18 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_ca
     import torchrl_oes.online_es as online_es
 
     reran = []
+    real_run = online_es.run_online_es
 
-    def fake_run(cfg, *, run_dir):
+    def recording_run(cfg, *, run_dir, overwrite=False):
         reran.append(Path(run_dir).name)
-        return runs[Path(run_dir).name]
+        # the real run, into the folder that holds the variant's first run (replaced, not refused)
+        return real_run(cfg, run_dir=run_dir, overwrite=overwrite)
 
-    monkeypatch.setattr(online_es, "run_online_es", fake_run)
+    monkeypatch.setattr(online_es, "run_online_es", recording_run)
     again = ablations.main(argv + ["--resume", "--sigma-start", "0.2"])
     assert reran == ["sigma_anneal"]
     assert again["runs"]["omega1"]["final"] == runs["omega1"]["final"]
+    assert again["runs"]["sigma_anneal"]["train_stats"][0]["sigma"] == pytest.approx(0.2)
 
 
 def test_sft_baseline_can_be_made_in_a_child_process(tmp_path, sft_cache):
@@ -1004,6 +1007,10 @@ def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
     with pytest.raises(FileExistsError, match="already holds a run"):
         run_online_es(cfg, run_dir=tmp_path / "run")
     assert {f.name: f.read_bytes() for f in (tmp_path / "run").iterdir() if f.is_file()} == before
+    # overwrite=True (the benchmarks' reruns): the old run's state and summary go, a new run is made
+    (tmp_path / "run" / "summary.json").write_text("{}")
+    again = run_online_es(cfg, run_dir=tmp_path / "run", overwrite=True)
+    assert again["updates"] == 1 and json.loads((tmp_path / "run" / "summary.json").read_text())["updates"] == 1
     # every finished episode belongs to a pair that finished with it
     assert summary["pairs"] >= 1 and 2 * summary["pairs"] == summary["episodes"]
     assert 0 <= summary["discordant_pairs"] <= summary["pairs"]

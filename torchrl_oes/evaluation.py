@@ -400,6 +400,16 @@ def scene_config(
     return SceneConfig.from_any(scenes)
 
 
+def _device_key(device: torch.device) -> tuple[str, int]:
+    """``(type, index)`` with the index filled in: ``cuda`` is the current CUDA device, as ``cuda:0``."""
+    device = torch.device(device)
+    if device.index is not None:
+        return device.type, device.index
+    if device.type == "cuda" and torch.cuda.is_available():
+        return device.type, torch.cuda.current_device()
+    return device.type, 0
+
+
 def make_policy_env(
     actor: Any,
     env_id: str,
@@ -445,7 +455,7 @@ def make_policy_env(
     if isinstance(actor, torch.nn.Module):
         devices = {p.device for p in actor.parameters()} | {b.device for b in actor.buffers()}
         sim_device = _sim_device(sim_backend)
-        if devices and devices != {sim_device}:
+        if devices and {_device_key(d) for d in devices} != {_device_key(sim_device)}:
             raise ValueError(
                 f"the policy is on {', '.join(sorted(map(str, devices)))} but sim_backend={sim_backend!r} "
                 f"steps on {sim_device}: move it first (policy.to({str(sim_device)!r}))."
@@ -893,7 +903,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:  # the policy runs on the device of the sim it was trained on (cuda for the GPU sim)
         actor = actor.to(_sim_device(extra.get("sim_backend", "cpu")))
-    except ValueError as err:  # e.g. a GPU-sim checkpoint on a machine without CUDA
+    except (ValueError, RuntimeError) as err:  # e.g. a GPU-sim checkpoint without CUDA / PhysX GPU library
         parser.error(f"{path}: {err}")
     if args.frames and extra.get("obs_mode", "state") != "state":
         parser.error(f"--frames records beside the flat state; {path} reads obs_mode={extra['obs_mode']!r}")

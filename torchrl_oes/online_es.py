@@ -197,7 +197,11 @@ def _chunk_size(cfg: DictConfig) -> int:
     """H of the policy the run adapts: the base checkpoint's, else the SFT config's."""
     base = cfg.get("base_checkpoint", None)
     if base is not None:
-        return int(torch.load(Path(str(base)).expanduser(), map_location="cpu", weights_only=True)["config"]["chunk_size"])
+        try:
+            saved = torch.load(Path(str(base)).expanduser(), map_location="cpu", weights_only=True)
+            return int(saved["config"]["chunk_size"])
+        except Exception as err:  # noqa: BLE001  (one message for an unreadable / foreign file)
+            raise ValueError(f"base_checkpoint {base}: cannot read its chunk size ({err!r})") from None
     return int(cfg.sft.policy.chunk_size)
 
 
@@ -690,11 +694,16 @@ def make_oes_env(cfg: DictConfig, actor):
     return env, perturbation
 
 
-def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
+def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -> dict:
     """Runs the whole Online-ES job described by ``cfg`` (see ``recipes/config/oes_maniskill.yaml``).
 
     Returns a summary dict (also written to ``run_dir/summary.json``) with the before/after
     evaluations, the curve, the training statistics, the printed ``table`` and the ``plot`` path.
+
+    A fresh run (``oes.resume=false``) in a ``run_dir`` that already holds a run (its
+    :data:`STATE_FILE` or ``summary.json``) is refused before any work, unless ``overwrite=True``
+    (the benchmarks that re-run a variant in its own folder), which removes those files (and
+    :data:`BEST_ACTOR_FILE`) first; the logger's CSV files are appended to.
     """
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -730,7 +739,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         )
     if not resume:
         earlier = [f for f in (STATE_FILE, "summary.json") if (run_dir / f).is_file()]
-        if earlier:
+        if earlier and overwrite:  # a benchmark re-running a variant in its own folder
+            for name in (*earlier, BEST_ACTOR_FILE):
+                (run_dir / name).unlink(missing_ok=True)
+        elif earlier:
             raise FileExistsError(
                 f"run_dir {run_dir} already holds a run ({', '.join(earlier)}); a fresh run would overwrite "
                 "its training state and checkpoints and append to its logs. Resume it (oes.resume=true or "

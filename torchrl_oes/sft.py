@@ -115,6 +115,15 @@ def _positive_int(value: Any, name: str, *, minimum: int = 1) -> None:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
 
 
+def _auto_is_gpu() -> bool:
+    """Whether ``sim_backend="auto"`` picks the GPU sim here (CUDA and SAPIEN's PhysX GPU library)."""
+    if not torch.cuda.is_available():
+        return False
+    from torchrl_oes.envs import physx_gpu_library
+
+    return bool(physx_gpu_library()[1])
+
+
 def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
     """Checks a config before any work starts; raises ``ValueError`` naming the bad field."""
     cfg = _as_config(cfg)
@@ -128,7 +137,7 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
         )
     _positive_int(env.max_episode_steps, "env.max_episode_steps")
     backend = str(env.get("sim_backend", "cpu"))
-    if backend in ("physx_cuda", "gpu", "cuda") or (backend == "auto" and torch.cuda.is_available()):
+    if backend in ("physx_cuda", "gpu", "cuda") or (backend == "auto" and _auto_is_gpu()):
         raise ValueError(
             f"env.sim_backend={backend!r} (the GPU sim): the SFT step trains its policy on the CPU and "
             "evaluates it on the CPU sim (the demos come from it too). Keep sft.env.sim_backend=cpu and "
