@@ -2,7 +2,10 @@
 
 Same task, same process, and the same physics: every run starts from the same scene and replays
 the same pre-drawn uniform random action sequence (a policy that indexes a table), so the three
-differ only in the stepping machinery. They are interleaved over ``--repeats`` rounds and the
+differ only in the stepping machinery. The rates count the simulator steps that ran
+(:class:`~torchrl_oes.testing.SimStepCounter`): with ``--chunk-size H`` a chunk whose episode ends
+inside it runs fewer than ``H`` (the rest is skipped, so (b) / (c) then replay the table with
+those actions left out), and the Collector rounds its batch up to a multiple of the envs. They are interleaved over ``--repeats`` rounds and the
 median of each is reported, with ratios to (a). Targets (issue 2): (c) within 1.10x of (a)'s time on the CPU sim; on a GPU with
 1,024 envs, (c) at >= 90% of (a)'s throughput.
 
@@ -24,6 +27,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import TransformedEnv
 
 from torchrl_oes.envs import ChunkedAction, ManiSkillEnv
+from torchrl_oes.testing import SimStepCounter
 
 
 def sync(device):
@@ -69,19 +73,20 @@ def raw_loop(env, actions: torch.Tensor, steps: int, num_envs: int, device) -> f
     return steps * num_envs / (time.perf_counter() - start)
 
 
-def torchrl_rollout(env, policy, steps: int) -> float:
+def torchrl_rollout(env, counter: SimStepCounter, policy, steps: int) -> float:
     policy.t = 0
     env.reset()
     sync(env.device)
-    start = time.perf_counter()
+    before, start = counter.steps, time.perf_counter()
     env.rollout(steps // (policy.chunk_size or 1), policy, break_when_any_done=False)
     sync(env.device)
-    return steps * env.batch_size.numel() / (time.perf_counter() - start)
+    return (counter.steps - before) / (time.perf_counter() - start)
 
 
 def collector_run(make_env, policy, steps: int) -> float:
     policy.t = 0
     env = make_env()
+    counter = SimStepCounter(env)
     frames = steps * env.batch_size.numel()
     batches = 4
     chunk = policy.chunk_size or 1
@@ -91,11 +96,11 @@ def collector_run(make_env, policy, steps: int) -> float:
     iterator = iter(collector)
     next(iterator)  # start-up (first reset, buffer allocation) is not throughput: not timed
     sync(env.device)
-    start = time.perf_counter()
+    before, start = counter.steps, time.perf_counter()
     for _ in range(batches):
         next(iterator)
     sync(env.device)
-    rate = (frames // (batches * chunk)) * batches * chunk / (time.perf_counter() - start)
+    rate = (counter.steps - before) / (time.perf_counter() - start)
     collector.shutdown()  # teardown (closes the env, ~0.2 s) is not timed either
     return rate
 
@@ -130,17 +135,18 @@ def main() -> None:
         return env
 
     env = make_env()
+    counter = SimStepCounter(env)
     generator = torch.Generator(device="cpu").manual_seed(0)
     actions = (torch.rand(args.steps, args.num_envs, action_dim, generator=generator) * 2 - 1).to(device)
     policy = TablePolicy(actions, args.chunk_size)
     # warm-up
     raw_loop(raw, actions, 20, args.num_envs, device)
-    torchrl_rollout(env, policy, 20)
+    torchrl_rollout(env, counter, policy, 20)
 
     rates = {"a": [], "b": [], "c": []}
     for _ in range(args.repeats):
         rates["a"].append(raw_loop(raw, actions, args.steps, args.num_envs, device))
-        rates["b"].append(torchrl_rollout(env, policy, args.steps))
+        rates["b"].append(torchrl_rollout(env, counter, policy, args.steps))
         rates["c"].append(collector_run(make_env, policy, args.steps))
     med = {k: statistics.median(v) for k, v in rates.items()}
     print(f"{args.env_id} {args.control_mode} num_envs={args.num_envs} backend={args.sim_backend} "

@@ -100,7 +100,13 @@ def collect_trajectories(cfg, actor, num: int, *, progress: bool = False):
     finally:
         bar.close()
         collector.shutdown()
-    return trajs[:num], perturbation
+    trajs = trajs[:num]
+    if cfg.oes.mirrored:  # whole pairs only: the cut at num may have split the last one
+        count: dict = {}
+        for t in trajs:
+            count[t["pair"]] = count.get(t["pair"], 0) + 1
+        trajs = [t for t in trajs if count[t["pair"]] == 2]
+    return trajs, perturbation
 
 
 def trajectory_gradients(loss_fn, trajs: list[dict]) -> tuple[torch.Tensor, list[float]]:
@@ -211,14 +217,15 @@ def omega_for_cosine(rho: float, cos: float = 0.5) -> float:
 
 
 def analyse(gram: torch.Tensor, success: torch.Tensor, groups: torch.Tensor | None, *,
-            omega: int, reps: int, seed: int) -> dict:
+            omega: int, reps: int, seed: int, feedback: str = "failure_aware") -> dict:
     """Every statistic of the module docstring from the Gram matrix ``h_i·h_j`` and the outcomes.
 
     With ``groups`` (mirrored pairs) ``rho`` is per pair and ``|Ω|`` counts trajectories, so
     ``|Ω| = 10`` is 5 pairs.
     """
     gen = torch.Generator().manual_seed(seed)
-    J = success.double() * 2 - 1
+    # the J the update weights each trajectory with: +1 / -1, or 1 / 0 with oes.feedback=success_only
+    J = success.double() if feedback == "success_only" else success.double() * 2 - 1
     size = 1 if groups is None else J.numel() / torch.unique(groups).numel()
     rows = {}
     for name, Jv in (("real J", J), ("centered J", J - J.mean())):
@@ -351,9 +358,13 @@ def main(argv: list[str] | None = None) -> dict:
     base = ["env.parallel=false", f"oes.seed={args.seed}", "logger.progress=false",
             *[f"sft.{o}" for o in args.sft], *args.oes]
     cfgs = {name: compose(base + list(ov)) for name, ov in settings.items()}
-    for cfg in cfgs.values():  # every setting is checked before the first collects
+    for name, cfg in cfgs.items():  # every setting is checked before the first collects
         validate_oes_config(cfg)
         validate_config(cfg.sft)
+        if cfg.oes.get("feedback_baseline", None) not in (None, "none"):
+            raise ValueError(f"setting {name!r}: oes.feedback_baseline={cfg.oes.feedback_baseline!r} would zero every "
+                             "per-trajectory gradient (each h_i is taken alone, at J = 1, where J - mean J = 0); "
+                             "the ES baseline is the table's 'centered J' row: drop the override.")
     t0, results, saved = time.perf_counter(), {}, {}
     for name, cfg in cfgs.items():
         if cfg.get("base_checkpoint", None) is not None:  # the recipe's base_checkpoint: e.g. a run's oes_actor_1.pt
@@ -386,7 +397,7 @@ def main(argv: list[str] | None = None) -> dict:
             del grads
             saved.setdefault(name, {"success": success, "groups": groups})[target] = gram
             res["targets"][target] = analyse(gram, success, groups, omega=args.omega, reps=args.reps,
-                                             seed=args.seed)
+                                             seed=args.seed, feedback=cfg.oes.feedback)
             res.setdefault("drift_max", {})[target] = max(drifts)
         results[name] = res
         print(f"[{time.perf_counter() - t0:5.0f}s] {name}: {len(trajs)} trajectories, success "

@@ -3,8 +3,10 @@
 Part 1 (target <= 1.10x): time and memory of one Online-ES update (OnlineESLoss on an Omega batch
 + backward + Adam step) against a minimal hand-written PyTorch version of the same update
 (the Euler loop written out, the same loss formula), on the same batch, same process, interleaved.
-Memory: bytes allocated by the update as counted by torch.profiler (CPU: there is no peak counter
-for the CPU allocator; on CUDA the peak from torch.cuda.max_memory_allocated is printed too).
+Memory: the update's peak, the most bytes it holds at once above what was allocated before it
+(CPU: the running sum of torch.profiler's memory events in time order, as the CPU allocator has no
+peak counter; CUDA: torch.cuda.max_memory_allocated minus memory_allocated before the call).
+Gradients are freed before each measured call, so neither side starts with them held.
 
 Part 2: env steps/s of a TorchRL Collector over the chunked ManiSkill env with ActionScaling,
 with and without TrajectoryPerturbation, same policy (an MLP FlowMatchingActor), same process.
@@ -71,12 +73,31 @@ def timed(fn, device) -> float:
     return time.perf_counter() - start
 
 
-def allocated_bytes(fn) -> int:
+def peak_cpu_bytes(fn) -> int:
+    """The most CPU bytes ``fn`` holds at once above its start: the running sum of the profiler's
+    ``[memory]`` events (allocations +, frees -) in time order."""
+    from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU], profile_memory=True) as prof:
         fn()
-    return sum(max(e.self_cpu_memory_usage, 0) for e in prof.key_averages())
+    events = sorted((e for e in prof.profiler.kineto_results.events()
+                     if e.name() == "[memory]" and e.device_type() == DeviceType.CPU), key=lambda e: e.start_ns())
+    held = peak = 0
+    for event in events:
+        held += event.nbytes()
+        peak = max(peak, held)
+    return peak
+
+
+def peak_cuda_bytes(fn) -> int:
+    """The most CUDA bytes ``fn`` holds at once above what was allocated before it."""
+    torch.cuda.synchronize()
+    before = torch.cuda.memory_allocated()
+    torch.cuda.reset_peak_memory_stats()
+    fn()
+    torch.cuda.synchronize()
+    return torch.cuda.max_memory_allocated() - before
 
 
 def update_benchmark(args) -> None:
@@ -104,17 +125,15 @@ def update_benchmark(args) -> None:
           f"|Omega|={args.omega}, K={actor.num_steps}, MLP, device={device}, {args.repeats} repeats")
     print(f"  hand-written PyTorch : {m_hand * 1e3:8.2f} ms / update")
     print(f"  OnlineESLoss         : {m_lib * 1e3:8.2f} ms / update   ratio {m_lib / m_hand:.3f}x")
-    b_lib, b_hand = allocated_bytes(lib), allocated_bytes(hand)
-    print(f"  allocated per update : hand-written {b_hand / 2**20:.1f} MiB, OnlineESLoss "
-          f"{b_lib / 2**20:.1f} MiB   ratio {b_lib / max(b_hand, 1):.3f}x (torch.profiler, CPU allocator)")
-    if device.type == "cuda":
-        peaks = []
-        for fn in (hand, lib):
-            torch.cuda.reset_peak_memory_stats()
-            fn()
-            peaks.append(torch.cuda.max_memory_allocated())
-        print(f"  CUDA peak            : hand-written {peaks[0] / 2**20:.1f} MiB, OnlineESLoss "
-              f"{peaks[1] / 2**20:.1f} MiB   ratio {peaks[1] / peaks[0]:.3f}x")
+    peak = peak_cuda_bytes if device.type == "cuda" else peak_cpu_bytes
+    peaks = []
+    for fn, optim in ((hand, ref_opt), (lib, lib_opt)):
+        optim.zero_grad(set_to_none=True)  # no gradients held before the call
+        peaks.append(peak(fn))
+    where = "torch.cuda peak" if device.type == "cuda" else "torch.profiler, CPU allocator"
+    print(f"  peak memory / update : hand-written {peaks[0] / 2**20:.2f} MiB, OnlineESLoss "
+          f"{peaks[1] / 2**20:.2f} MiB   ratio {peaks[1] / max(peaks[0], 1):.3f}x ({where}, above what "
+          "was held before)")
 
 
 def collection_benchmark(args) -> None:
@@ -137,7 +156,11 @@ def collection_benchmark(args) -> None:
         return env
 
     def rate(perturbed: bool) -> float:
-        collector = Collector(make(perturbed), actor, frames_per_batch=args.collect_chunks // 4,
+        from torchrl_oes.testing import SimStepCounter
+
+        env = make(perturbed)
+        counter = SimStepCounter(env)  # the steps that ran (a chunk cut by its episode's end runs fewer)
+        collector = Collector(env, actor, frames_per_batch=args.collect_chunks // 4,
                               total_frames=-1, auto_register_policy_transforms=False)
         start = time.perf_counter()
         for i, _ in enumerate(collector):
@@ -145,7 +168,7 @@ def collection_benchmark(args) -> None:
                 break
         elapsed = time.perf_counter() - start
         collector.shutdown()
-        return args.collect_chunks * args.chunk_size / elapsed
+        return counter.steps / elapsed
 
     rates = {False: [], True: []}
     for _ in range(args.collect_repeats):
@@ -170,6 +193,10 @@ def main() -> None:
     parser.add_argument("--collect-repeats", type=int, default=3)
     parser.add_argument("--skip-collection", action="store_true")
     args = parser.parse_args()
+    if args.chunks < args.omega:
+        parser.error(f"--chunks ({args.chunks}) must be >= --omega ({args.omega}): every trajectory needs a chunk")
+    if args.collect_chunks < 4:
+        parser.error(f"--collect-chunks must be >= 4 (four collector batches), got {args.collect_chunks}")
     torch.set_num_threads(1)
     update_benchmark(args)
     if not args.skip_collection:

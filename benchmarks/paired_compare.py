@@ -32,6 +32,8 @@ def main(argv=None) -> None:
         name, sep, path = item.partition("=")
         if not sep:
             parser.error(f"expected NAME=PATH, got {item!r}")
+        if name in runs:
+            parser.error(f"the name {name!r} is given twice: each run needs its own")
         try:
             with open(path) as f:
                 runs[name] = json.load(f)
@@ -39,13 +41,27 @@ def main(argv=None) -> None:
             parser.error(f"{name}: no evaluation JSON at {path}")
         except json.JSONDecodeError as err:
             parser.error(f"{name}: {path} is not an evaluation JSON ({err})")
-    print(f"{'policy':12s}{'n':>6s}{'rate':>8s}{'95% CI':>18s}")
     rows, recounted = [], {}
     for name, res in runs.items():
-        result = EvalResult.from_dict(res)  # recounted from the episodes
+        try:
+            if not isinstance(res, dict) or not res.get("episodes"):
+                raise ValueError("no per-episode records")
+            result = EvalResult.from_dict(res)  # recounted from the episodes
+        except (KeyError, TypeError, ValueError) as err:
+            parser.error(f"{name}: not an evaluation JSON with episodes (python -m torchrl_oes.evaluation "
+                         f"--json): {err!r}")
         recounted[name] = result.to_dict(episodes=False)  # rates and per-scene counts
         rate, (lo, hi), n = getattr(result, args.key), getattr(result, f"{args.key}_ci"), result.num_episodes
         rows.append((name, rate, lo, hi, n))
+    comparisons = {}  # every pair checked before anything is printed
+    for a, b in itertools.combinations(runs, 2):
+        try:  # the per-scene counts from the episodes too, as the rates
+            comparisons[a, b] = paired_comparison({**runs[a], **recounted[a]}, {**runs[b], **recounted[b]},
+                                                  key=args.key)
+        except ValueError as err:
+            parser.error(f"{a} vs {b}: {err}")
+    print(f"{'policy':12s}{'n':>6s}{'rate':>8s}{'95% CI':>18s}")
+    for name, rate, lo, hi, n in rows:
         print(f"{name:12s}{n:6d}{rate:8.3f}{f'[{lo:.3f}, {hi:.3f}]':>18s}")
     from torchrl_oes.provenance import provenance_differences
 
@@ -60,8 +76,7 @@ def main(argv=None) -> None:
         if diff:
             print(f"note: {a} and {b} were evaluated on different stacks ({'; '.join(diff)})")
     print(f"\n{'a vs b':24s}{'only a':>8s}{'only b':>8s}{'McNemar p':>12s}{'scenes a>b / a<b / =':>24s}")
-    for a, b in itertools.combinations(runs, 2):
-        c = paired_comparison(runs[a], runs[b], key=args.key)
+    for (a, b), c in comparisons.items():
         scenes = f"{c['scenes_up']} / {c['scenes_down']} / {c['scenes_equal']}"
         # the exact p-value underflows float64 for the widest splits: say so instead of printing 0
         p = f"{c['p_value']:.2g}" if c["p_value"] >= 1e-300 else "<1e-300"

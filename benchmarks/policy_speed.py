@@ -2,8 +2,9 @@
 
 Measured, interleaved over ``--repeats`` rounds (median reported):
 
-(a) env: one chunk of ``H`` random actions through the TorchRL ManiSkill env with
-    ``ChunkedAction`` (the env the policy runs in), reported per env step (chunk time / H);
+(a) env: chunks of ``H`` random actions through the TorchRL ManiSkill env with
+    ``ChunkedAction`` (the env the policy runs in), reported per simulator step that ran (a chunk
+    whose episode ends inside it runs fewer than ``H``: :class:`~torchrl_oes.testing.SimStepCounter`);
 (b) policy: one :class:`~torchrl_oes.modules.FlowMatchingActor` forward (``K`` Euler steps,
     latent sampled, no grad) for ``--num-envs`` observations, per chunk and per env step
     (chunk time / H);
@@ -29,16 +30,17 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl_oes.envs import make_maniskill_env
 from torchrl_oes.modules import FlowMatchingActor, make_flow_actor
 from torchrl_oes.objectives import FlowMatchingBCLoss
+from torchrl_oes.testing import SimStepCounter
 
 
-def time_env(env, chunks: int, chunk_size: int, action_dim: int) -> float:
-    """Seconds per env step (chunk time / H), over ``chunks`` chunks with resets when done."""
+def time_env(env, counter: SimStepCounter, chunks: int, chunk_size: int, action_dim: int) -> float:
+    """Seconds per simulator step that ran, over ``chunks`` chunks with resets when done."""
     td = env.reset()
-    start = time.perf_counter()
+    before, start = counter.steps, time.perf_counter()
     for _ in range(chunks):
         td["action"] = torch.rand(*env.batch_size, chunk_size, action_dim) * 2 - 1
         _, td = env.step_and_maybe_reset(td)
-    return (time.perf_counter() - start) / (chunks * chunk_size)
+    return (time.perf_counter() - start) / (counter.steps - before)
 
 
 @torch.no_grad()
@@ -105,6 +107,7 @@ def main() -> None:
         args.env_id, sim_backend="cpu", control_mode=args.control_mode,
         chunk_size=args.chunk_size, ignore_terminations=True, scenes="random", seed=0,
     )
+    counter = SimStepCounter(env)
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_dim = env.action_spec.shape[-1]
     if not args.checkpoint:
@@ -117,7 +120,7 @@ def main() -> None:
 
     env_t, pol_t, sft_r = [], [], []
     for _ in range(args.repeats):
-        env_t.append(time_env(env, args.chunks, args.chunk_size, action_dim))
+        env_t.append(time_env(env, counter, args.chunks, args.chunk_size, action_dim))
         pol_t.append(time_policy(actor, obs, args.calls))
         sft_r.append(time_sft(actor, args.batch_size, args.sft_steps))
     env.close()
@@ -127,7 +130,7 @@ def main() -> None:
     sft = statistics.median(sft_r)
     ratio = per_step / env_step
     print(f"{args.env_id} ({args.control_mode}), CPU sim, torch threads={args.threads}; policy "
-          f"{args.net} ({n_params:,} params), H={args.chunk_size}, K={args.num_steps}, "
+          f"{type(actor.action_expert).__name__} ({n_params:,} params), H={args.chunk_size}, K={args.num_steps}, "
           f"batch {args.num_envs}; median of {args.repeats}")
     print(f"(a) env step:              {env_step * 1e3:8.3f} ms  ({1 / env_step:7.1f} steps/s)")
     print(f"(b) policy per chunk:      {chunk * 1e3:8.3f} ms")

@@ -8,6 +8,7 @@ tests run that path here; the CUDA tests in test_envs.py / test_oes_recipe.py ch
 """
 from __future__ import annotations
 
+import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.collectors import Collector
@@ -216,3 +217,21 @@ def test_rows_outside_the_step_mask_keep_their_last_output_across_resets():
     masked = env.step(TensorDict({"action": torch.ones(2, 2), "_step": torch.tensor([True, False])},
                                  batch_size=[2]))["next"]
     assert (masked[1] == last_row1).all()
+
+
+def test_sim_step_counter_counts_the_steps_that_ran_not_chunks_times_h():
+    from torchrl_oes.testing import SimStepCounter
+
+    # episodes of 5 steps, chunks of 4: each episode takes a full chunk and a chunk cut after 1 step
+    env = TransformedEnv(ManiSkillWrapper(FakeManiSkillEnv(1, max_episode_steps=5, speed=0.0), scenes="fixed"),
+                         ChunkedAction(4))
+    counter = SimStepCounter(env)
+    env.rollout(6, break_when_any_done=False)  # 6 chunks = 3 episodes
+    assert counter.steps == 3 * 5 != 6 * 4
+    batched = TransformedEnv(ManiSkillWrapper(FakeManiSkillEnv(3, max_episode_steps=5, speed=0.0), scenes="fixed"),
+                             ChunkedAction(4))
+    rows = SimStepCounter(batched)
+    batched.rollout(2, break_when_any_done=False)
+    assert rows.steps == 3 * 5  # one sim step moves every row
+    with pytest.raises(TypeError, match="SimStepCounter needs a ManiSkillWrapper"):
+        SimStepCounter(object())

@@ -79,6 +79,20 @@ def test_mirrored_pairs_are_the_units(es_signal):
     assert blind["p_value"] > 0.01 and blind["rho"] < real["rho_ci"][0]
 
 
+def test_success_only_feedback_weights_failures_zero(es_signal):
+    """With oes.feedback=success_only the update is Σ_{successes} h: a failure's h cannot add signal."""
+    gen = torch.Generator().manual_seed(4)
+    n, dim = 400, 30
+    grads = torch.randn(n, dim, generator=gen, dtype=torch.float64)
+    success = torch.rand(n, generator=gen) < 0.5
+    grads[~success] += 5.0  # failures share a direction; successes do not
+    gram = grads @ grads.T
+    aware = es_signal.analyse(gram, success, None, omega=10, reps=50, seed=0)["real J"]
+    only = es_signal.analyse(gram, success, None, omega=10, reps=50, seed=0, feedback="success_only")["real J"]
+    assert aware["rho"] > 0.3  # -h of the failures: one common direction
+    assert only["rho"] < 0.05  # J = 0 on them: only the successes' (directionless) h are left
+
+
 def test_predicted_cosine_and_the_omega_it_needs_agree(es_signal):
     for rho in (1e-4, 0.01, 0.2):
         omega = es_signal.omega_for_cosine(rho, 0.5)
@@ -121,6 +135,14 @@ def test_tiny_run_measures_both_targets_and_mirrored_pairs(tmp_path, es_signal):
     assert Path(result["plot"]).is_file() and (tmp_path / "out" / "results.json").is_file()
     grams = torch.load(tmp_path / "out" / "grams.pt", weights_only=False)
     assert grams["iid"]["executed"].shape == (8, 8) and grams["mirrored"]["groups"].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
+
+
+def test_the_es_baseline_setting_is_refused_before_any_work(tmp_path, es_signal):
+    with pytest.raises(ValueError, match="would zero every per-trajectory gradient"):
+        es_signal.main(["--trajectories", "4", "--omega", "2", "--out", str(tmp_path / "out"),
+                        "--setting", "centered", "oes.feedback_baseline=mean",
+                        "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}"])
+    assert not (tmp_path / "demos").exists()
 
 
 def test_base_checkpoint_is_the_measured_policy_and_targets_are_chosen(tmp_path, es_signal):

@@ -449,10 +449,19 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
     heights = [round(p.get_height(), 3) for p in figures[-1].axes[0].patches]
     # scene 0 holds the even episodes, scene 1 the odd ones: a solves 7 / 10 and 6 / 10, b 4 / 10 and 3 / 10
     assert heights == [0.7, 0.6, 0.4, 0.3]
-    # a missing or unreadable file: one error naming it, before any table is printed
+    # the table's scene counts come from the episodes too: the stale summary above changes nothing
+    tool.main([f"a={tmp_path / 'stale.json'}", f"b={tmp_path / 'b.json'}"])
+    assert capsys.readouterr().out.splitlines()[-1].split()[-5:] == ["2", "/", "0", "/", "0"]
+    # a missing or unreadable file, a JSON of another kind, a name given twice, runs of other episodes:
+    # one error naming it, before any table is printed
     (tmp_path / "bad.json").write_text("{")
+    (tmp_path / "summary.json").write_text(json.dumps({"updates": 4, "final": {}}))
+    (tmp_path / "short.json").write_text(json.dumps(ev(b[:-1])))
     for arg, match in ((f"c={tmp_path / 'missing.json'}", "c: no evaluation JSON at"),
-                       (f"c={tmp_path / 'bad.json'}", "c: .*bad.json is not an evaluation JSON")):
+                       (f"c={tmp_path / 'bad.json'}", "c: .*bad.json is not an evaluation JSON"),
+                       (f"c={tmp_path / 'summary.json'}", "c: not an evaluation JSON with episodes"),
+                       (f"a={tmp_path / 'b.json'}", "the name 'a' is given twice"),
+                       (f"c={tmp_path / 'short.json'}", "a vs c: paired_comparison: the two evaluations did not")):
         with pytest.raises(SystemExit):
             tool.main([f"a={tmp_path / 'a.json'}", arg])
         captured = capsys.readouterr()

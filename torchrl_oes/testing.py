@@ -24,7 +24,7 @@ from torch import nn
 from torchrl.data.tensor_specs import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-__all__ = ["FakeManiSkillEnv", "ToyChunkEnv", "ToyChunkPolicy"]
+__all__ = ["FakeManiSkillEnv", "SimStepCounter", "ToyChunkEnv", "ToyChunkPolicy"]
 
 
 class ToyChunkEnv(EnvBase):
@@ -389,3 +389,38 @@ class ToyChunkPolicy(TensorDictModuleBase):
         tensordict.set(self.noise_key, z)
         tensordict.set(self.action_key, self.regenerate(tensordict))
         return tensordict
+
+
+class SimStepCounter:
+    """Counts the simulator steps that run under a (transformed) :class:`~torchrl_oes.envs.ManiSkillWrapper`.
+
+    For throughput measurements: a chunk of ``H`` actions runs fewer than ``H`` steps when its
+    episode ends inside it (:class:`~torchrl_oes.envs.ChunkedAction` skips the rest), so ``chunks
+    * H`` over-counts. This wraps the ManiSkill env's ``step``; each call adds the env's number of
+    rows (a batched GPU-sim env steps all its rows at once, as a raw ``gym`` loop does). In-process
+    envs only (not the workers of a :class:`~torchrl.envs.ParallelEnv`).
+
+    Examples:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_oes.envs import ChunkedAction, ManiSkillWrapper
+        >>> env = TransformedEnv(ManiSkillWrapper(FakeManiSkillEnv(2, max_episode_steps=3), scenes="fixed"),
+        ...                      ChunkedAction(4))
+        >>> counter = SimStepCounter(env)
+        >>> _ = env.rollout(1)  # one chunk of 4 actions; the episodes end after 3
+        >>> counter.steps
+        6
+    """
+
+    def __init__(self, env) -> None:
+        base = getattr(env, "base_env", env)
+        sim = getattr(base, "_env", None)
+        if sim is None or not hasattr(base, "_num_rows"):
+            raise TypeError(f"SimStepCounter needs a ManiSkillWrapper (or a TransformedEnv of one), got {type(env).__name__}.")
+        self.steps = 0
+        rows, step = int(base._num_rows), sim.step
+
+        def counted(*args, **kwargs):
+            self.steps += rows
+            return step(*args, **kwargs)
+
+        sim.step = counted
