@@ -87,7 +87,12 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   # torch first and pinned, so nothing later pulls a different (CUDA) build on a CPU machine.
   torch_index=()
   if ! command -v nvidia-smi >/dev/null 2>&1; then
-    torch_index=(--extra-index-url https://download.pytorch.org/whl/cpu)
+    cpu_index=https://download.pytorch.org/whl/cpu
+    if "$VPY" -c "import urllib.request; urllib.request.urlopen('$cpu_index/torch/', timeout=10)" >/dev/null 2>&1; then
+      torch_index=(--extra-index-url "$cpu_index")
+    else  # e.g. a machine that reaches only its own package mirrors (whose torch may already be the CPU build)
+      log "no NVIDIA GPU, and the PyTorch CPU index is not reachable: torch comes from pip's configured indexes"
+    fi
   fi
   pipq "$TORCH_SPEC" "${torch_index[@]}"
   pipq -e ".[dev]" "$TORCH_SPEC" "${pins[@]}"
