@@ -233,5 +233,9 @@ def test_sim_step_counter_counts_the_steps_that_ran_not_chunks_times_h():
     rows = SimStepCounter(batched)
     batched.rollout(2, break_when_any_done=False)
     assert rows.steps == 3 * 5  # one sim step moves every row
+    plain = ManiSkillWrapper(FakeManiSkillEnv(2, max_episode_steps=5), scenes="fixed")  # no transform
+    direct = SimStepCounter(plain)
+    plain.rollout(3, break_when_any_done=False)
+    assert direct.steps == 2 * 3
     with pytest.raises(TypeError, match="SimStepCounter needs a ManiSkillWrapper"):
         SimStepCounter(object())

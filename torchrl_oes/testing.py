@@ -412,10 +412,14 @@ class SimStepCounter:
     """
 
     def __init__(self, env) -> None:
-        base = getattr(env, "base_env", env)
-        sim = getattr(base, "_env", None)
-        if sim is None or not hasattr(base, "_num_rows"):
+        from torchrl.envs import TransformedEnv
+
+        from torchrl_oes.envs import ManiSkillWrapper
+
+        base = env.base_env if isinstance(env, TransformedEnv) else env
+        if not isinstance(base, ManiSkillWrapper):
             raise TypeError(f"SimStepCounter needs a ManiSkillWrapper (or a TransformedEnv of one), got {type(env).__name__}.")
+        sim = base._env
         self.steps = 0
         rows, step = int(base._num_rows), sim.step
 
