@@ -239,3 +239,11 @@ def test_sim_step_counter_counts_the_steps_that_ran_not_chunks_times_h():
     assert direct.steps == 2 * 3
     with pytest.raises(TypeError, match="SimStepCounter needs a ManiSkillWrapper"):
         SimStepCounter(object())
+
+
+def test_the_env_moves_only_to_its_simulators_device():
+    env = ManiSkillWrapper(FakeManiSkillEnv(2), scenes="fixed")
+    assert env.to("cpu") is env and env.to(torch.device("cpu", 0)) is env and env.device == torch.device("cpu")
+    with pytest.raises(ValueError, match=r"\.to\('meta'\): the simulator's data is on cpu"):
+        env.to("meta")
+    assert env.rollout(2)["next", "observation"].device == torch.device("cpu")  # still usable

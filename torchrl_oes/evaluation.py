@@ -400,16 +400,6 @@ def scene_config(
     return SceneConfig.from_any(scenes)
 
 
-def _device_key(device: torch.device) -> tuple[str, int]:
-    """``(type, index)`` with the index filled in: ``cuda`` is the current CUDA device, as ``cuda:0``."""
-    device = torch.device(device)
-    if device.index is not None:
-        return device.type, device.index
-    if device.type == "cuda" and torch.cuda.is_available():
-        return device.type, torch.cuda.current_device()
-    return device.type, 0
-
-
 def make_policy_env(
     actor: Any,
     env_id: str,
@@ -445,7 +435,7 @@ def make_policy_env(
         **kwargs: forwarded to :func:`~torchrl_oes.envs.make_maniskill_env`.
     """
     from torchrl_oes.envs import make_maniskill_env
-    from torchrl_oes.envs.maniskill import _sim_device
+    from torchrl_oes.envs.maniskill import _device_key, _sim_device
 
     if clip_actions is not None:
         low, high = (float(v) for v in clip_actions)

@@ -615,6 +615,16 @@ class ManiSkillWrapper(_EnvWrapper):
         """ManiSkill's ``render()`` (set ``render_mode`` when building the env)."""
         return self._env.render(*args, **kwargs)
 
+    def to(self, device) -> ManiSkillWrapper:
+        """The env on ``device``, which must be the simulator's: ManiSkill's data stays where its sim
+        runs (``cuda`` for the GPU sim, ``cpu`` for the CPU sim), so a move would mix devices."""
+        if _device_key(torch.device(device)) != _device_key(self.device):
+            raise ValueError(
+                f"{type(self).__name__}.to({str(device)!r}): the simulator's data is on {self.device}; "
+                "build the env with the sim backend of that device (sim_backend='physx_cuda' for cuda) instead."
+            )
+        return self  # already there (cpu / cpu:0, cuda / the current cuda:N name one device)
+
     def __repr__(self) -> str:
         base = self._env.unwrapped
         return (
@@ -783,6 +793,16 @@ def _resolve_backend(sim_backend: str) -> str:
     if resolved == "physx_cuda":
         _check_gpu_sim()
     return resolved
+
+
+def _device_key(device: torch.device) -> tuple[str, int]:
+    """``(type, index)`` with the index filled in: ``cuda`` is the current CUDA device, as ``cuda:0``."""
+    device = torch.device(device)
+    if device.index is not None:
+        return device.type, device.index
+    if device.type == "cuda" and torch.cuda.is_available():
+        return device.type, torch.cuda.current_device()
+    return device.type, 0
 
 
 def _sim_device(sim_backend: str) -> torch.device:
