@@ -25,6 +25,7 @@ from tensordict import TensorDict
 
 from torchrl_oes.modules import make_flow_actor
 from torchrl_oes.objectives import OnlineESLoss
+from torchrl_oes.testing import SimStepCounter
 
 
 def omega_batch(actor, n_traj: int, chunks: int, sigma: float, device) -> TensorDict:
@@ -156,8 +157,6 @@ def collection_benchmark(args) -> None:
         return env
 
     def rate(perturbed: bool) -> float:
-        from torchrl_oes.testing import SimStepCounter
-
         env = make(perturbed)
         counter = SimStepCounter(env)  # the steps that ran (a chunk cut by its episode's end runs fewer)
         collector = Collector(env, actor, frames_per_batch=args.collect_chunks // 4,

@@ -115,13 +115,16 @@ def _positive_int(value: Any, name: str, *, minimum: int = 1) -> None:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
 
 
-def _auto_is_gpu() -> bool:
-    """Whether ``sim_backend="auto"`` picks the GPU sim here (CUDA and SAPIEN's PhysX GPU library)."""
-    if not torch.cuda.is_available():
-        return False
-    from torchrl_oes.envs import physx_gpu_library
+def _picks_gpu_sim(backend: str) -> bool:
+    """Whether ``sim_backend=backend`` runs the GPU sim (``auto``: resolved as the envs resolve it,
+    without its warning), checked without requiring a GPU."""
+    from torchrl_oes.envs.maniskill import _BACKEND_ALIASES, _resolve_backend
 
-    return bool(physx_gpu_library()[1])
+    if backend != "auto":
+        return _BACKEND_ALIASES.get(backend) == "physx_cuda"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return _resolve_backend("auto") == "physx_cuda"
 
 
 def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
@@ -137,7 +140,7 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
         )
     _positive_int(env.max_episode_steps, "env.max_episode_steps")
     backend = str(env.get("sim_backend", "cpu"))
-    if backend in ("physx_cuda", "gpu", "cuda") or (backend == "auto" and _auto_is_gpu()):
+    if _picks_gpu_sim(backend):
         raise ValueError(
             f"env.sim_backend={backend!r} (the GPU sim): the SFT step trains its policy on the CPU and "
             "evaluates it on the CPU sim (the demos come from it too). Keep sft.env.sim_backend=cpu and "

@@ -523,9 +523,8 @@ class ManiSkillWrapper(_EnvWrapper):
         fresh.update({"reward": torch.zeros(column, dtype=torch.float32, device=self.device),
                       **{k: torch.zeros(column, dtype=torch.bool, device=self.device)
                          for k in ("terminated", "truncated", "done")}})
-        if self._last_next is not None and rows.numel() < n:
-            reset = torch.zeros(n, dtype=torch.bool, device=self.device).index_fill(0, rows_d, True)
-            fresh = _masked_merge(fresh, self._last_next, reset)
+        if self._last_next is not None and rows.numel() < n:  # a partial reset: `reset` is its mask
+            fresh = _masked_merge(fresh, self._last_next, reset.to(self.device))
         self._last_next = fresh
         return td
 
@@ -770,9 +769,12 @@ def _check_gpu_sim() -> None:
         )
 
 
+_BACKEND_ALIASES = {"cpu": "physx_cpu", "physx_cpu": "physx_cpu", "gpu": "physx_cuda",
+                    "cuda": "physx_cuda", "physx_cuda": "physx_cuda"}
+
+
 def _resolve_backend(sim_backend: str) -> str:
-    aliases = {"cpu": "physx_cpu", "physx_cpu": "physx_cpu", "gpu": "physx_cuda",
-               "cuda": "physx_cuda", "physx_cuda": "physx_cuda"}
+    aliases = _BACKEND_ALIASES
     if sim_backend == "auto":
         if not torch.cuda.is_available():
             return "physx_cpu"
