@@ -6,8 +6,8 @@ Measured, interleaved over ``--repeats`` rounds (median reported):
     ``ChunkedAction`` (the env the policy runs in), reported per simulator step that ran (a chunk
     whose episode ends inside it runs fewer than ``H``: :class:`~torchrl_oes.testing.SimStepCounter`);
 (b) policy: one :class:`~torchrl_oes.modules.FlowMatchingActor` forward (``K`` Euler steps,
-    latent sampled, no grad) for ``--num-envs`` observations, per chunk and per env step
-    (chunk time / H);
+    latent sampled, no grad) for ``--num-envs`` observations, per chunk and per env step (chunk
+    time over the steps a chunk ran in (a): ``H`` but for the chunks cut by an episode's end);
 (c) SFT: flow-matching BC steps/s (``FlowMatchingBCLoss`` + backward + Adam) at
     ``--batch-size`` on random data of the task's shapes.
 
@@ -33,14 +33,15 @@ from torchrl_oes.objectives import FlowMatchingBCLoss
 from torchrl_oes.testing import SimStepCounter
 
 
-def time_env(env, counter: SimStepCounter, chunks: int, chunk_size: int, action_dim: int) -> float:
-    """Seconds per simulator step that ran, over ``chunks`` chunks with resets when done."""
+def time_env(env, counter: SimStepCounter, chunks: int, chunk_size: int, action_dim: int) -> tuple[float, float]:
+    """Seconds per simulator step that ran, and steps per chunk, over ``chunks`` chunks with resets when done."""
     td = env.reset()
     before, start = counter.steps, time.perf_counter()
     for _ in range(chunks):
         td["action"] = torch.rand(*env.batch_size, chunk_size, action_dim) * 2 - 1
         _, td = env.step_and_maybe_reset(td)
-    return (time.perf_counter() - start) / (counter.steps - before)
+    steps = counter.steps - before
+    return (time.perf_counter() - start) / steps, steps / chunks
 
 
 @torch.no_grad()
@@ -120,13 +121,14 @@ def main() -> None:
 
     env_t, pol_t, sft_r = [], [], []
     for _ in range(args.repeats):
-        env_t.append(time_env(env, counter, args.chunks, args.chunk_size, action_dim))
+        seconds, steps_per_chunk = time_env(env, counter, args.chunks, args.chunk_size, action_dim)
+        env_t.append(seconds)
         pol_t.append(time_policy(actor, obs, args.calls))
         sft_r.append(time_sft(actor, args.batch_size, args.sft_steps))
     env.close()
     env_step = statistics.median(env_t)
     chunk = statistics.median(pol_t)
-    per_step = chunk / args.chunk_size
+    per_step = chunk / steps_per_chunk  # the same every repeat: the episodes are seeded and the horizon fixed
     sft = statistics.median(sft_r)
     ratio = per_step / env_step
     print(f"{args.env_id} ({args.control_mode}), CPU sim, torch threads={args.threads}; policy "
@@ -134,7 +136,7 @@ def main() -> None:
           f"batch {args.num_envs}; median of {args.repeats}")
     print(f"(a) env step:              {env_step * 1e3:8.3f} ms  ({1 / env_step:7.1f} steps/s)")
     print(f"(b) policy per chunk:      {chunk * 1e3:8.3f} ms")
-    print(f"    policy per env step:   {per_step * 1e3:8.3f} ms  (chunk / H)")
+    print(f"    policy per env step:   {per_step * 1e3:8.3f} ms  (chunk / {steps_per_chunk:.2f} steps a chunk ran)")
     print(f"    ratio (b)/(a):         {ratio:8.3f}   target <= 0.20: "
           f"{'OK' if ratio <= 0.20 else 'OVER'}")
     print(f"(c) SFT training:          {sft:8.1f} steps/s at batch {args.batch_size} "
