@@ -83,6 +83,47 @@ def torchrl_rollout(env, counter: SimStepCounter, policy, steps: int) -> float:
     return (counter.steps - before) / (time.perf_counter() - start)
 
 
+def breakdown(env, counter: SimStepCounter, policy, steps: int) -> dict:
+    """Where (b)'s time goes, per simulator step: ManiSkill's own ``step`` / ``reset``, the rest of
+    :class:`ManiSkillWrapper` (action checks, output tensordict), and TorchRL's machinery around it
+    (``EnvBase.step``, ``MultiAction``'s inner steps and ``step_mdp``, the rollout loop). One
+    separate rollout with timers on the instance (about 1 us per call), not one of the timed rounds."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    sim, clock = base._env, {"sim": 0.0, "wrapper": 0.0}
+
+    def timed(obj, name, bucket):
+        method = getattr(obj, name)
+
+        def run(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return method(*args, **kwargs)
+            finally:
+                clock[bucket] += time.perf_counter() - start
+        setattr(obj, name, run)
+
+    patched = [(sim, "step", "sim"), (sim, "reset", "sim"), (base, "_step", "wrapper"), (base, "_reset", "wrapper")]
+    saved = [(obj, name, obj.__dict__.get(name)) for obj, name, _ in patched]  # SimStepCounter's sim.step
+    for obj, name, bucket in patched:
+        timed(obj, name, bucket)
+    try:
+        policy.t = 0
+        env.reset()
+        clock.update(sim=0.0, wrapper=0.0)
+        before, start = counter.steps, time.perf_counter()
+        env.rollout(steps // (policy.chunk_size or 1), policy, break_when_any_done=False)
+        total = time.perf_counter() - start
+    finally:
+        for obj, name, own in saved:  # back to what was there: the class's method or SimStepCounter's
+            if own is None:
+                del obj.__dict__[name]
+            else:
+                obj.__dict__[name] = own
+    n = counter.steps - before
+    return {"sim": clock["sim"] / n, "wrapper": (clock["wrapper"] - clock["sim"]) / n,
+            "torchrl": (total - clock["wrapper"]) / n, "total": total / n}
+
+
 def collector_run(make_env, policy, steps: int) -> float:
     policy.t = 0
     env = make_env()
@@ -116,6 +157,8 @@ def main() -> None:
     parser.add_argument("--max-episode-steps", type=int, default=100)
     parser.add_argument("--chunk-size", type=int, default=None,
                         help="(b) and (c) execute H-action chunks through ChunkedAction (TorchRL MultiAction)")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also split (b)'s time per step into the simulator, ManiSkillWrapper and TorchRL")
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -156,6 +199,14 @@ def main() -> None:
     names = {"a": "(a) raw ManiSkill loop", "b": "(b) TorchRL ManiSkillEnv", "c": "(c) env + Collector"}
     for key, name in names.items():
         print(f"{name:28s}{med[key]:12.1f}{med['a'] / med[key]:19.3f}x{med[key] / med['a']:19.1%}")
+    if args.breakdown:
+        parts = [breakdown(env, counter, policy, args.steps) for _ in range(args.repeats)]
+        print("(b) per simulator step, median of", args.repeats, "rollouts (ms; share of the time):")
+        for part, label in (("sim", "ManiSkill step / reset"), ("wrapper", "ManiSkillWrapper, the rest"),
+                            ("torchrl", "TorchRL (EnvBase.step, step_mdp, rollout; MultiAction)"), ("total", "total")):
+            value = statistics.median(p[part] for p in parts)
+            share = statistics.median(p[part] / p["total"] for p in parts)
+            print(f"  {label:56s}{value * 1e3:8.3f}{share:8.1%}")
 
 
 if __name__ == "__main__":
