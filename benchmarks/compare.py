@@ -22,8 +22,9 @@ evaluation point at or above it; median over the seeds that reached it, "not rea
 Budget: PPO gets whole iterations of about ``ppo.chunks_per_iteration`` chunks that fit the budget;
 GRPO stops after the iteration that reaches it (``grpo.max_chunks``: overshoot < one iteration of
 ``G * groups_per_iteration`` episodes); Online-ES stops at the first collector batch that reaches
-it (``oes.max_chunks``: overshoot < one batch), its evaluation points are spaced for
-``budget // (omega_size * chunks_per_episode)`` updates. The chunks each run used are in the
+it (``oes.max_chunks``: overshoot < one batch). All three evaluate each time another
+``budget // evals`` chunks were collected (``eval.every_chunks``; Online-ES after the update at
+which that happens). The chunks each run used are in the
 table. Curve points carry the chunks and training wall time at which they were taken (older
 Online-ES summaries without them get estimates, marked ``≈``).
 
@@ -83,12 +84,12 @@ def run_config(method: str, args, *, seed: int, scenes: str, run_dir: Path):
         # would not fill one Omega within the default chunk budget
         common = [*SMALL_OMEGA_OVERRIDES, *common]
         cfg = _compose("oes_maniskill", common + list(args.oes))  # read what the budget needs
-        cpe = -(-int(cfg.env.max_episode_steps) // int(cfg.sft.policy.chunk_size))
-        updates = max(1, budget // (int(cfg.oes.omega_size) * cpe))
         # the chunk budget ends the loop (oes.max_chunks); num_updates is only an upper bound
-        # (every update needs >= omega_size episodes), `updates` sizes the evaluation schedule
+        # (every update needs >= omega_size episodes); the curve is spaced in chunks, as PPO's
+        # and GRPO's are (before 2026-12-24 it was spaced for the updates that episodes of the
+        # full horizon would allow: episodes end at the first success, so it had more points)
         extra = [f"oes.seed={seed}", f"oes.num_updates={max(1, budget // int(cfg.oes.omega_size))}",
-                 f"oes.max_chunks={budget}", f"eval.every={max(1, updates // evals)}"]
+                 f"oes.max_chunks={budget}", f"eval.every_chunks={max(1, budget // evals)}"]
         return _compose("oes_maniskill", common + extra + list(args.oes))
     if method == "ppo":
         cfg = _compose("ppo_maniskill", common + list(args.ppo))

@@ -38,7 +38,7 @@ from torchrl_oes.envs import make_maniskill_env
 from torchrl_oes.evaluation import add_action_scaling, evaluate_policy, make_policy_env
 from torchrl_oes.modules import FlowMatchingActor
 from torchrl_oes.objectives import OnlineESLoss
-from torchrl_oes.online_es import SuccessStepCheck
+from torchrl_oes.online_es import JudgeWindow, SuccessStepCheck
 from torchrl_oes.transforms import TrajectoryPerturbation
 
 
@@ -110,21 +110,23 @@ def main(argv=None) -> dict:
     collector = Collector(env, actor, frames_per_batch=args.num_envs * max(1, chunks_per_episode // 3),
                           total_frames=-1, auto_register_policy_transforms=False)
 
-    updates, episodes, successes, judged, stats = 0, 0, 0, (0, 0), []
+    window = JudgeWindow()  # the episodes begun since the weights last changed judge the current policy
+    updates, episodes, successes, stats = 0, 0, 0, []
     try:
         for batch in collector:
             flat = batch.reshape(-1)
             done = flat["next", "done"].reshape(-1)
             episodes += int(done.sum())
             successes += int(flat["next", "success"].reshape(-1)[done].sum())
+            window.observe(flat)
             rb.extend(flat)
-            while updates < args.updates and rb.can_sample():
+            while updates < args.updates and window.pending[0] > 0 and rb.can_sample():
                 omega = rb.sample()
-                # the episodes since the last Ω measured the current policy: judge the last step
-                n_new, s_new = episodes - judged[0], successes - judged[1]
-                judged = (episodes, successes)
-                if check is not None and check.judge(s_new, max(n_new, 1)) != "accept":
+                # the current policy's episodes finished since the last Ω: judge the last step
+                n_new, s_new = window.take()
+                if check is not None and check.judge(s_new, n_new) != "accept":
                     sampler.discard_stored()  # shortened / reverted: measure the new point first
+                    window.policy_changed()
                     collector.update_policy_weights_()
                     continue
                 if check is not None:
@@ -136,6 +138,7 @@ def main(argv=None) -> dict:
                 if check is not None:
                     check.after_step()
                 sampler.update_policy_version()  # on-policy: what is stored now is the old policy's
+                window.policy_changed()
                 collector.update_policy_weights_()
                 updates += 1
                 stats.append({"update": updates, "judged_episodes": n_new, "judged_successes": s_new,

@@ -115,6 +115,9 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("oes.checkpoint_every=-1", "oes.checkpoint_every must be"),
         ("oes.success=sometimes", "oes.success must be once"),
         ("eval.clip_actions=maybe", "eval.clip_actions must be true or false"),
+        ("eval.every_chunks=0", "eval.every_chunks must be null or an int >= 1"),
+        ("eval.every_chunks=1.5", "eval.every_chunks must be null or an int >= 1"),
+        ("oes.judge_window=all", "oes.judge_window must be one of current, finished"),
         ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
         ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
         ("oes.step_check.z=2 oes.max_staleness=null", "oes.step_check needs a bounded oes.max_staleness"),
@@ -1172,3 +1175,54 @@ def test_keep_best_file_never_gets_ahead_of_the_saved_state(tmp_path, sft_cache,
     assert saved.checkpoint_extra["oes_updates"] == 0 == torch.load(run / STATE_FILE, weights_only=True)["best"]["update"]
     sft = torch.load(first["sft_checkpoint"], weights_only=False)["state_dict"]
     assert all(torch.equal(v, sft[k]) for k, v in saved.state_dict().items())  # the policy before any update
+
+
+def test_judge_window_current_leaves_out_the_episodes_in_flight_at_an_update(tmp_path, sft_cache):
+    # 2 envs and |Omega| = 1: at every update the other env's episode is in flight. Each update's
+    # finished episodes split into those judged (begun after the last weight change) and those
+    # left out; with rule=finished none is left out. Omega waits for one episode of its own policy.
+    for rule in ("finished", "current"):
+        summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "env.num_envs=2", "oes.num_updates=3",
+                                     f"oes.judge_window={rule}", cache=sft_cache), run_dir=tmp_path / rule)
+        rows = summary["train_stats"]
+        assert len(rows) == 3 and all(r["judged_episodes"] >= 1 for r in rows)
+        episodes = [0] + [r["episodes"] for r in rows]
+        left_out = [0] + [r["judge_left_out"] for r in rows]
+        for i, row in enumerate(rows, start=1):
+            assert episodes[i] - episodes[i - 1] == row["judged_episodes"] + left_out[i] - left_out[i - 1]
+        assert (left_out[-1] > 0) == (rule == "current")
+
+
+def test_eval_every_chunks_spaces_the_curve_in_collected_chunks(tmp_path, sft_cache):
+    # a point after each update at which the chunks collected crossed another multiple of K,
+    # none after the others (PPO's and GRPO's schedule: benchmarks/compare.py spaces all three so)
+    K = 40
+    summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=5", "eval.every=0", f"eval.every_chunks={K}",
+                                 "eval.episodes=1", "eval.final_episodes=1", "eval.baseline=false",
+                                 cache=sft_cache), run_dir=tmp_path / "run")
+    chunks = [0] + [r["chunks"] for r in summary["train_stats"]]  # collected by each update
+    due, last = [0], 0
+    for u in range(1, len(chunks) - 1):  # the last update's point is the final evaluation
+        if chunks[u] // K > last // K:
+            due.append(u)
+            last = chunks[u]
+    assert [p["update"] for p in summary["curve"]] == due + [len(chunks) - 1]
+    assert len(due) >= 2 and len(due) < len(chunks) - 1  # some updates are points, not all
+
+
+def test_a_state_saved_before_the_judge_window_resumes_with_its_unjudged_episodes(tmp_path, sft_cache):
+    from torchrl_oes import online_es
+
+    run = tmp_path / "run"
+    first = run_online_es(_cfg(tmp_path, "oes.num_updates=1", *QUIET_RUN, cache=sft_cache), run_dir=run)
+    state = torch.load(run / online_es.STATE_FILE, weights_only=False)
+    assert state["judge_window"]["rule"] == "current"
+    # the old format: the judged totals in the counters, 3 episodes (1 success) not yet judged
+    del state["judge_window"]
+    state["counters"].update(judged_episodes=first["episodes"] - 3, judged_successes=state["counters"]["online_successes"] - 1)
+    torch.save(state, run / online_es.STATE_FILE)
+    second = run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.resume=true", *QUIET_RUN, cache=sft_cache), run_dir=run)
+    row = second["train_stats"][-1]
+    # the new envs' episodes all began after the resume: each one is judged, with the 3 carried over
+    assert row["judged_episodes"] == 3 + row["episodes"] - first["episodes"]
+    assert row["judged_successes"] >= 1 and row["judge_left_out"] == 0

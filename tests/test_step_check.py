@@ -4,7 +4,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from torchrl_oes.online_es import SuccessStepCheck
+from tensordict import TensorDict
+
+from torchrl_oes.online_es import JudgeWindow, SuccessStepCheck
 
 
 def _stepped(check, param, delta):
@@ -149,3 +151,45 @@ def test_a_settled_point_is_not_tested_again():
     _stepped(other, other.params[0], torch.tensor([1.0]))
     other.judge(78, 100)
     assert other.judge(50, 100) == "backtrack"
+
+
+def _batch(traj, done, success):
+    """A flat collector batch: one row per chunk."""
+    n = len(traj)
+    return TensorDict({"collector": {"traj_ids": torch.tensor(traj)},
+                       "next": {"done": torch.tensor(done).view(n, 1), "success": torch.tensor(success).view(n, 1)}},
+                      batch_size=[n])
+
+
+@pytest.mark.parametrize("rule", ["current", "finished"])
+def test_judge_window_leaves_out_the_episodes_in_flight_at_a_weight_change(rule):
+    window = JudgeWindow(rule)
+    # env rows 0 / 1 run trajectories 0 / 1; trajectory 0 ends in the first batch (a success)
+    window.observe(_batch([0, 0, 1], [False, True, False], [False, True, False]))
+    assert window.take() == (1, 1) and window.pending == (0, 0)
+    window.policy_changed()  # trajectory 1 is in flight: its first chunk ran with the old weights
+    window.observe(_batch([2, 1, 2], [False, True, True], [False, True, False]))
+    if rule == "current":
+        assert window.pending == (1, 0) and window.num_left_out == 1  # only trajectory 2 (a failure)
+    else:
+        assert window.pending == (2, 1) and window.num_left_out == 0
+    # a trajectory seen before the change but finished two changes later is still left out
+    window.take()
+    window.observe(_batch([3], [False], [False]))
+    window.policy_changed()
+    window.policy_changed()
+    window.observe(_batch([3, 4], [True, True], [True, True]))
+    assert window.pending == ((1, 1) if rule == "current" else (2, 2))
+    # a resumed window keeps its counts, not the running trajectories (a resume has new envs)
+    again = JudgeWindow(rule)
+    again.load_state_dict(window.state_dict())
+    assert again.pending == window.pending and again.num_left_out == window.num_left_out
+
+
+def test_judge_window_errors():
+    with pytest.raises(ValueError, match="rule must be one of current, finished"):
+        JudgeWindow("all")
+    batch = _batch([0], [True], [True])
+    del batch["collector"]
+    with pytest.raises(KeyError, match="traj_ids"):
+        JudgeWindow().observe(batch)

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
-__all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "PlateauRestart", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
+__all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "JudgeWindow", "PlateauRestart", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
 #: the training state :func:`run_online_es` writes to its run dir after every
 #: ``oes.checkpoint_every`` updates, and reads back with ``oes.resume``
@@ -41,8 +41,9 @@ STATE_FORMAT = 1
 _FREE_ON_RESUME = (
     "oes.num_updates", "oes.max_chunks", "oes.max_episodes_without_fill", "oes.resume", "oes.resume_optimizer", "oes.lr",
     "oes.feedback_baseline",  # a second stage may center J (the steps' rule, like the lr)
+    "oes.judge_window",  # which episodes judge the next policies (a resumed run starts new episodes anyway)
     "oes.actor_checkpoints", "oes.keep_best",
-    "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.episodes",
+    "oes.checkpoint_every", "oes.step_check.final", "env.num_envs", "env.parallel", "eval.every", "eval.every_chunks", "eval.episodes",
     "eval.final_episodes", "eval.num_envs", "eval.baseline", "eval.reuse_baseline", "eval.clip_actions", "logger",
     "run_dir", "sft",  # the SFT baseline is compared through its cache key and weights instead
 )
@@ -50,7 +51,8 @@ _FREE_ON_RESUME = (
 _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.step_check.max_retries": 2,
                    "oes.in_flight_only": False, "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
                    "oes.lr_milestones": [], "oes.lr_gamma": 0.3, "oes.lr_patience": 3, "oes.lr_restore_best": True,
-                   "oes.feedback_baseline": None, "oes.sigma_steps": None}
+                   "oes.feedback_baseline": None, "oes.sigma_steps": None,
+                   "oes.judge_window": "finished", "eval.every_chunks": None}
 
 
 # Every result measured before 2026-12-16 evaluated the chunks unclipped (only the simulator's
@@ -123,6 +125,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
     if not isinstance(oes.get("keep_best", False), bool):
         raise ValueError(f"oes.keep_best must be true or false, got {oes.get('keep_best')!r}.")
+    if oes.get("judge_window", "current") not in JUDGE_WINDOWS:
+        raise ValueError(f"oes.judge_window must be one of {', '.join(JUDGE_WINDOWS)}, got {oes.get('judge_window')!r}.")
     if not isinstance(oes.get("in_flight_only", False), bool):
         raise ValueError(f"oes.in_flight_only must be true or false, got {oes.get('in_flight_only')!r}.")
     if not _update_counts(oes.get("actor_checkpoints") or []):
@@ -154,6 +158,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+    every_chunks = cfg.eval.get("every_chunks", None)
+    if every_chunks is not None and (isinstance(every_chunks, bool) or not isinstance(every_chunks, int) or every_chunks < 1):
+        raise ValueError(f"eval.every_chunks must be null or an int >= 1, got {every_chunks!r}.")
     resume = oes.get("resume", False)
     if resume not in (False, True, "auto"):
         raise ValueError(f"oes.resume must be false, true or auto, got {resume!r}.")
@@ -229,6 +236,104 @@ def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, ge
     success = data[success_key]
     coin = (torch.rand(success.shape, generator=generator) < float(rate)).to(success.device)
     data.set(success_key, torch.where(done.reshape(success.shape), coin, success))
+
+
+JUDGE_WINDOWS = ("current", "finished")  # oes.judge_window
+
+
+class JudgeWindow:
+    """The finished episodes that measure the current policy, for the step check and its kin.
+
+    :class:`SuccessStepCheck`, :class:`PlateauRestart`, ``oes.keep_best`` and the failure-rate lr
+    judge a policy by the online success of episodes it ran. With ``rule="current"`` (default)
+    only episodes that began after the last parameter change count: the episodes in flight at an
+    optimizer step (or a backtrack, a revert, a restart) ran partly with the old weights and are
+    left out. ``rule="finished"`` counts every episode finished since the last :meth:`take`, the
+    in-flight ones included; it is what the recipe did before 2026-12-24. With 2 rollout envs
+    that is at most 2 of the ~480 episodes an update of the default judges; on the GPU sim, with
+    ``N`` batched envs, up to ``N``, which can be most of the window.
+
+    Feed it every collected batch (:meth:`observe`, before the outcomes are altered by a
+    control), call :meth:`policy_changed` whenever the collector's weights change, and
+    :meth:`take` the counts when a policy is judged. Trajectories are told apart by
+    ``traj_key`` (TorchRL's ``("collector", "traj_ids")``); the rows of one trajectory must come
+    in time order (any flattening of a collector batch keeps it), and every batch must have been
+    collected with one set of weights (a synchronous :class:`~torchrl.collectors.Collector`).
+
+    Args:
+        rule (str): ``"current"`` or ``"finished"``.
+
+    Keyword Args:
+        done_key, success_key, traj_key (NestedKey): where the batch keeps them. Default to
+            ``("next", "done")``, ``("next", "success")``, ``("collector", "traj_ids")``.
+
+    Examples:
+        >>> window = JudgeWindow()
+        >>> for batch in collector:
+        ...     window.observe(batch.reshape(-1))
+        ...     if rb.can_sample() and window.pending[0] > 0:
+        ...         episodes, successes = window.take()
+        ...         verdict = check.judge(successes, episodes)
+        ...         ...                          # the optimizer step, or a backtrack
+        ...         window.policy_changed(); collector.update_policy_weights_()
+    """
+
+    def __init__(self, rule: str = "current", *, done_key=("next", "done"), success_key=("next", "success"),
+                 traj_key=("collector", "traj_ids")) -> None:
+        if rule not in JUDGE_WINDOWS:
+            raise ValueError(f"JudgeWindow: rule must be one of {', '.join(JUDGE_WINDOWS)}, got {rule!r}.")
+        self.rule = rule
+        self.done_key, self.success_key, self.traj_key = done_key, success_key, traj_key
+        self._epoch = 0  # parameter changes so far
+        self._starts: dict[int, int] = {}  # running trajectory -> the epoch of its first chunk
+        self._episodes = self._successes = 0  # counted since the last take
+        self.num_left_out = 0  # finished episodes that ran partly with older weights (rule="current")
+
+    @property
+    def pending(self) -> tuple[int, int]:
+        """``(episodes, successes)`` counted since the last :meth:`take`."""
+        return self._episodes, self._successes
+
+    def observe(self, batch) -> None:
+        """Counts the episodes that finish in ``batch`` (one row per chunk, a flat batch)."""
+        missing = [k for k in (self.done_key, self.success_key, self.traj_key) if k not in batch.keys(True)]
+        if missing:
+            raise KeyError(f"JudgeWindow.observe: the batch has no {missing} (keys: {list(batch.keys(True, True))}).")
+        done = batch.get(self.done_key).reshape(-1).tolist()
+        success = batch.get(self.success_key).reshape(-1).tolist()
+        traj = batch.get(self.traj_key).reshape(-1).tolist()
+        if not len(done) == len(success) == len(traj):
+            raise ValueError(f"JudgeWindow.observe: {len(done)} done, {len(success)} success and {len(traj)} "
+                             "trajectory entries: one of each per row expected.")
+        for d, ok, tid in zip(done, success, traj):
+            start = self._starts.setdefault(tid, self._epoch)
+            if not d:
+                continue
+            del self._starts[tid]
+            if self.rule == "finished" or start == self._epoch:
+                self._episodes += 1
+                self._successes += int(bool(ok))
+            else:
+                self.num_left_out += 1
+
+    def policy_changed(self) -> None:
+        """The collector's weights changed: the episodes running now are not the new policy's."""
+        self._epoch += 1
+
+    def take(self) -> tuple[int, int]:
+        """``(episodes, successes)`` counted since the last call; the count starts again."""
+        counts = self.pending
+        self._episodes = self._successes = 0
+        return counts
+
+    def state_dict(self) -> dict:
+        # running trajectories are not saved: a resumed run starts new episodes with new envs
+        return {"rule": self.rule, "pending": list(self.pending), "num_left_out": self.num_left_out}
+
+    def load_state_dict(self, state: dict) -> None:
+        self._episodes, self._successes = (int(v) for v in state["pending"])
+        self.num_left_out = int(state.get("num_left_out", 0))
+        self._starts = {}
 
 
 class SuccessStepCheck:
@@ -934,7 +1039,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             return point
 
         updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
-        judged = (0, 0)  # (episodes, online successes) when the last Omega was judged / used
+        # the finished episodes that measure the current policy (oes.judge_window)
+        window = JudgeWindow(oes.get("judge_window", "current"), done_key=("next", "done"),
+                             success_key=sampler.success_key, traj_key=sampler.traj_key)
         pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
         eval_time, t_train = 0.0, None
         # earlier segments of a resumed run: their clocks, and the updates at which each resume began
@@ -947,7 +1054,11 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             c = state["counters"]
             updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
             env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
-            judged = (int(c.get("judged_episodes", episodes_run)), int(c.get("judged_successes", successes_run)))
+            if state.get("judge_window") is not None:
+                window.load_state_dict(state["judge_window"])
+            else:  # saved before JudgeWindow: the episodes since the last judged Omega, counted by its rule
+                window.load_state_dict({"pending": [episodes_run - int(c.get("judged_episodes", episodes_run)),
+                                                    successes_run - int(c.get("judged_successes", successes_run))]})
             stats, curve, offsets = list(state["stats"]), list(state["curve"]), dict(state["time"])
             rejections = list(state.get("rejections", []))
             resumed = [*state["resumed"], updates]
@@ -1025,8 +1136,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                         "perturbation": None if gen is None else gen.get_state(),
                         "control": control_rng.get_state()},
                 "counters": {"episodes": episodes_run, "online_successes": successes_run,
-                             "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run,
-                             "judged_episodes": judged[0], "judged_successes": judged[1]},
+                             "chunks": env_chunks, "pairs": pairs_run, "discordant_pairs": discordant_run},
+                "judge_window": window.state_dict(),
                 "sampler_version": sampler.policy_version, "sampler_counters": sampler.counters(),
                 "step_check": None if step_check is None else step_check.state_dict(),
                 "plateau": None if plateau is None else plateau.state_dict(),
@@ -1039,7 +1150,16 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes, "best": best,
             }, state_path)
 
-        if ev.every and state is None:
+        every_chunks = ev.get("every_chunks", None)  # the curve's spacing in env steps (overrides eval.every)
+
+        def eval_due() -> bool:
+            """Whether the update just made is a point of the curve."""
+            if every_chunks:  # env_chunks crossed a multiple since the last point
+                last = curve[-1]["chunks"] if curve else 0
+                return env_chunks // int(every_chunks) > last // int(every_chunks)
+            return bool(ev.every) and updates % int(ev.every) == 0
+
+        if (ev.every or every_chunks) and state is None:
             eval_point(0, int(ev.episodes))
         bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
                    disable=not cfg.logger.progress)
@@ -1077,6 +1197,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             episodes_run += int(done.sum())
             # online (perturbed) outcomes of the finished episodes, the quantity ES climbs
             successes_run += int(flat[sampler.success_key].reshape(-1)[done].sum())
+            window.observe(flat)
             if oes.mirrored:
                 # pairs (rows 2i, 2i+1) run in lock step: they finish at the same step, so a
                 # pair's two outcomes sit side by side; real outcomes, before any control
@@ -1085,13 +1206,13 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 randomize_outcomes(flat, sampler.success_key, done, successes_run / max(1, episodes_run),
                                    generator=control_rng)
             rb.extend(flat)
-            # an Omega needs at least one episode finished since the last one: left-overs alone
-            # (the surplus of the last fill) would be judged by the step check on no new data
-            while collecting() and episodes_run > judged[0] and rb.can_sample():
+            # an Omega needs at least one episode of the current policy finished since the last
+            # one: left-overs alone (the surplus of the last fill, the episodes in flight at the
+            # update) would be judged by the step check on no new data
+            while collecting() and window.pending[0] > 0 and rb.can_sample():
                 omega = rb.sample()
-                # the episodes finished since the last Omega: the current policy's online success
-                n_new, s_new = episodes_run - judged[0], successes_run - judged[1]
-                judged = (episodes_run, successes_run)
+                # the current policy's online success: its episodes finished since the last Omega
+                n_new, s_new = window.take()
                 if keep_best and n_new > 0 and (best is None or s_new / n_new > best["online_success"]):
                     # the policy that filled this Omega (before any step or backtrack) is the best so far
                     best = {"update": updates, "online_success": s_new / n_new, "judged_episodes": n_new,
@@ -1114,6 +1235,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                         if step_check is not None:
                             step_check.restart_at(*plateau.best)
                         sampler.discard_stored()
+                        window.policy_changed()
                         collector.update_policy_weights_()
                         if every_save:
                             save_state()
@@ -1125,6 +1247,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                         # the policy that filled this Omega is rejected: its episodes, and those
                         # still running, never reach the loss; the next Omega judges the new point
                         sampler.discard_stored()
+                        window.policy_changed()
                         collector.update_policy_weights_()
                         log({"train/rejected_steps": step_check.num_rejected,
                              "train/step_scale": step_check.scale}, updates)
@@ -1166,15 +1289,16 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 sampler.update_policy_version()
                 # the sigma this Omega's policy ran at, and the next one's (an annealed schedule)
                 sigma, sigma_next = float(perturbation.sigma), perturbation.step_schedule()
+                window.policy_changed()
                 collector.update_policy_weights_()
                 updates += 1
                 row = {k: float(v.detach()) for k, v in out.items()}
                 made_of = sampler.last_omega  # its staleness: trajectories in flight / left over
-                row.update(update=updates, sigma=sigma, sigma_next=float(sigma_next), episodes=episodes_run, lr=lr_used,
+                row.update(update=updates, sigma=sigma, sigma_next=float(sigma_next), episodes=episodes_run, chunks=env_chunks, lr=lr_used,
                            online_successes=successes_run, judged_episodes=n_new, judged_successes=s_new,
                            omega_in_flight=made_of["num_in_flight"], omega_left_over=made_of["num_left_over"],
                            omega_version=made_of["policy_version"], omega_oldest_version=made_of["oldest_version"],
-                           dropped_stale=made_of["num_dropped_stale"])
+                           dropped_stale=made_of["num_dropped_stale"], judge_left_out=window.num_left_out)
                 if oes.mirrored:
                     row.update(pairs=pairs_run, discordant_pairs=discordant_run)
                     log({"train/pairs": pairs_run, "train/discordant_pairs": discordant_run}, updates)
@@ -1194,7 +1318,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                     save_state()  # before the evaluation: a crash there keeps this update
                 if updates in actor_checkpoints:
                     save_actor(run_dir / f"oes_actor_{updates}.pt")
-                if ev.every and updates % int(ev.every) == 0 and not last_with_final:
+                if eval_due() and not last_with_final:
                     t_eval = time.perf_counter()
                     eval_point(updates, int(ev.episodes))
                     eval_time += time.perf_counter() - t_eval
@@ -1234,7 +1358,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 kept.load_state_dict(kept_sd)
                 final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
-    if ev.every and final and (not curve or curve[-1]["update"] != updates):
+    if (ev.every or ev.get("every_chunks", None)) and final and (not curve or curve[-1]["update"] != updates):
         curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
                       "train_s": train_time, **finals})
     if every_save and updates:
