@@ -86,8 +86,10 @@ def torchrl_rollout(env, counter: SimStepCounter, policy, steps: int) -> float:
 def breakdown(env, counter: SimStepCounter, policy, steps: int) -> dict:
     """Where (b)'s time goes, per simulator step: ManiSkill's own ``step`` / ``reset``, the rest of
     :class:`ManiSkillWrapper` (action checks, output tensordict), and TorchRL's machinery around it
-    (``EnvBase.step``, ``MultiAction``'s inner steps and ``step_mdp``, the rollout loop). One
-    separate rollout with timers on the instance (about 1 us per call), not one of the timed rounds."""
+    (``EnvBase.step``, ``MultiAction``'s inner steps and ``step_mdp``, the rollout loop, and the
+    table policy's own lookup). One separate rollout with timers on the instance (about 1 us per
+    call), not one of the timed rounds. On CUDA each timer synchronizes first, so the sim's
+    asynchronous work is charged to the sim."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
     sim, clock = base._env, {"sim": 0.0, "wrapper": 0.0}
 
@@ -95,18 +97,20 @@ def breakdown(env, counter: SimStepCounter, policy, steps: int) -> dict:
         method = getattr(obj, name)
 
         def run(*args, **kwargs):
+            sync(base.device)
             start = time.perf_counter()
             try:
                 return method(*args, **kwargs)
             finally:
+                sync(base.device)
                 clock[bucket] += time.perf_counter() - start
         setattr(obj, name, run)
 
     patched = [(sim, "step", "sim"), (sim, "reset", "sim"), (base, "_step", "wrapper"), (base, "_reset", "wrapper")]
     saved = [(obj, name, obj.__dict__.get(name)) for obj, name, _ in patched]  # SimStepCounter's sim.step
-    for obj, name, bucket in patched:
-        timed(obj, name, bucket)
     try:
+        for obj, name, bucket in patched:
+            timed(obj, name, bucket)
         policy.t = 0
         env.reset()
         clock.update(sim=0.0, wrapper=0.0)

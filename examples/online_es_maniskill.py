@@ -110,7 +110,7 @@ def main(argv=None) -> dict:
     collector = Collector(env, actor, frames_per_batch=args.num_envs * max(1, chunks_per_episode // 3),
                           total_frames=-1, auto_register_policy_transforms=False)
 
-    window = JudgeWindow()  # the episodes begun since the weights last changed judge the current policy
+    window = JudgeWindow()  # the episodes that judge the current policy ("cohort": only those begun after its update)
     updates, episodes, successes, stats = 0, 0, 0, []
     try:
         for batch in collector:
@@ -120,9 +120,9 @@ def main(argv=None) -> dict:
             successes += int(flat["next", "success"].reshape(-1)[done].sum())
             window.observe(flat)
             rb.extend(flat)
-            while updates < args.updates and window.pending[0] > 0 and rb.can_sample():
+            while updates < args.updates and window.pending[0] > 0 and rb.can_sample() and window.judgeable():
                 omega = rb.sample()
-                # the current policy's episodes finished since the last Ω: judge the last step
+                # the episodes finished since the last Ω measured the current policy: judge the last step
                 n_new, s_new = window.take()
                 if check is not None and check.judge(s_new, n_new) != "accept":
                     sampler.discard_stored()  # shortened / reverted: measure the new point first

@@ -247,3 +247,43 @@ def test_the_env_moves_only_to_its_simulators_device():
     with pytest.raises(ValueError, match=r"\.to\('meta'\): the simulator's data is on cpu"):
         env.to("meta")
     assert env.rollout(2)["next", "observation"].device == torch.device("cpu")  # still usable
+
+
+def test_judge_window_cohort_on_one_batched_env():
+    # the GPU case: N rows step together, so at a weight change up to N episodes are in flight,
+    # and Omega may fill within a horizon. With a change after every judgement, each judged window
+    # is one cohort: the episodes begun after the change, up to the close, all finished
+    from torchrl_oes.online_es import JudgeWindow
+
+    sim = FakeManiSkillEnv(16, max_episode_steps=10, radius=0.25)
+    env = TransformedEnv(ManiSkillWrapper(sim, scenes="random"), ChunkedAction(2))
+    policy = ToyChunkPolicy(4, 2, 2, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        policy.action_expert.weight.zero_()
+        policy.action_expert.bias.fill_(0.15)
+    collector = Collector(env, policy, frames_per_batch=16 * 2, total_frames=16 * 2 * 30,
+                          auto_register_policy_transforms=False)
+    window = JudgeWindow("cohort")
+    start_batch, end_batch, success = {}, {}, {}  # trajectory -> the batches it began / ended in
+    judged, change, close = [], 0, None
+    for k, batch in enumerate(collector):
+        flat = batch.reshape(-1)
+        window.observe(flat)
+        for tid, done, ok in zip(flat["collector", "traj_ids"].tolist(), flat["next", "done"].reshape(-1).tolist(),
+                                 flat["next", "success"].reshape(-1).tolist()):
+            start_batch.setdefault(tid, k)
+            if done:
+                end_batch[tid], success[tid] = k, bool(ok)
+        if window.pending[0] > 0:
+            close = k if close is None else close
+            if window.judgeable():
+                # the cohort: begun in batches change..close (the weights of batches >= change)
+                cohort = [t for t, b in start_batch.items() if change <= b <= close]
+                assert all(t in end_batch for t in cohort)  # all of it finished
+                judged.append(window.take())
+                assert judged[-1] == (len(cohort), sum(success[t] for t in cohort))
+                window.policy_changed()
+                change, close = k + 1, None
+    collector.shutdown()
+    assert len(judged) >= 3 and window.num_left_out > 0
+    assert 0 < sum(s for _, s in judged) < sum(n for n, _ in judged)  # successes and failures both judged

@@ -21,12 +21,14 @@ def test_breakdown_splits_the_time_and_restores_the_env(bench, chunk_size):
     counter = SimStepCounter(env)
     actions = torch.rand(64, 2, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
     policy = bench.TablePolicy(actions, chunk_size)
+    counting_step = base._env.__dict__["step"]  # SimStepCounter's
     parts = bench.breakdown(env, counter, policy, 40)
     assert set(parts) == {"sim", "wrapper", "torchrl", "total"}
     assert parts["sim"] > 0 and parts["wrapper"] > 0 and parts["torchrl"] > 0
     assert parts["sim"] + parts["wrapper"] + parts["torchrl"] == pytest.approx(parts["total"], rel=1e-9)
     # the timers are gone and SimStepCounter still counts what runs
     assert "_step" not in base.__dict__ and "_reset" not in base.__dict__ and "reset" not in base._env.__dict__
+    assert base._env.__dict__["step"] is counting_step
     before = counter.steps
     env.rollout(3, policy, break_when_any_done=False)
     assert counter.steps > before

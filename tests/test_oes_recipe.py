@@ -117,7 +117,7 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("eval.clip_actions=maybe", "eval.clip_actions must be true or false"),
         ("eval.every_chunks=0", "eval.every_chunks must be null or an int >= 1"),
         ("eval.every_chunks=1.5", "eval.every_chunks must be null or an int >= 1"),
-        ("oes.judge_window=all", "oes.judge_window must be one of current, finished"),
+        ("oes.judge_window=all", "oes.judge_window must be one of finished, cohort"),
         ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
         ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
         ("oes.step_check.z=2 oes.max_staleness=null", "oes.step_check needs a bounded oes.max_staleness"),
@@ -1177,11 +1177,11 @@ def test_keep_best_file_never_gets_ahead_of_the_saved_state(tmp_path, sft_cache,
     assert all(torch.equal(v, sft[k]) for k, v in saved.state_dict().items())  # the policy before any update
 
 
-def test_judge_window_current_leaves_out_the_episodes_in_flight_at_an_update(tmp_path, sft_cache):
+def test_judge_window_cohort_leaves_out_the_episodes_in_flight_at_an_update(tmp_path, sft_cache):
     # 2 envs and |Omega| = 1: at every update the other env's episode is in flight. Each update's
-    # finished episodes split into those judged (begun after the last weight change) and those
-    # left out; with rule=finished none is left out. Omega waits for one episode of its own policy.
-    for rule in ("finished", "current"):
+    # finished episodes split into those judged (the cohort begun after the last weight change)
+    # and those left out; with rule=finished none is left out.
+    for rule in ("finished", "cohort"):
         summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "env.num_envs=2", "oes.num_updates=3",
                                      f"oes.judge_window={rule}", cache=sft_cache), run_dir=tmp_path / rule)
         rows = summary["train_stats"]
@@ -1190,7 +1190,7 @@ def test_judge_window_current_leaves_out_the_episodes_in_flight_at_an_update(tmp
         left_out = [0] + [r["judge_left_out"] for r in rows]
         for i, row in enumerate(rows, start=1):
             assert episodes[i] - episodes[i - 1] == row["judged_episodes"] + left_out[i] - left_out[i - 1]
-        assert (left_out[-1] > 0) == (rule == "current")
+        assert (left_out[-1] > 0) == (rule == "cohort")
 
 
 def test_eval_every_chunks_spaces_the_curve_in_collected_chunks(tmp_path, sft_cache):
@@ -1216,13 +1216,13 @@ def test_a_state_saved_before_the_judge_window_resumes_with_its_unjudged_episode
     run = tmp_path / "run"
     first = run_online_es(_cfg(tmp_path, "oes.num_updates=1", *QUIET_RUN, cache=sft_cache), run_dir=run)
     state = torch.load(run / online_es.STATE_FILE, weights_only=False)
-    assert state["judge_window"]["rule"] == "current"
+    assert state["judge_window"]["rule"] == "finished"
     # the old format: the judged totals in the counters, 3 episodes (1 success) not yet judged
     del state["judge_window"]
     state["counters"].update(judged_episodes=first["episodes"] - 3, judged_successes=state["counters"]["online_successes"] - 1)
     torch.save(state, run / online_es.STATE_FILE)
     second = run_online_es(_cfg(tmp_path, "oes.num_updates=2", "oes.resume=true", *QUIET_RUN, cache=sft_cache), run_dir=run)
     row = second["train_stats"][-1]
-    # the new envs' episodes all began after the resume: each one is judged, with the 3 carried over
+    # every episode finished after the resume is judged, with the 3 carried over
     assert row["judged_episodes"] == 3 + row["episodes"] - first["episodes"]
     assert row["judged_successes"] >= 1 and row["judge_left_out"] == 0

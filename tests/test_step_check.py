@@ -161,34 +161,100 @@ def _batch(traj, done, success):
                       batch_size=[n])
 
 
-@pytest.mark.parametrize("rule", ["current", "finished"])
-def test_judge_window_leaves_out_the_episodes_in_flight_at_a_weight_change(rule):
-    window = JudgeWindow(rule)
-    # env rows 0 / 1 run trajectories 0 / 1; trajectory 0 ends in the first batch (a success)
-    window.observe(_batch([0, 0, 1], [False, True, False], [False, True, False]))
-    assert window.take() == (1, 1) and window.pending == (0, 0)
-    window.policy_changed()  # trajectory 1 is in flight: its first chunk ran with the old weights
-    window.observe(_batch([2, 1, 2], [False, True, True], [False, True, False]))
-    if rule == "current":
-        assert window.pending == (1, 0) and window.num_left_out == 1  # only trajectory 2 (a failure)
-    else:
-        assert window.pending == (2, 1) and window.num_left_out == 0
-    # a trajectory seen before the change but finished two changes later is still left out
-    window.take()
-    window.observe(_batch([3], [False], [False]))
-    window.policy_changed()
-    window.policy_changed()
-    window.observe(_batch([3, 4], [True, True], [True, True]))
-    assert window.pending == ((1, 1) if rule == "current" else (2, 2))
-    # a resumed window keeps its counts, not the running trajectories (a resume has new envs)
-    again = JudgeWindow(rule)
+class _RenewalEnvs:
+    """N envs running episodes back to back: a success ends after 1-3 steps, a failure after 8
+    (episodes end at their first success), p = 0.6. One batch = ``steps`` steps of every env."""
+
+    def __init__(self, n, seed=0, p=0.6):
+        self.gen = torch.Generator().manual_seed(seed)
+        self.n, self.p, self.next_id = n, p, 0
+        self.tid, self.left, self.ok = [0] * n, [0] * n, [False] * n
+        for e in range(n):
+            self._start(e)
+
+    def _start(self, e):
+        self.tid[e], self.next_id = self.next_id, self.next_id + 1
+        self.ok[e] = bool(torch.rand((), generator=self.gen) < self.p)
+        self.left[e] = int(torch.randint(1, 4, (), generator=self.gen)) if self.ok[e] else 8
+
+    def batch(self, steps=2):
+        traj, done, success = [], [], []
+        for e in range(self.n):  # env-major, time-ordered within an env: a collector batch's reshape(-1)
+            for _ in range(steps):
+                self.left[e] -= 1
+                traj.append(self.tid[e])
+                done.append(self.left[e] == 0)
+                success.append(self.ok[e] and self.left[e] == 0)
+                if self.left[e] == 0:
+                    self._start(e)
+        return _batch(traj, done, success)
+
+
+@pytest.mark.parametrize("rule", ["finished", "cohort"])
+def test_judge_window_rates_are_unbiased_when_omega_fills_within_a_horizon(rule):
+    # the GPU regime: 200 envs, a judgement (and a weight change) as soon as the window allows,
+    # every batch or two, well within the 8-step horizon; the policy does not change, so every
+    # window should measure p = 0.6. Counting only the episodes begun after the change that
+    # finished by the first chance to judge would see mostly the short ones: successes
+    envs, window = _RenewalEnvs(200), JudgeWindow(rule)
+    windows, batches = [], 0
+    while len(windows) < 30:
+        window.observe(envs.batch())
+        batches += 1
+        if window.pending[0] > 0 and window.judgeable():
+            windows.append(window.take())
+            window.policy_changed()
+    episodes, successes = (sum(w[i] for w in windows[1:]) for i in (0, 1))
+    assert abs(successes / episodes - 0.6) < 0.03, (successes, episodes)
+    if rule == "cohort":  # one cohort per change: its episodes began in one batch, waited for up to 8 steps
+        assert window.num_left_out > 0 and batches > 30
+        assert min(w[0] for w in windows[1:]) >= 50
+
+
+def test_counting_only_short_windows_of_fresh_episodes_is_biased():
+    # what rule="cohort" avoids: the episodes begun after a change that finished within 4 steps
+    envs = _RenewalEnvs(200, seed=1)
+    envs.batch()  # warm up: the episodes are mixed in age
+    started = set(envs.tid)
+    counted = [0, 0]
+    b = envs.batch(steps=4)
+    for tid, d, ok in zip(b["collector", "traj_ids"].tolist(), b["next", "done"].reshape(-1).tolist(),
+                          b["next", "success"].reshape(-1).tolist()):
+        if d and tid not in started:
+            counted[0] += 1
+            counted[1] += int(ok)
+    assert counted[0] > 20 and counted[1] == counted[0]  # all successes (a failure runs 8 steps), not 0.6
+
+
+def test_judge_window_cohort_is_fixed_when_it_closes_and_judged_when_it_has_finished():
+    window = JudgeWindow("cohort")
+    # env rows 0 / 1 run trajectories 0 / 1; trajectory 0 ends first (a success)
+    window.observe(_batch([0, 1], [True, False], [True, False]))
+    assert window.pending == (1, 1) and not window.judgeable()  # closed: trajectory 1 still runs
+    window.observe(_batch([2, 1], [False, True], [False, False]))  # trajectory 2 began after the close
+    assert window.judgeable() and window.take() == (2, 1)
+    window.policy_changed()  # trajectory 2 is in flight at the change: left out when it ends
+    window.observe(_batch([2, 3, 3], [True, False, True], [True, False, False]))
+    assert window.pending == (1, 0) and window.num_left_out == 1
+    # a resume keeps the counts; the running episodes are gone with their envs
+    window.observe(_batch([4], [False], [False]))
+    assert window.judgeable() is False
+    again = JudgeWindow("cohort")
     again.load_state_dict(window.state_dict())
-    assert again.pending == window.pending and again.num_left_out == window.num_left_out
+    assert again.pending == (1, 0) and again.closed and again.judgeable()
+    again.observe(_batch([9], [True], [True]))  # a new episode after the resume is not the closed cohort's
+    assert again.pending == (1, 0) and again.num_left_out == 2
+    # rule="finished": every finished episode, whenever it began
+    finished = JudgeWindow()
+    finished.observe(_batch([0, 1], [True, False], [True, False]))
+    finished.policy_changed()
+    finished.observe(_batch([1], [True], [False]))
+    assert finished.judgeable() and finished.take() == (2, 1) and finished.num_left_out == 0
 
 
 def test_judge_window_errors():
-    with pytest.raises(ValueError, match="rule must be one of current, finished"):
-        JudgeWindow("all")
+    with pytest.raises(ValueError, match="rule must be one of finished, cohort"):
+        JudgeWindow("current")
     batch = _batch([0], [True], [True])
     del batch["collector"]
     with pytest.raises(KeyError, match="traj_ids"):

@@ -125,7 +125,7 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
     if not isinstance(oes.get("keep_best", False), bool):
         raise ValueError(f"oes.keep_best must be true or false, got {oes.get('keep_best')!r}.")
-    if oes.get("judge_window", "current") not in JUDGE_WINDOWS:
+    if oes.get("judge_window", "finished") not in JUDGE_WINDOWS:
         raise ValueError(f"oes.judge_window must be one of {', '.join(JUDGE_WINDOWS)}, got {oes.get('judge_window')!r}.")
     if not isinstance(oes.get("in_flight_only", False), bool):
         raise ValueError(f"oes.in_flight_only must be true or false, got {oes.get('in_flight_only')!r}.")
@@ -238,56 +238,67 @@ def randomize_outcomes(data, success_key, done: torch.Tensor, rate: float, *, ge
     data.set(success_key, torch.where(done.reshape(success.shape), coin, success))
 
 
-JUDGE_WINDOWS = ("current", "finished")  # oes.judge_window
+JUDGE_WINDOWS = ("finished", "cohort")  # oes.judge_window
 
 
 class JudgeWindow:
     """The finished episodes that measure the current policy, for the step check and its kin.
 
     :class:`SuccessStepCheck`, :class:`PlateauRestart`, ``oes.keep_best`` and the failure-rate lr
-    judge a policy by the online success of episodes it ran. With ``rule="current"`` (default)
-    only episodes that began after the last parameter change count: the episodes in flight at an
-    optimizer step (or a backtrack, a revert, a restart) ran partly with the old weights and are
-    left out. ``rule="finished"`` counts every episode finished since the last :meth:`take`, the
-    in-flight ones included; it is what the recipe did before 2026-12-24. With 2 rollout envs
-    that is at most 2 of the ~480 episodes an update of the default judges; on the GPU sim, with
-    ``N`` batched envs, up to ``N``, which can be most of the window.
+    judge a policy by the online success of episodes it ran. Two rules:
 
-    Feed it every collected batch (:meth:`observe`, before the outcomes are altered by a
-    control), call :meth:`policy_changed` whenever the collector's weights change, and
-    :meth:`take` the counts when a policy is judged. Trajectories are told apart by
-    ``traj_key`` (TorchRL's ``("collector", "traj_ids")``); the rows of one trajectory must come
-    in time order (any flattening of a collector batch keeps it), and every batch must have been
-    collected with one set of weights (a synchronous :class:`~torchrl.collectors.Collector`).
+    - ``"finished"`` (default; every run recorded so far): every episode finished since the last
+      :meth:`take`. Those in flight at the last weight change ran partly with the old weights:
+      with 2 rollout envs at most 2 of the ~430 episodes an update of the default judges, with
+      ``N`` batched envs on the GPU sim up to ``N``.
+    - ``"cohort"``: the episodes begun after the last weight change, up to the moment the window
+      closes (the first :meth:`judgeable` call that finds one of them finished), each counted when
+      it finishes; the policy can be judged once all of them have finished. The cohort is fixed by
+      start time, so its success rate is unbiased whatever the episodes' lengths. Counting only the
+      episodes begun after the change and finished by the time Ω fills is not: when Ω fills
+      within a horizon (a GPU batch), those are the short ones, and episodes end at their first
+      success. The price is a wait of up to one horizon before each judgement.
+
+    Feed it every collected batch (:meth:`observe`, before any control alters the outcomes), call
+    :meth:`policy_changed` whenever the collector's weights change, and when Ω could be sampled,
+    judge only if ``pending[0] > 0`` and :meth:`judgeable`, then :meth:`take` the counts.
+    Trajectories are told apart by ``traj_key`` (TorchRL's ``("collector", "traj_ids")``); the
+    rows of one trajectory must come in time order (any flattening of a collector batch keeps
+    it), and each batch must have been collected with one set of weights (a synchronous
+    :class:`~torchrl.collectors.Collector`).
 
     Args:
-        rule (str): ``"current"`` or ``"finished"``.
+        rule (str): ``"finished"`` or ``"cohort"``.
 
     Keyword Args:
         done_key, success_key, traj_key (NestedKey): where the batch keeps them. Default to
             ``("next", "done")``, ``("next", "success")``, ``("collector", "traj_ids")``.
 
     Examples:
-        >>> window = JudgeWindow()
+        >>> window = JudgeWindow("cohort")
         >>> for batch in collector:
         ...     window.observe(batch.reshape(-1))
-        ...     if rb.can_sample() and window.pending[0] > 0:
+        ...     rb.extend(batch.reshape(-1))
+        ...     if window.pending[0] > 0 and rb.can_sample() and window.judgeable():
         ...         episodes, successes = window.take()
         ...         verdict = check.judge(successes, episodes)
         ...         ...                          # the optimizer step, or a backtrack
         ...         window.policy_changed(); collector.update_policy_weights_()
     """
 
-    def __init__(self, rule: str = "current", *, done_key=("next", "done"), success_key=("next", "success"),
+    def __init__(self, rule: str = "finished", *, done_key=("next", "done"), success_key=("next", "success"),
                  traj_key=("collector", "traj_ids")) -> None:
         if rule not in JUDGE_WINDOWS:
             raise ValueError(f"JudgeWindow: rule must be one of {', '.join(JUDGE_WINDOWS)}, got {rule!r}.")
         self.rule = rule
         self.done_key, self.success_key, self.traj_key = done_key, success_key, traj_key
-        self._epoch = 0  # parameter changes so far
-        self._starts: dict[int, int] = {}  # running trajectory -> the epoch of its first chunk
+        self._tag = 0  # what a trajectory starting now is tagged with
+        self._cohort = 0  # the tag of the cohort being judged (rule="cohort")
+        self._starts: dict[int, int] = {}  # running trajectory -> its tag
+        self._running = 0  # running trajectories of the cohort
+        self.closed = False  # the cohort takes no new trajectories
         self._episodes = self._successes = 0  # counted since the last take
-        self.num_left_out = 0  # finished episodes that ran partly with older weights (rule="current")
+        self.num_left_out = 0  # finished episodes not counted (rule="cohort"): in flight at a change, or begun after the close
 
     @property
     def pending(self) -> tuple[int, int]:
@@ -306,19 +317,36 @@ class JudgeWindow:
             raise ValueError(f"JudgeWindow.observe: {len(done)} done, {len(success)} success and {len(traj)} "
                              "trajectory entries: one of each per row expected.")
         for d, ok, tid in zip(done, success, traj):
-            start = self._starts.setdefault(tid, self._epoch)
+            if tid not in self._starts:
+                self._starts[tid] = self._tag
+                self._running += self._tag == self._cohort
             if not d:
                 continue
-            del self._starts[tid]
-            if self.rule == "finished" or start == self._epoch:
+            tag = self._starts.pop(tid)
+            if tag == self._cohort:
+                self._running -= 1
+            if self.rule == "finished" or tag == self._cohort:
                 self._episodes += 1
                 self._successes += int(bool(ok))
             else:
                 self.num_left_out += 1
 
+    def judgeable(self) -> bool:
+        """Whether the current policy can be judged now (call it when Ω could be sampled).
+
+        ``"finished"``: always. ``"cohort"``: the first call closes the cohort (episodes begun
+        from now on are not in it); true once every episode of the cohort has finished."""
+        if self.rule == "finished":
+            return True
+        if not self.closed:
+            self.closed = True
+            self._tag += 1
+        return self._running == 0
+
     def policy_changed(self) -> None:
         """The collector's weights changed: the episodes running now are not the new policy's."""
-        self._epoch += 1
+        self._tag += 1
+        self._cohort, self._running, self.closed = self._tag, 0, False
 
     def take(self) -> tuple[int, int]:
         """``(episodes, successes)`` counted since the last call; the count starts again."""
@@ -328,12 +356,18 @@ class JudgeWindow:
 
     def state_dict(self) -> dict:
         # running trajectories are not saved: a resumed run starts new episodes with new envs
-        return {"rule": self.rule, "pending": list(self.pending), "num_left_out": self.num_left_out}
+        return {"rule": self.rule, "pending": list(self.pending), "num_left_out": self.num_left_out,
+                "closed": self.closed}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restores the counts; the episodes that were running are gone with their envs, so a
+        closed cohort is judged on those of its episodes that had finished."""
         self._episodes, self._successes = (int(v) for v in state["pending"])
         self.num_left_out = int(state.get("num_left_out", 0))
-        self._starts = {}
+        self._starts, self._running = {}, 0
+        self.closed = bool(state.get("closed", False))
+        if self.closed:
+            self._tag = self._cohort + 1  # new episodes are not the closed cohort's
 
 
 class SuccessStepCheck:
@@ -1040,7 +1074,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
 
         updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
         # the finished episodes that measure the current policy (oes.judge_window)
-        window = JudgeWindow(oes.get("judge_window", "current"), done_key=("next", "done"),
+        window = JudgeWindow(oes.get("judge_window", "finished"), done_key=("next", "done"),
                              success_key=sampler.success_key, traj_key=sampler.traj_key)
         pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
         eval_time, t_train = 0.0, None
@@ -1207,9 +1241,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                                    generator=control_rng)
             rb.extend(flat)
             # an Omega needs at least one episode of the current policy finished since the last
-            # one: left-overs alone (the surplus of the last fill, the episodes in flight at the
-            # update) would be judged by the step check on no new data
-            while collecting() and window.pending[0] > 0 and rb.can_sample():
+            # one: left-overs alone (the surplus of the last fill) would be judged by the step
+            # check on no new data; under oes.judge_window=cohort, all of the cohort's episodes
+            while collecting() and window.pending[0] > 0 and rb.can_sample() and window.judgeable():
                 omega = rb.sample()
                 # the current policy's online success: its episodes finished since the last Omega
                 n_new, s_new = window.take()
@@ -1311,8 +1345,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                      "train/omega_in_flight": row["omega_in_flight"], "train/omega_left_over": row["omega_left_over"],
                      "train/dropped_stale": row["dropped_stale"]}, updates)
                 bar.update(1)
-                # the last update's point is the final evaluation below (more episodes)
-                last_with_final = updates == int(oes.num_updates) and int(ev.final_episodes)
+                # the last update's point is the final evaluation below (more episodes); the
+                # chunk budget ends the run after this batch too
+                last_update = updates == int(oes.num_updates) or (max_chunks is not None and env_chunks >= int(max_chunks))
+                last_with_final = last_update and int(ev.final_episodes)
                 due = every_save and (updates % every_save == 0 or updates == int(oes.num_updates))
                 if due:
                     save_state()  # before the evaluation: a crash there keeps this update

@@ -79,10 +79,11 @@ oes:
                                # with env.num_envs=8 (seeds 0-4) success_at_end higher on 5 of 5, success_once
                                # higher on 3 (0.767 -> 0.846, 0.834 -> 0.866, 0.855 -> 0.919) and lower on seeds 1
                                # and 4 (0.917 -> 0.876, 0.941 -> 0.912) ("Eight rollout envs")
-  judge_window: current        # which finished episodes measure a policy for step_check, keep_best, the plateau and
-                               # failure_rate lrs: current (those begun after the last weight change) or finished (all
-                               # since the last Omega, the episodes in flight at the update included: every run
-                               # recorded before 2026-12-24; with 2 envs at most 2 of ~480, on a GPU up to num_envs)
+  judge_window: finished       # which finished episodes measure a policy for step_check, keep_best, the plateau and
+                               # failure_rate lrs: finished (all since the last Omega, the episodes in flight at the
+                               # update included: with 2 envs at most 2 of ~430) or cohort (those begun after the update
+                               # up to the moment Omega could fill, judged once all have finished: unbiased when Omega
+                               # fills within a horizon, as on the GPU sim with many envs; waits up to one horizon)
   max_episodes_without_fill: 3000  # stop with an error if Omega cannot fill after this many episodes
   sigma: 0.02                  # perturbation std in normalized action units (constant); 18% of mirrored
                                # pairs disagree at 0.02: the outcome still varies smoothly with eps
