@@ -1226,3 +1226,17 @@ def test_a_state_saved_before_the_judge_window_resumes_with_its_unjudged_episode
     # every episode finished after the resume is judged, with the 3 carried over
     assert row["judged_episodes"] == 3 + row["episodes"] - first["episodes"]
     assert row["judged_successes"] >= 1 and row["judge_left_out"] == 0
+
+
+def test_the_chunk_budgets_last_update_is_the_final_evaluations_point(tmp_path, sft_cache):
+    # the update that reaches oes.max_chunks ends the run: its point of the curve is the final
+    # evaluation (eval.final_episodes), not an eval.episodes one run just before it
+    # (this SFT policy's second update comes at 56 chunks: the budget is reached in its batch)
+    summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=50", "oes.max_chunks=56", "eval.every=0",
+                                 "eval.every_chunks=30", "eval.episodes=1", "eval.final_episodes=2",
+                                 "eval.baseline=false", cache=sft_cache), run_dir=tmp_path / "run")
+    curve = summary["curve"]
+    assert summary["updates"] < 50 and summary["train_stats"][-1]["chunks"] >= 56  # the update in the last batch
+    assert [p["update"] for p in curve] == sorted({p["update"] for p in curve})  # one point per update
+    assert curve[-1]["update"] == summary["updates"] and curve[-1]["adapted"]["num_episodes"] == 2
+    assert all(p["adapted"]["num_episodes"] == 1 for p in curve[:-1])
