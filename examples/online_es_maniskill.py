@@ -53,6 +53,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--sigma", type=float, default=0.02, help="perturbation std, normalized action units")
     p.add_argument("--lr", type=float, default=1e-4, help="Adam learning rate")
     p.add_argument("--step-check-z", type=float, default=2.0, help="<= 0 turns the step check off")
+    p.add_argument("--judge-window", choices=["finished", "cohort"], default="finished",
+                   help="which finished episodes judge a policy (oes.judge_window): cohort for many batched envs")
     p.add_argument("--scene", type=int, default=1000, help="the fixed scene's seed")
     p.add_argument("--max-episode-steps", type=int, default=100)
     p.add_argument("--num-envs", type=int, default=2, help="CPU sim: workers; GPU sim: one batched env")
@@ -110,7 +112,9 @@ def main(argv=None) -> dict:
     collector = Collector(env, actor, frames_per_batch=args.num_envs * max(1, chunks_per_episode // 3),
                           total_frames=-1, auto_register_policy_transforms=False)
 
-    window = JudgeWindow()  # the episodes that judge the current policy ("cohort": only those begun after its update)
+    # the episodes that judge the current policy: all finished since the last Ω ("finished", the recipe's
+    # default), or only those begun after its update ("cohort", for many batched envs)
+    window = JudgeWindow(args.judge_window)
     updates, episodes, successes, stats = 0, 0, 0, []
     try:
         for batch in collector:

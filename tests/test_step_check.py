@@ -174,6 +174,9 @@ class _RenewalEnvs:
 
     def _start(self, e):
         self.tid[e], self.next_id = self.next_id, self.next_id + 1
+        self.left[e] = None  # the outcome is drawn at the episode's first step, with the policy of then
+
+    def _draw(self, e):
         self.ok[e] = bool(torch.rand((), generator=self.gen) < self.p)
         self.left[e] = int(torch.randint(1, 4, (), generator=self.gen)) if self.ok[e] else 8
 
@@ -181,6 +184,8 @@ class _RenewalEnvs:
         traj, done, success = [], [], []
         for e in range(self.n):  # env-major, time-ordered within an env: a collector batch's reshape(-1)
             for _ in range(steps):
+                if self.left[e] is None:
+                    self._draw(e)
                 self.left[e] -= 1
                 traj.append(self.tid[e])
                 done.append(self.left[e] == 0)
@@ -199,6 +204,7 @@ def test_judge_window_rates_are_unbiased_when_omega_fills_within_a_horizon(rule)
     envs, window = _RenewalEnvs(200), JudgeWindow(rule)
     windows, batches = [], 0
     while len(windows) < 30:
+        assert batches < 300, "the window never became judgeable"
         window.observe(envs.batch())
         batches += 1
         if window.pending[0] > 0 and window.judgeable():
@@ -209,6 +215,54 @@ def test_judge_window_rates_are_unbiased_when_omega_fills_within_a_horizon(rule)
     if rule == "cohort":  # one cohort per change: its episodes began in one batch, waited for up to 8 steps
         assert window.num_left_out > 0 and batches > 30
         assert min(w[0] for w in windows[1:]) >= 50
+
+
+@pytest.mark.parametrize("rule", ["finished", "cohort"])
+def test_judge_window_measures_the_policy_it_judges_when_it_changes(rule):
+    # each weight change flips the success rate of the episodes begun after it (0.5 <-> 0.8): a
+    # judged window should measure the new rate. "finished" mixes in the episodes in flight at the
+    # change, run at the old rate; the cohort does not
+    envs, window = _RenewalEnvs(400, seed=2, p=0.5), JudgeWindow(rule)
+    errors, batches = [], 0
+    while len(errors) < 20:
+        assert batches < 400, "the window never became judgeable"
+        window.observe(envs.batch())
+        batches += 1
+        if window.pending[0] > 0 and window.judgeable():
+            episodes, successes = window.take()
+            errors.append(successes / episodes - envs.p)
+            envs.p = 1.3 - envs.p  # the update: new episodes succeed at the other rate
+            window.policy_changed()
+    mean_abs = sum(abs(e) for e in errors[1:]) / len(errors[1:])
+    if rule == "cohort":
+        assert mean_abs < 0.05, errors
+    else:
+        assert mean_abs > 0.1, errors  # pulled toward the previous policy's rate
+
+
+def test_judge_window_cohort_after_a_judgement_without_a_weight_change_and_across_a_resume():
+    # the run's last judgement (oes.step_check.final) takes the counts and changes nothing: the
+    # next cohort opens with the same weights, and a state saved then resumes and counts again
+    window = JudgeWindow("cohort")
+    window.observe(_batch([0, 1], [True, False], [True, False]))
+    assert window.judgeable() is False  # closed, trajectory 1 runs
+    window.observe(_batch([2, 1], [False, True], [False, True]))
+    assert window.judgeable() and window.take() == (2, 2)
+    window.observe(_batch([2], [True], [False]))  # begun after the close, same weights: the new cohort
+    assert window.pending == (1, 0) and window.judgeable() and window.take() == (1, 0)
+    state = window.state_dict()
+    again = JudgeWindow("cohort")
+    again.load_state_dict(state)
+    again.observe(_batch([7, 8], [True, True], [True, False]))
+    assert again.pending == (2, 1)
+    # a state saved with cohort episodes running drops the cohort's finished part (short ones)
+    window.observe(_batch([3, 4], [True, False], [True, False]))
+    assert window.judgeable() is False and window.state_dict()["running"] == 1
+    resumed = JudgeWindow("cohort")
+    resumed.load_state_dict(window.state_dict())
+    assert resumed.pending == (0, 0) and not resumed.closed
+    resumed.observe(_batch([9], [True], [False]))
+    assert resumed.pending == (1, 0)
 
 
 def test_counting_only_short_windows_of_fresh_episodes_is_biased():
@@ -236,9 +290,8 @@ def test_judge_window_cohort_is_fixed_when_it_closes_and_judged_when_it_has_fini
     window.policy_changed()  # trajectory 2 is in flight at the change: left out when it ends
     window.observe(_batch([2, 3, 3], [True, False, True], [True, False, False]))
     assert window.pending == (1, 0) and window.num_left_out == 1
-    # a resume keeps the counts; the running episodes are gone with their envs
-    window.observe(_batch([4], [False], [False]))
-    assert window.judgeable() is False
+    # a closed cohort whose episodes have all finished resumes ready to be judged
+    assert window.judgeable()
     again = JudgeWindow("cohort")
     again.load_state_dict(window.state_dict())
     assert again.pending == (1, 0) and again.closed and again.judgeable()

@@ -254,7 +254,8 @@ class JudgeWindow:
     - ``"cohort"``: the episodes begun after the last weight change, up to the moment the window
       closes (the first :meth:`judgeable` call that finds one of them finished), each counted when
       it finishes; the policy can be judged once all of them have finished. The cohort is fixed by
-      start time, so its success rate is unbiased whatever the episodes' lengths. Counting only the
+      start time, so its expected counts do not depend on the episodes' lengths (a cohort of a few
+      episodes has the small-sample bias of any ratio). Counting only the
       episodes begun after the change and finished by the time Ω fills is not: when Ω fills
       within a horizon (a GPU batch), those are the short ones, and episodes end at their first
       success. The price is a wait of up to one horizon before each judgement.
@@ -334,10 +335,13 @@ class JudgeWindow:
     def judgeable(self) -> bool:
         """Whether the current policy can be judged now (call it when Ω could be sampled).
 
-        ``"finished"``: always. ``"cohort"``: the first call closes the cohort (episodes begun
-        from now on are not in it); true once every episode of the cohort has finished."""
+        ``"finished"``: always. ``"cohort"``: the first call with one of the cohort's episodes
+        finished closes the cohort (episodes begun from now on are not in it); true once every
+        episode of the cohort has finished."""
         if self.rule == "finished":
             return True
+        if self._episodes == 0:
+            return False  # nothing finished yet: the cohort stays open
         if not self.closed:
             self.closed = True
             self._tag += 1
@@ -349,23 +353,36 @@ class JudgeWindow:
         self._cohort, self._running, self.closed = self._tag, 0, False
 
     def take(self) -> tuple[int, int]:
-        """``(episodes, successes)`` counted since the last call; the count starts again."""
+        """``(episodes, successes)`` counted since the last call; the count starts again.
+
+        Under ``"cohort"`` the next cohort opens at once with the same weights (the episodes
+        begun since the close are its first members), so a judgement that is not followed by a
+        weight change (the run's last, a user loop's) does not leave the window closed."""
         counts = self.pending
         self._episodes = self._successes = 0
+        if self.rule == "cohort" and self.closed:
+            self._cohort = self._tag
+            self._running = sum(tag == self._tag for tag in self._starts.values())
+            self.closed = False
         return counts
 
     def state_dict(self) -> dict:
         # running trajectories are not saved: a resumed run starts new episodes with new envs
         return {"rule": self.rule, "pending": list(self.pending), "num_left_out": self.num_left_out,
-                "closed": self.closed}
+                "closed": self.closed, "running": self._running}
 
     def load_state_dict(self, state: dict) -> None:
-        """Restores the counts; the episodes that were running are gone with their envs, so a
-        closed cohort is judged on those of its episodes that had finished."""
+        """Restores the counts. The episodes that were running are gone with their envs: a cohort
+        that still had some running is dropped (its finished part would favour the short
+        episodes) and a new one opens; a closed cohort whose episodes had all finished is judged."""
         self._episodes, self._successes = (int(v) for v in state["pending"])
         self.num_left_out = int(state.get("num_left_out", 0))
         self._starts, self._running = {}, 0
         self.closed = bool(state.get("closed", False))
+        if self.rule == "cohort" and int(state.get("running", 0)) > 0:
+            self._episodes = self._successes = 0
+            self.closed = False
+        self._cohort = self._tag
         if self.closed:
             self._tag = self._cohort + 1  # new episodes are not the closed cohort's
 
