@@ -333,6 +333,9 @@ def _check_summary(summary, run, method):
     assert [p["update"] for p in summary["curve"]] == [0, 1, 2]
     # the last point is the final evaluation (2 episodes), not a 1-episode one run just before it
     assert [p["adapted"]["num_episodes"] for p in summary["curve"]] == [1, 1, 2]
+    # training wall time along the curve: evaluations are not training, so it only grows
+    train_s = [p["train_s"] for p in summary["curve"]]
+    assert train_s == sorted(train_s) and train_s[-1] == pytest.approx(summary["time"]["train_s"])
     assert list(run.rglob("*.csv")), "the TorchRL CSV logger wrote nothing"
     # the fine-tuned actor is a FlowMatchingActor checkpoint that names its task and method config
     key = method.lower()

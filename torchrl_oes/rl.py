@@ -437,11 +437,11 @@ class RunRecorder:
 
     def eval_point(self, update: int, *, chunks: int, episodes_run: int) -> dict:
         """Adapted and baseline at the same seed; a point of the curve (and logger entries)."""
+        train_s = self.train_time()  # read before this point's evaluations run (they are not training)
         t0 = time.perf_counter()
         n = int(self.cfg.eval.episodes)
         adapted = self._evaluate(self.eval_policy, n, f"adapted@{update}")
         base = self._evaluate(self.baseline, n, f"baseline@{update}")
-        train_s = self.train_time()
         elapsed = time.perf_counter() - t0
         self.eval_time += elapsed
         if self.t_train is not None:
