@@ -1240,3 +1240,12 @@ def test_the_chunk_budgets_last_update_is_the_final_evaluations_point(tmp_path, 
     assert [p["update"] for p in curve] == sorted({p["update"] for p in curve})  # one point per update
     assert curve[-1]["update"] == summary["updates"] and curve[-1]["adapted"]["num_episodes"] == 2
     assert all(p["adapted"]["num_episodes"] == 1 for p in curve[:-1])
+    # the budget crossed in a later batch than the last update (60 chunks: update 2 at 56): that
+    # update's point becomes the final evaluation's too
+    later = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=50", "oes.max_chunks=60", "eval.every=0",
+                               "eval.every_chunks=30", "eval.episodes=1", "eval.final_episodes=2",
+                               "eval.baseline=false", cache=sft_cache), run_dir=tmp_path / "later")
+    assert later["train_stats"][-1]["chunks"] < 60 <= later["chunks"]
+    assert [p["update"] for p in later["curve"]] == [0, later["updates"]]
+    assert later["curve"][-1]["adapted"]["num_episodes"] == 2
+    assert later["curve"][-1]["adapted"]["success_once"] == later["final"]["adapted"]["success_once"]

@@ -1411,9 +1411,14 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 kept.load_state_dict(kept_sd)
                 final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
-    if (ev.every or ev.get("every_chunks", None)) and final and (not curve or curve[-1]["update"] != updates):
-        curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
-                      "train_s": train_time, **finals})
+    if (ev.every or ev.get("every_chunks", None)) and final:
+        if not curve or curve[-1]["update"] != updates:
+            curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
+                          "train_s": train_time, **finals})
+        elif curve[-1]["adapted"]["num_episodes"] < finals["adapted"]["num_episodes"]:
+            # the last weights already have a (smaller) point, e.g. when the chunk budget ended the
+            # run in a later batch than its last update: the final evaluation becomes that point
+            curve[-1].update({k: v for k, v in finals.items() if k in ("adapted", "baseline")})
     if every_save and updates:
         # again with the final evaluation: a later resume (more updates) keeps this point of the
         # curve and reuses the baseline's result
