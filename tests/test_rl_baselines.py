@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 
 import pytest
@@ -347,7 +348,16 @@ def _check_summary(summary, run, method):
     assert extra["env_id"] == summary["env_id"] and extra["sft_checkpoint"] == summary["sft_checkpoint"]
 
 
-def test_ppo_recipe_runs(caches, tmp_path):
+def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
+    from torchrl_oes import rl
+
+    evaluate = rl.RunRecorder._evaluate
+
+    def slow_evaluate(self, *args, **kwargs):  # evaluations that take long: none of it is training time
+        time.sleep(1.0)
+        return evaluate(self, *args, **kwargs)
+
+    monkeypatch.setattr(rl.RunRecorder, "_evaluate", slow_evaluate)
     cfg = _cfg("ppo_maniskill", caches, "env.num_envs=2", "env.reward_mode=normalized_dense",
                "ppo.iterations=2", "ppo.chunks_per_iteration=10", "ppo.epochs=2",
                "ppo.minibatch_size=5", "ppo.actor_lr=1e-4", "ppo.target_kl=null")

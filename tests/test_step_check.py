@@ -244,25 +244,50 @@ def test_judge_window_cohort_after_a_judgement_without_a_weight_change_and_acros
     # the run's last judgement (oes.step_check.final) takes the counts and changes nothing: the
     # next cohort opens with the same weights, and a state saved then resumes and counts again
     window = JudgeWindow("cohort")
+    assert window.judgeable() is False and not window.closed  # nothing finished: it stays open
     window.observe(_batch([0, 1], [True, False], [True, False]))
     assert window.judgeable() is False  # closed, trajectory 1 runs
     window.observe(_batch([2, 1], [False, True], [False, True]))
     assert window.judgeable() and window.take() == (2, 2)
-    window.observe(_batch([2], [True], [False]))  # begun after the close, same weights: the new cohort
-    assert window.pending == (1, 0) and window.judgeable() and window.take() == (1, 0)
+    # trajectory 2 began after the close and is still running: not the next cohort's (it would be a
+    # long one, its short siblings already counted out); trajectory 5 begins after the take
+    window.observe(_batch([2, 5], [True, True], [False, True]))
+    assert window.pending == (1, 1) and window.judgeable() and window.take() == (1, 1)
     state = window.state_dict()
+    assert state["closed"] is False
     again = JudgeWindow("cohort")
     again.load_state_dict(state)
     again.observe(_batch([7, 8], [True, True], [True, False]))
     assert again.pending == (2, 1)
+    # a state saved closed with nothing pending (before take() reopened it) opens again
+    stale = JudgeWindow("cohort")
+    stale.load_state_dict({"pending": [0, 0], "closed": True})
+    stale.observe(_batch([1], [True], [False]))
+    assert stale.pending == (1, 0)
     # a state saved with cohort episodes running drops the cohort's finished part (short ones)
     window.observe(_batch([3, 4], [True, False], [True, False]))
     assert window.judgeable() is False and window.state_dict()["running"] == 1
+    left_out = window.num_left_out
     resumed = JudgeWindow("cohort")
     resumed.load_state_dict(window.state_dict())
-    assert resumed.pending == (0, 0) and not resumed.closed
+    assert resumed.pending == (0, 0) and not resumed.closed and resumed.num_left_out == left_out + 1
     resumed.observe(_batch([9], [True], [False]))
     assert resumed.pending == (1, 0)
+
+
+def test_judge_window_cohort_judged_again_without_a_weight_change_is_unbiased():
+    # a loop that judges and keeps the weights (no policy_changed): each next cohort is still fixed
+    # by start time, so the pooled rate stays at p
+    envs, window = _RenewalEnvs(200, seed=3), JudgeWindow("cohort")
+    windows, batches = [], 0
+    while len(windows) < 20:
+        assert batches < 400, "the window never became judgeable"
+        window.observe(envs.batch())
+        batches += 1
+        if window.pending[0] > 0 and window.judgeable():
+            windows.append(window.take())
+    episodes, successes = (sum(w[i] for w in windows) for i in (0, 1))
+    assert abs(successes / episodes - 0.6) < 0.03, (successes, episodes)
 
 
 def test_counting_only_short_windows_of_fresh_episodes_is_biased():

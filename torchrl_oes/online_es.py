@@ -300,6 +300,7 @@ class JudgeWindow:
         self.closed = False  # the cohort takes no new trajectories
         self._episodes = self._successes = 0  # counted since the last take
         self.num_left_out = 0  # finished episodes not counted (rule="cohort"): in flight at a change, or begun after the close
+        self.num_changes = 0  # policy_changed calls: which weights the collector runs
 
     @property
     def pending(self) -> tuple[int, int]:
@@ -351,25 +352,26 @@ class JudgeWindow:
         """The collector's weights changed: the episodes running now are not the new policy's."""
         self._tag += 1
         self._cohort, self._running, self.closed = self._tag, 0, False
+        self.num_changes += 1
 
     def take(self) -> tuple[int, int]:
         """``(episodes, successes)`` counted since the last call; the count starts again.
 
-        Under ``"cohort"`` the next cohort opens at once with the same weights (the episodes
-        begun since the close are its first members), so a judgement that is not followed by a
-        weight change (the run's last, a user loop's) does not leave the window closed."""
+        Under ``"cohort"`` the next cohort opens at once with the same weights: the episodes
+        begun from now on (those begun since the close, some of them already counted out, are
+        left out). So a judgement that no weight change follows (the run's last, a user loop's)
+        does not leave the window closed."""
         counts = self.pending
         self._episodes = self._successes = 0
         if self.rule == "cohort" and self.closed:
-            self._cohort = self._tag
-            self._running = sum(tag == self._tag for tag in self._starts.values())
-            self.closed = False
+            self._tag += 1
+            self._cohort, self._running, self.closed = self._tag, 0, False
         return counts
 
     def state_dict(self) -> dict:
         # running trajectories are not saved: a resumed run starts new episodes with new envs
         return {"rule": self.rule, "pending": list(self.pending), "num_left_out": self.num_left_out,
-                "closed": self.closed, "running": self._running}
+                "closed": self.closed, "running": self._running, "num_changes": self.num_changes}
 
     def load_state_dict(self, state: dict) -> None:
         """Restores the counts. The episodes that were running are gone with their envs: a cohort
@@ -377,11 +379,15 @@ class JudgeWindow:
         episodes) and a new one opens; a closed cohort whose episodes had all finished is judged."""
         self._episodes, self._successes = (int(v) for v in state["pending"])
         self.num_left_out = int(state.get("num_left_out", 0))
+        self.num_changes = int(state.get("num_changes", 0))
         self._starts, self._running = {}, 0
         self.closed = bool(state.get("closed", False))
         if self.rule == "cohort" and int(state.get("running", 0)) > 0:
+            self.num_left_out += self._episodes  # counted out, as the running ones were lost
             self._episodes = self._successes = 0
             self.closed = False
+        if self.closed and self._episodes == 0:
+            self.closed = False  # nothing to judge (a state saved after a take): a new cohort opens
         self._cohort = self._tag
         if self.closed:
             self._tag = self._cohort + 1  # new episodes are not the closed cohort's
@@ -1074,7 +1080,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
 
         def eval_point(update: int, episodes: int) -> dict:
             point = {"update": update, "chunks": env_chunks, "episodes": episodes_run,
-                     "clip_actions": eval_clip, "train_s": train_clock()}  # read before this point's evaluations run
+                     "clip_actions": eval_clip, "train_s": train_clock(),  # read before this point's evaluations run
+                     "weights_version": window.num_changes}  # a backtrack / revert / restore changes it too
             if update == 0 and reuse_baseline:  # no update yet: the adapted policy is the baseline
                 adapted = evaluate_baseline(episodes, f"{base_name}@{update}")
             else:
@@ -1415,10 +1422,11 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         if not curve or curve[-1]["update"] != updates:
             curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
                           "train_s": train_time, **finals})
-        elif curve[-1]["adapted"]["num_episodes"] < finals["adapted"]["num_episodes"]:
-            # the last weights already have a (smaller) point, e.g. when the chunk budget ended the
+        elif (curve[-1].get("weights_version") == window.num_changes
+              and curve[-1]["adapted"]["num_episodes"] < finals["adapted"]["num_episodes"]):
+            # the same weights already have a (smaller) point, e.g. when the chunk budget ended the
             # run in a later batch than its last update: the final evaluation becomes that point
-            curve[-1].update({k: v for k, v in finals.items() if k in ("adapted", "baseline")})
+            curve[-1].update(finals)
     if every_save and updates:
         # again with the final evaluation: a later resume (more updates) keeps this point of the
         # curve and reuses the baseline's result
