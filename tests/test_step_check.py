@@ -195,6 +195,24 @@ class _RenewalEnvs:
         return _batch(traj, done, success)
 
 
+def _judge_all(envs, window, count, max_batches, *, change=True, on_take=None):
+    """Batches of ``envs`` until ``count`` judgements (one as soon as the window allows); each
+    ``take()``'s counts go to ``on_take``, then the weights change (unless ``change=False``).
+    Returns the counts and the batches run."""
+    windows, batches = [], 0
+    while len(windows) < count:
+        assert batches < max_batches, "the window never became judgeable"
+        window.observe(envs.batch())
+        batches += 1
+        if window.pending[0] > 0 and window.judgeable():
+            windows.append(window.take())
+            if on_take is not None:
+                on_take(*windows[-1])
+            if change:
+                window.policy_changed()
+    return windows, batches
+
+
 @pytest.mark.parametrize("rule", ["finished", "cohort"])
 def test_judge_window_rates_are_unbiased_when_omega_fills_within_a_horizon(rule):
     # the GPU regime: 200 envs, a judgement (and a weight change) as soon as the window allows,
@@ -202,14 +220,7 @@ def test_judge_window_rates_are_unbiased_when_omega_fills_within_a_horizon(rule)
     # window should measure p = 0.6. Counting only the episodes begun after the change that
     # finished by the first chance to judge would see mostly the short ones: successes
     envs, window = _RenewalEnvs(200), JudgeWindow(rule)
-    windows, batches = [], 0
-    while len(windows) < 30:
-        assert batches < 300, "the window never became judgeable"
-        window.observe(envs.batch())
-        batches += 1
-        if window.pending[0] > 0 and window.judgeable():
-            windows.append(window.take())
-            window.policy_changed()
+    windows, batches = _judge_all(envs, window, 30, 300)
     episodes, successes = (sum(w[i] for w in windows[1:]) for i in (0, 1))
     assert abs(successes / episodes - 0.6) < 0.03, (successes, episodes)
     if rule == "cohort":  # one cohort per change: its episodes began in one batch, waited for up to 8 steps
@@ -223,16 +234,13 @@ def test_judge_window_measures_the_policy_it_judges_when_it_changes(rule):
     # judged window should measure the new rate. "finished" mixes in the episodes in flight at the
     # change, run at the old rate; the cohort does not
     envs, window = _RenewalEnvs(400, seed=2, p=0.5), JudgeWindow(rule)
-    errors, batches = [], 0
-    while len(errors) < 20:
-        assert batches < 400, "the window never became judgeable"
-        window.observe(envs.batch())
-        batches += 1
-        if window.pending[0] > 0 and window.judgeable():
-            episodes, successes = window.take()
-            errors.append(successes / episodes - envs.p)
-            envs.p = 1.3 - envs.p  # the update: new episodes succeed at the other rate
-            window.policy_changed()
+    errors = []
+
+    def update(episodes, successes):
+        errors.append(successes / episodes - envs.p)
+        envs.p = 1.3 - envs.p  # the update: new episodes succeed at the other rate
+
+    _judge_all(envs, window, 20, 400, on_take=update)
     mean_abs = sum(abs(e) for e in errors[1:]) / len(errors[1:])
     if rule == "cohort":
         assert mean_abs < 0.05, errors
@@ -279,13 +287,7 @@ def test_judge_window_cohort_judged_again_without_a_weight_change_is_unbiased():
     # a loop that judges and keeps the weights (no policy_changed): each next cohort is still fixed
     # by start time, so the pooled rate stays at p
     envs, window = _RenewalEnvs(200, seed=3), JudgeWindow("cohort")
-    windows, batches = [], 0
-    while len(windows) < 20:
-        assert batches < 400, "the window never became judgeable"
-        window.observe(envs.batch())
-        batches += 1
-        if window.pending[0] > 0 and window.judgeable():
-            windows.append(window.take())
+    windows, _ = _judge_all(envs, window, 20, 400, change=False)
     episodes, successes = (sum(w[i] for w in windows) for i in (0, 1))
     assert abs(successes / episodes - 0.6) < 0.03, (successes, episodes)
 

@@ -956,6 +956,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def curve_point_due(curve: list, *, update: int, chunks: int, eval_cfg) -> bool:
+    """Whether a training run's curve gets a point now: each time ``chunks`` crossed another
+    multiple of ``eval_cfg.every_chunks`` since the last point (when set; the comparison's schedule
+    in env steps), else every ``eval_cfg.every`` updates (0: never)."""
+    every_chunks = eval_cfg.get("every_chunks", None)
+    if every_chunks:
+        last = curve[-1]["chunks"] if curve else 0
+        return chunks // int(every_chunks) > last // int(every_chunks)
+    every = int(eval_cfg.every)
+    return bool(every) and update % every == 0
+
+
 def plot_success_curve(curve: list[dict], path, title: str, label: str, x: str = "update"):
     """Success (95% Wilson band) of the adapted policy and the SFT baseline against ``x``, as a PNG.
 

@@ -874,7 +874,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
 
     from torchrl_oes.data import OmegaFillTimeout
     from torchrl_oes.evaluation import (
-        EvalResult, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
+        EvalResult, curve_point_due, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
         plot_success_curve,
     )
     from torchrl_oes.provenance import provenance
@@ -1208,16 +1208,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes, "best": best,
             }, state_path)
 
-        every_chunks = ev.get("every_chunks", None)  # the curve's spacing in env steps (overrides eval.every)
-
-        def eval_due() -> bool:
-            """Whether the update just made is a point of the curve."""
-            if every_chunks:  # env_chunks crossed a multiple since the last point
-                last = curve[-1]["chunks"] if curve else 0
-                return env_chunks // int(every_chunks) > last // int(every_chunks)
-            return bool(ev.every) and updates % int(ev.every) == 0
-
-        if (ev.every or every_chunks) and state is None:
+        scheduled = bool(ev.every or ev.get("every_chunks", None))  # a curve at all (every_chunks overrides every)
+        if scheduled and state is None:
             eval_point(0, int(ev.episodes))
         bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
                    disable=not cfg.logger.progress)
@@ -1378,7 +1370,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                     save_state()  # before the evaluation: a crash there keeps this update
                 if updates in actor_checkpoints:
                     save_actor(run_dir / f"oes_actor_{updates}.pt")
-                if eval_due() and not last_with_final:
+                if curve_point_due(curve, update=updates, chunks=env_chunks, eval_cfg=ev) and not last_with_final:
                     t_eval = time.perf_counter()
                     eval_point(updates, int(ev.episodes))
                     eval_time += time.perf_counter() - t_eval
@@ -1418,7 +1410,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 kept.load_state_dict(kept_sd)
                 final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
-    if (ev.every or ev.get("every_chunks", None)) and final:
+    if scheduled and final:
         if not curve or curve[-1]["update"] != updates:
             curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
                           "train_s": train_time, **finals})

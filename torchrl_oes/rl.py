@@ -33,7 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_oes.evaluation import plot_success_curve
+from torchrl_oes.evaluation import curve_point_due, plot_success_curve
 from torchrl_oes.sft import inherited_extra
 
 __all__ = [
@@ -461,14 +461,7 @@ class RunRecorder:
         """
         if last and int(self.cfg.eval.final_episodes):
             return
-        every_chunks = self.cfg.eval.get("every_chunks", None)
-        if every_chunks:
-            last = self.curve[-1]["chunks"] if self.curve else 0
-            if chunks // int(every_chunks) > last // int(every_chunks):
-                self.eval_point(update, chunks=chunks, episodes_run=episodes_run)
-            return
-        every = int(self.cfg.eval.every)
-        if every and update % every == 0:
+        if curve_point_due(self.curve, update=update, chunks=chunks, eval_cfg=self.cfg.eval):
             self.eval_point(update, chunks=chunks, episodes_run=episodes_run)
 
     # -- the end of the run
