@@ -117,6 +117,8 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("eval.clip_actions=maybe", "eval.clip_actions must be true or false"),
         ("eval.every_chunks=0", "eval.every_chunks must be null or an int >= 1"),
         ("eval.every_chunks=1.5", "eval.every_chunks must be null or an int >= 1"),
+        ("eval.every=-2", "eval.every must be an int >= 0"),
+        ("eval.every=true", "eval.every must be an int >= 0"),
         ("oes.judge_window=all", "oes.judge_window must be one of finished, cohort"),
         ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
         ("oes.step_check.z=2 oes.step_check.shrink=1.5", "oes.step_check.shrink must be in"),
@@ -1191,6 +1193,9 @@ def test_judge_window_cohort_leaves_out_the_episodes_in_flight_at_an_update(tmp_
         for i, row in enumerate(rows, start=1):
             assert episodes[i] - episodes[i - 1] == row["judged_episodes"] + left_out[i] - left_out[i - 1]
         assert (left_out[-1] > 0) == (rule == "cohort")
+        # at most one Omega per collector batch (the chunk budget's last update relies on it)
+        chunks = [r["chunks"] for r in rows]
+        assert chunks == sorted(set(chunks))
 
 
 def test_eval_every_chunks_spaces_the_curve_in_collected_chunks(tmp_path, sft_cache):
@@ -1226,6 +1231,33 @@ def test_a_state_saved_before_the_judge_window_resumes_with_its_unjudged_episode
     # every episode finished after the resume is judged, with the 3 carried over
     assert row["judged_episodes"] == 3 + row["episodes"] - first["episodes"]
     assert row["judged_successes"] >= 1 and row["judge_left_out"] == 0
+
+
+def test_the_final_evaluation_replaces_a_smaller_point_of_the_same_weights_only():
+    from torchrl_oes.online_es import add_final_point
+
+    def res(n, rate):
+        return {"num_episodes": n, "success_once": rate}
+
+    final = {"adapted": res(8, 0.75)}
+    where = {"update": 3, "chunks": 90, "episodes": 9, "train_s": 1.0, "weights_version": 5}
+    # the same weights (update 3, version 5) with a smaller point: the final evaluation replaces it
+    curve = [{"update": 0, "weights_version": 0, "adapted": res(2, 0.5)},
+             {"update": 3, "chunks": 60, "weights_version": 5, "adapted": res(2, 1.0)}]
+    add_final_point(curve, final, where)
+    assert len(curve) == 2 and curve[-1]["adapted"] == res(8, 0.75) and curve[-1]["chunks"] == 60
+    # a point of as many episodes stays
+    add_final_point(curve, {"adapted": res(8, 0.25)}, where)
+    assert curve[-1]["adapted"] == res(8, 0.75)
+    # the last step was rejected after its point (same update, version 6): a second point
+    add_final_point(curve, {"adapted": res(8, 0.5)}, {**where, "weights_version": 6})
+    assert [(p["update"], p["weights_version"], p["adapted"]["success_once"]) for p in curve] == \
+        [(0, 0, 0.5), (3, 5, 0.75), (3, 6, 0.5)]
+    # a later update: a new point; an older state's point without a version counts as the same weights
+    add_final_point(curve, final, {**where, "update": 4, "weights_version": 7})
+    old = [{"update": 4, "adapted": res(1, 0.0)}]
+    add_final_point(old, final, {**where, "update": 4})
+    assert len(curve) == 4 and old == [{"update": 4, "adapted": res(8, 0.75)}]
 
 
 def test_the_chunk_budgets_last_update_is_the_final_evaluations_point(tmp_path, sft_cache):

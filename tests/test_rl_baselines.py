@@ -28,6 +28,7 @@ from torchrl_oes.modules import (
     make_flow_actor,
 )
 from torchrl_oes.rl import (
+    clipped_policy_epochs,
     episode_returns,
     group_ids_for_rollout,
     group_normalized_advantages,
@@ -314,6 +315,8 @@ def test_default_configs_compose():
         ("ppo_maniskill", "ppo.loss_critic_type=l3", "loss_critic_type"),
         ("ppo_maniskill", "ppo.critic_depth=0", "critic_depth"),
         ("ppo_maniskill", "eval.every_chunks=-5", "every_chunks"),
+        ("grpo_maniskill", "eval.every_chunks=1.5", "eval.every_chunks must be null or an int >= 1"),
+        ("ppo_maniskill", "eval.every=-1", "eval.every must be an int >= 0"),
         ("ppo_maniskill", "ppo.max_chunks=0", "max_chunks"),
         ("grpo_maniskill", "grpo.adv_eps=-1", "adv_eps"),
     ],
@@ -463,3 +466,31 @@ def test_reseed_after_sft_leaves_the_rng_where_a_cache_hit_does(tmp_path):
     assert torch.equal(torch.randn(4), hit)
     reseed_after_sft(6, path)
     assert not torch.equal(torch.randn(4), hit)
+
+
+def test_target_kl_stops_before_stepping_on_a_minibatch_past_it():
+    # a fake loss whose kl_approx is the minibatch's index: with target_kl = 1.5 the minibatches 0
+    # and 1 are stepped on, minibatch 2 is measured but not stepped on, and nothing runs after it
+    weight = nn.Parameter(torch.zeros(()))
+    optim = torch.optim.SGD([weight], lr=1.0)
+    seen = []
+
+    class Buffer:
+        def sample(self):
+            seen.append(len(seen))
+            return seen[-1]
+
+    def loss_fn(i):
+        return {"loss_objective": -weight, "mean_ratio": torch.tensor(1.0 + i),
+                "kl_approx": torch.tensor(float(i))}
+
+    metrics, steps, first_ratio, stopped = clipped_policy_epochs(
+        loss_fn, Buffer(), optim, [weight], epochs=2, minibatches=3, grad_clip=None, target_kl=1.5)
+    assert stopped and steps == 2 and seen == [0, 1, 2]
+    assert float(weight) == 2.0  # two SGD steps of +1: none on the minibatch past the target
+    assert first_ratio == 1.0 and metrics["kl_approx"] == 1.0  # its metrics are averaged in
+    # without a target every minibatch of every epoch is stepped on
+    seen.clear()
+    _, steps, _, stopped = clipped_policy_epochs(
+        loss_fn, Buffer(), optim, [weight], epochs=2, minibatches=3, grad_clip=None, target_kl=None)
+    assert not stopped and steps == 6 and float(weight) == 8.0

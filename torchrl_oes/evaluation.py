@@ -956,6 +956,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def check_eval_schedule(eval_cfg) -> None:
+    """One clear error for a curve schedule that :func:`curve_point_due` cannot follow:
+    ``eval.every`` must be an int >= 0 (0: no curve), ``eval.every_chunks`` null or an int >= 1.
+    The Online-ES, PPO and GRPO recipes check their config with it before any work."""
+    every = eval_cfg.get("every", 0)
+    if isinstance(every, bool) or not isinstance(every, int) or every < 0:
+        raise ValueError(f"eval.every must be an int >= 0 (0: no curve), got {every!r}.")
+    every_chunks = eval_cfg.get("every_chunks", None)
+    if every_chunks is not None and (isinstance(every_chunks, bool) or not isinstance(every_chunks, int)
+                                     or every_chunks < 1):
+        raise ValueError(f"eval.every_chunks must be null or an int >= 1, got {every_chunks!r}.")
+
+
 def curve_point_due(curve: list, *, update: int, chunks: int, eval_cfg) -> bool:
     """Whether a training run's curve gets a point now: each time ``chunks`` crossed another
     multiple of ``eval_cfg.every_chunks`` since the last point (when set; the comparison's schedule

@@ -158,9 +158,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
-    every_chunks = cfg.eval.get("every_chunks", None)
-    if every_chunks is not None and (isinstance(every_chunks, bool) or not isinstance(every_chunks, int) or every_chunks < 1):
-        raise ValueError(f"eval.every_chunks must be null or an int >= 1, got {every_chunks!r}.")
+    from torchrl_oes.evaluation import check_eval_schedule
+
+    check_eval_schedule(cfg.eval)
     resume = oes.get("resume", False)
     if resume not in (False, True, "auto"):
         raise ValueError(f"oes.resume must be false, true or auto, got {resume!r}.")
@@ -856,6 +856,26 @@ def make_oes_env(cfg: DictConfig, actor):
     return env, perturbation
 
 
+def add_final_point(curve: list, finals: dict, point: dict) -> None:
+    """Puts the final evaluation (``finals``: ``{"adapted": ..., "baseline": ...}``) on the curve.
+
+    ``point`` says where: ``update``, ``chunks``, ``episodes``, ``train_s`` and ``weights_version``
+    (``JudgeWindow.num_changes``: a backtrack, revert or restore changes it, not only an update).
+    When the curve's last point measured the same weights (same update and version, e.g. the chunk
+    budget ended the run in a later batch than its last update), the final evaluation replaces it
+    if it ran more episodes. Otherwise it is a new point, also when only the version differs (the
+    last step was rejected after its point: two points at that update, the later one the final
+    evaluation's weights). A last point saved without a version (older states) counts as the same
+    weights."""
+    last = curve[-1] if curve else None
+    if last is not None and last["update"] == point["update"] and \
+            last.get("weights_version", point["weights_version"]) == point["weights_version"]:
+        if last["adapted"]["num_episodes"] < finals["adapted"]["num_episodes"]:
+            last.update(finals)
+        return
+    curve.append({**point, **finals})
+
+
 def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -> dict:
     """Runs the whole Online-ES job described by ``cfg`` (see ``recipes/config/oes_maniskill.yaml``).
 
@@ -1362,7 +1382,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                      "train/dropped_stale": row["dropped_stale"]}, updates)
                 bar.update(1)
                 # the last update's point is the final evaluation below (more episodes); the
-                # chunk budget ends the run after this batch too
+                # chunk budget ends the run after this batch too, and no other update can follow in
+                # it: take() empties the window, and a batch's episodes are counted before its
+                # first Omega, so each batch judges (and updates) at most once
                 last_update = updates == int(oes.num_updates) or (max_chunks is not None and env_chunks >= int(max_chunks))
                 last_with_final = last_update and int(ev.final_episodes)
                 due = every_save and (updates % every_save == 0 or updates == int(oes.num_updates))
@@ -1411,14 +1433,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
     if scheduled and final:
-        if not curve or curve[-1]["update"] != updates:
-            curve.append({"update": updates, "chunks": env_chunks, "episodes": episodes_run,
-                          "train_s": train_time, **finals})
-        elif (curve[-1].get("weights_version") == window.num_changes
-              and curve[-1]["adapted"]["num_episodes"] < finals["adapted"]["num_episodes"]):
-            # the same weights already have a (smaller) point, e.g. when the chunk budget ended the
-            # run in a later batch than its last update: the final evaluation becomes that point
-            curve[-1].update(finals)
+        add_final_point(curve, finals, {"update": updates, "chunks": env_chunks, "episodes": episodes_run,
+                                        "train_s": train_time, "clip_actions": eval_clip,
+                                        "weights_version": window.num_changes})
     if every_save and updates:
         # again with the final evaluation: a later resume (more updates) keeps this point of the
         # curve and reuses the baseline's result

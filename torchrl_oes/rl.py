@@ -33,7 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_oes.evaluation import curve_point_due, plot_success_curve
+from torchrl_oes.evaluation import check_eval_schedule, curve_point_due, plot_success_curve
 from torchrl_oes.sft import inherited_extra
 
 __all__ = [
@@ -265,9 +265,7 @@ def validate_rl_common(cfg: DictConfig) -> None:
         raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
-    every_chunks = cfg.eval.get("every_chunks", None)
-    if every_chunks is not None and int(every_chunks) < 1:
-        raise ValueError(f"eval.every_chunks must be null or >= 1, got {every_chunks!r}.")
+    check_eval_schedule(cfg.eval)
     name = "ppo" if "ppo" in cfg else "grpo"
     section = cfg.get(name, None)
     if section is not None:
@@ -308,16 +306,29 @@ def clipped_policy_epochs(
     """PPO-style epochs of ``ClipPPOLoss`` minibatch steps over a filled replay buffer.
 
     Each step sums the ``loss_*`` entries, clips the gradient norm (when ``grad_clip``) and steps
-    ``optim``; the epochs stop early once the approximate KL passes ``target_kl``.
+    ``optim``. The epochs stop early at the first minibatch whose approximate KL (of the current
+    policy against the one that collected the data, measured before its step) passes
+    ``target_kl``: that minibatch is not stepped on (as Stable-Baselines3's PPO), so the policy
+    never moves further once it has drifted past the target. Its metrics are still averaged in.
 
     Returns:
-        ``(mean metrics, optimizer steps, mean ratio of the first step, stopped early)``.
+        ``(mean metrics, optimizer steps, mean ratio of the first minibatch, stopped early)``.
     """
     metrics: dict[str, list[float]] = {}
     first_ratio, steps = None, 0
+
+    def mean_metrics() -> dict[str, float]:
+        return {k: sum(v) / len(v) for k, v in metrics.items()}
+
     for _ in range(int(epochs)):
         for _ in range(int(minibatches)):
             out = loss_fn(rb.sample())
+            if first_ratio is None:
+                first_ratio = float(out["mean_ratio"])
+            for k, v in out.items():
+                metrics.setdefault(k, []).append(float(v.detach().float().mean()))
+            if target_kl is not None and float(out["kl_approx"]) > float(target_kl):
+                return mean_metrics(), steps, first_ratio, True
             loss = sum(v for k, v in out.items() if k.startswith("loss_"))
             optim.zero_grad()
             loss.backward()
@@ -325,13 +336,7 @@ def clipped_policy_epochs(
                 torch.nn.utils.clip_grad_norm_(params, float(grad_clip))
             optim.step()
             steps += 1
-            if first_ratio is None:
-                first_ratio = float(out["mean_ratio"])
-            for k, v in out.items():
-                metrics.setdefault(k, []).append(float(v.detach().float().mean()))
-            if target_kl is not None and float(out["kl_approx"]) > float(target_kl):
-                return {k: sum(v) / len(v) for k, v in metrics.items()}, steps, first_ratio, True
-    return {k: sum(v) / len(v) for k, v in metrics.items()}, steps, first_ratio, False
+    return mean_metrics(), steps, first_ratio, False
 
 
 def budget_bar(name: str, iterations: int, max_chunks: int | None, *, chunks_per_iteration: int | None = None,
