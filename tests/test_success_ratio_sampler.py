@@ -706,3 +706,91 @@ def test_mirrored_end_to_end_with_collector():
                 torch.testing.assert_close(members[0], -members[1])
     collector.shutdown()
     assert sampled >= 1
+
+
+def test_the_status_needs_no_failure_that_is_not_there():
+    sampler = SuccessRatioSampler(num_trajectories=5, success_fraction=0.8)  # 4:1
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 1, True)]))
+    assert not rb.can_sample()
+    status = sampler.last_status
+    assert (status["needed_successes"], status["needed_failures"]) == (5, 0)  # what the next Omega takes
+    rb.extend(chunks([(2, 1, False)]))
+    assert not rb.can_sample()
+    assert (sampler.last_status["needed_successes"], sampler.last_status["needed_failures"]) == (4, 1)
+
+
+def test_a_storage_filled_outside_the_sampler_is_adopted_once():
+    # slots written without the extend hook (a pre-filled storage) are adopted at the first scan,
+    # then used once like any other: a second Omega does not return them again
+    storage = LazyTensorStorage(100)
+    storage.set(torch.arange(8), chunks([(0, 2, True), (1, 2, True), (2, 2, True), (3, 2, True)]))
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, max_staleness=0)
+    rb = ReplayBuffer(storage=storage, sampler=sampler, batch_size=2)
+    first = set(traj_summary(rb.sample()))
+    second = set(traj_summary(rb.sample()))
+    assert len(first) == len(second) == 2 and not first & second
+    with pytest.raises(OmegaNotReady):
+        rb.sample()
+    # adopted slots carry the version of the scan that adopted them and go stale like written ones
+    storage.set(torch.arange(8, 12), chunks([(4, 2, True), (5, 2, True)]))
+    assert rb.can_sample()  # adopted at this policy version
+    sampler.update_policy_version()
+    assert not rb.can_sample()  # max_staleness=0: the next version drops them
+
+
+def test_a_restored_sampler_knows_which_writes_were_already_scanned():
+    import warnings
+
+    def run(restore):
+        sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+        rb = make_rb(sampler, size=4)
+        rb.extend(chunks([(0, 4, None)]))  # one running trajectory fills the storage
+        assert not rb.can_sample()  # scanned: its chunks were seen
+        if restore:
+            again = make_rb(SuccessRatioSampler(num_trajectories=1, success_fraction=1.0), size=4)
+            again.load_state_dict(rb.state_dict())
+            rb = again
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            rb.extend(chunks([(1, 2, True)]))  # overwrites two chunks that a scan had seen
+        return [str(w.message) for w in caught if "overwrote chunks" in str(w.message)]
+
+    assert run(restore=False) == [] and run(restore=True) == []
+    # the no-bound staleness reads as None in the mismatch message, not as its stored -1
+    state = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0, max_staleness=None).state_dict()
+    with pytest.raises(ValueError, match=r"max_staleness=None in the state dict, 1 in this sampler"):
+        SuccessRatioSampler(num_trajectories=1, success_fraction=1.0, max_staleness=1).load_state_dict(state)
+
+
+def test_mirrored_omega_fills_whenever_some_mix_of_pairs_and_singles_does():
+    # against an exhaustive search over which groups to take: a pick exists -> the sampler finds
+    # one, with as many failures as any (up to the target) and the target's hard limit kept
+    import random
+
+    rng = random.Random(0)
+    sampler = SuccessRatioSampler(num_trajectories=10, success_fraction=0.8, mirrored=True)
+    checked = 0
+    for _ in range(600):
+        groups, last = [], 0
+        for _ in range(rng.randint(3, 9)):
+            group = []
+            for _ in range(rng.choice([1, 2, 2])):
+                last += 1
+                group.append({"tid": last, "slots": torch.tensor([last]), "success": rng.random() < 0.75,
+                              "last": last, "versions": (0, 0)})
+            groups.append(group)
+        best = None  # the most failures of any feasible pick
+        for mask in range(1 << len(groups)):
+            taken = [t for i, g in enumerate(groups) if mask >> i & 1 for t in g]
+            fails = sum(not t["success"] for t in taken)
+            if len(taken) == 10 and fails <= 2:
+                best = fails if best is None else max(best, fails)
+        omega = sampler._select(groups)
+        assert (omega is None) == (best is None)
+        if omega is not None:
+            checked += 1
+            tids = {t["tid"] for t in omega}
+            assert len(omega) == 10 and sum(not t["success"] for t in omega) == best
+            assert all({t["tid"] for t in g} <= tids or not {t["tid"] for t in g} & tids for g in groups)  # pairs whole
+    assert checked > 100

@@ -49,7 +49,7 @@ grpo:
   adv_eps: 1.0e-6              # std floor of the group normalization; all-equal groups get advantage 0
   actor_lr: 1.0e-6             # Adam lr of the velocity net (and log sigma). Measured at sigma=0.1, 8 steps:
                                # 1e-6 -> KL 0.02 (19% clipped), 3e-6 -> 0.08 (66%), 1e-5 -> 0.37 (92%)
-  target_kl: 0.05              # stop the iteration's epochs once a minibatch's kl_approx exceeds this; null: never
+  target_kl: 0.05              # stop the iteration's epochs at the first minibatch whose kl_approx exceeds this (not stepped on); null: never
   grad_clip: 1.0               # max gradient norm; null disables
   max_chunks: null             # stop once this many chunk steps were collected (an env-step budget); null: iterations only
   seed: 0                      # seeds the policy's noise, the envs and the group scene order

@@ -54,7 +54,7 @@ ppo:
   critic_depth: 2              # critic MLP hidden layers
   actor_lr: 1.0e-6             # Adam lr of the velocity net (and log sigma). Measured at sigma=0.1, 8 steps:
                                # 1e-6 -> KL 0.02 (19% clipped), 3e-6 -> 0.08 (66%), 1e-5 -> 0.37 (92%)
-  target_kl: 0.05              # stop the iteration's epochs once a minibatch's kl_approx exceeds this; null: never
+  target_kl: 0.05              # stop the iteration's epochs at the first minibatch whose kl_approx exceeds this (not stepped on); null: never
   critic_lr: 1.0e-3            # Adam lr of the critic
   grad_clip: 1.0               # max gradient norm (policy and critic together); null disables
   max_chunks: null             # stop once this many chunk steps were collected (an env-step budget); null: iterations only

@@ -1,6 +1,7 @@
 """Ω: whole-trajectory, success-dominated, on-policy sampling from a TorchRL replay buffer."""
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from collections import OrderedDict
@@ -397,13 +398,16 @@ class SuccessRatioSampler(Sampler):
             )
         n = len(storage)
         self._grow(n)
-        self._checked_write_count = self._write_count
         if n and (self._stamp[:n] < 0).any():
-            # slots written without the extend hook (e.g. a pre-filled storage): adopt them
+            # slots written without the extend hook (e.g. a pre-filled storage): adopt them, in
+            # slot order, as writes of now (a negative stamp is "never written": they would be
+            # adopted again, used again and never go stale, at every later scan)
             fresh = torch.nonzero(self._stamp[:n] < 0).squeeze(-1)
-            self._stamp[fresh] = fresh - n
+            self._stamp[fresh] = torch.arange(self._write_count, self._write_count + fresh.numel())
+            self._write_count += fresh.numel()
             self._version[fresh] = self._policy_version
             self._live[fresh] = True
+        self._checked_write_count = self._write_count
         live = torch.nonzero(self._live[:n]).squeeze(-1)
         status = {"successes": [], "failures": [], "incomplete": 0, "groups": []}
         if not live.numel():
@@ -548,40 +552,47 @@ class SuccessRatioSampler(Sampler):
         return status
 
     def _select(self, groups: list) -> list | None:
-        """Greedy, most recent first: failures up to the target, then successes."""
+        """Ω from the eligible groups (a trajectory, or a mirrored pair), or ``None``.
+
+        Exact over the five kinds of group (a success, a failure; a pair of successes, of a
+        success and a failure, of failures): of the counts per kind that make ``|Ω|`` trajectories
+        with at most the target's failures, the one with the most failures (up to the target),
+        then the freshest (its oldest group the most recent, then the most recent in all); each
+        kind gives its most recent groups. Without pairs this is: the most recent failures up to
+        the target, the rest the most recent successes.
+        """
         n, n_f_max = self.num_trajectories, self.num_failures_target
-        groups = sorted(groups, key=lambda g: max(t["last"] for t in g), reverse=True)
-        chosen, size, fails = [], 0, 0
-        for g in groups:  # phase 1: groups with failures
-            gf = sum(not t["success"] for t in g)
-            if gf and fails + gf <= n_f_max and size + len(g) <= n:
-                chosen.append(g)
-                size += len(g)
-                fails += gf
-        for g in groups:  # phase 2: all-success groups
-            if size >= n:
-                break
-            if all(t["success"] for t in g) and size + len(g) <= n:
-                chosen.append(g)
-                size += len(g)
-        if size == n - 1:
-            # one short because the next group that fits is a pair: swap the oldest chosen single
-            # trajectory (a success if there is one) for the most recent pair that then fits
-            singles = sorted((g for g in chosen if len(g) == 1),
-                             key=lambda g: (not g[0]["success"], g[0]["last"]))
-            if singles:
-                out = singles[0]
-                out_f = 0 if out[0]["success"] else 1
-                taken = {id(g) for g in chosen}
-                for g in groups:
-                    gf = sum(not t["success"] for t in g)
-                    if len(g) == 2 and id(g) not in taken and fails - out_f + gf <= n_f_max:
-                        chosen = [c for c in chosen if c is not out] + [g]
-                        size, fails = n, fails - out_f + gf
-                        break
-        if size != n:
+        single_s, single_f, pair_ss, pair_sf, pair_ff = (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)
+        kinds: dict[tuple[int, int], list] = {k: [] for k in (single_s, single_f, pair_ss, pair_sf, pair_ff)}
+        for g in sorted(groups, key=lambda g: max(t["last"] for t in g), reverse=True):
+            kind = (len(g), sum(not t["success"] for t in g))
+            if kind not in kinds:
+                raise RuntimeError(f"SuccessRatioSampler: a group of {len(g)} trajectories; this is a bug.")
+            kinds[kind].append(g)
+        avail = {k: len(v) for k, v in kinds.items()}
+        recency = {k: [max(t["last"] for t in g) for g in v] for k, v in kinds.items()}  # newest first
+        prefix = {k: [0, *itertools.accumulate(r)] for k, r in recency.items()}
+        best, best_score = None, None
+        for c_ff in range(min(avail[pair_ff], n_f_max // 2, n // 2) + 1):
+            for c_sf in range(min(avail[pair_sf], n_f_max - 2 * c_ff, n // 2 - c_ff) + 1):
+                base = n - 2 * (c_ff + c_sf)  # trajectories left for success pairs and singles
+                pair_fails = c_sf + 2 * c_ff
+                low = max(0, -(-(base - avail[single_s] - avail[single_f]) // 2))
+                for c_ss in range(low, min(avail[pair_ss], base // 2) + 1):
+                    rest = base - 2 * c_ss
+                    # singles: as many failures as the target still allows (fewer would need
+                    # more successes, never fewer), the rest successes
+                    c_f = min(avail[single_f], n_f_max - pair_fails, rest)
+                    if rest - c_f > avail[single_s]:
+                        continue
+                    take = {single_s: rest - c_f, single_f: c_f, pair_ss: c_ss, pair_sf: c_sf, pair_ff: c_ff}
+                    oldest = min(recency[k][c - 1] for k, c in take.items() if c)
+                    score = (pair_fails + c_f, oldest, sum(prefix[k][c] for k, c in take.items()))
+                    if best_score is None or score > best_score:
+                        best, best_score = take, score
+        if best is None:
             return None
-        trajs = [t for g in chosen for t in g]
+        trajs = [t for k, c in best.items() for g in kinds[k][:c] for t in g]
         return sorted(trajs, key=lambda t: t["last"])
 
     def _not_ready(self, status: dict, storage_len: int) -> OmegaNotReady:
@@ -731,7 +742,7 @@ class SuccessRatioSampler(Sampler):
             "num_failures": f,
             "num_incomplete": incomplete,
             "needed_successes": self.num_trajectories - n_f,
-            "needed_failures": self.num_failures_target,
+            "needed_failures": n_f,
         }
 
     def sample(self, storage: Storage, batch_size: int | None = None) -> tuple[torch.Tensor, dict]:
@@ -854,6 +865,7 @@ class SuccessRatioSampler(Sampler):
             mirrored=self.mirrored,
             policy_version=self._policy_version,
             write_count=self._write_count,
+            checked_write_count=self._checked_write_count,
             episodes_since_fill=self._episodes_since_fill,
             num_consumed=self._num_consumed,
             num_dropped_stale=self._num_dropped_stale,
@@ -876,8 +888,11 @@ class SuccessRatioSampler(Sampler):
         mine = {"max_staleness": -1 if self.max_staleness is None else self.max_staleness}
         for name in ("num_trajectories", "success_fraction", "feedback", "max_staleness", "in_flight_only", "mirrored"):
             if name in state_dict and _plain(state_dict[name]) != mine.get(name, getattr(self, name)):
+                saved = _plain(state_dict[name])
+                if name == "max_staleness" and saved == -1:
+                    saved = None  # how state_dict writes "no bound"
                 raise ValueError(
-                    f"SuccessRatioSampler.load_state_dict: {name}={_plain(state_dict[name])!r} in "
+                    f"SuccessRatioSampler.load_state_dict: {name}={saved!r} in "
                     f"the state dict, {getattr(self, name)!r} in this sampler."
                 )
         self._policy_version = int(state_dict["policy_version"])
@@ -901,7 +916,9 @@ class SuccessRatioSampler(Sampler):
         self._discard_before = None if before is None else int(_plain(before))
         self._last_omega, self._last_counts = None, (0, 0, 0)  # logging: as of the next scan
         self._pending = None
-        self._checked_write_count = 0  # finished trajectories already counted are in seen_complete
+        # the writes every scan had seen at the save (older states: all of them; their finished
+        # trajectories already counted are in seen_complete)
+        self._checked_write_count = int(_plain(state_dict.get("checked_write_count", self._write_count)))
 
     def dumps(self, path) -> None:
         path = Path(path)
