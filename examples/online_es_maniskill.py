@@ -97,7 +97,7 @@ def main(argv=None) -> dict:
     env = add_action_scaling(env, actor)  # the policy's normalized chunks -> env units (TorchRL ActionScaling)
     perturbation = TrajectoryPerturbation(args.sigma, seed=args.seed)
     env.append_transform(perturbation)
-    env.set_seed(args.seed)  # scene draws and the perturbation's ε
+    env.set_seed(args.seed)  # scene draws (TorchRL does not pass set_seed to transforms: ε is seeded above)
 
     sampler = SuccessRatioSampler(args.omega, args.success_fraction,
                                   max_episodes_without_fill=args.max_episodes_without_fill)

@@ -260,8 +260,14 @@ def test_unknown_env_id():
 
 
 def test_cpu_sim_rejects_num_envs_above_one():
-    with pytest.raises(ValueError, match="num_envs=4 on ManiSkill's CPU sim.*ParallelEnv"):
+    with pytest.raises(ValueError, match=r"num_envs=4 on ManiSkill's CPU sim.*make_maniskill_env\(\.\.\., num_envs=N\)"):
         ManiSkillEnv("PushCube-v1", num_envs=4, sim_backend="cpu")
+    # the worker placement is make_maniskill_env's own: given by hand it would skip scenes
+    with pytest.raises(TypeError, match=r"sets \['num_workers'\] itself.*num_envs=N"):
+        make_maniskill_env("PushCube-v1", num_workers=2, sim_backend="cpu")
+    raw = gym.make("PushCube-v1", sim_backend="cpu")
+    with pytest.raises(ValueError, match="num_workers >= 1"):
+        ManiSkillWrapper(raw, num_workers=0)
 
 
 def test_wrong_action_shape_and_nan_action():

@@ -250,11 +250,22 @@ def test_set_keys_nested():
     assert loss_fn.tensor_keys.noise == ("agent", "z")  # the actor's noise_key
     loss_fn.set_keys(executed_action=("oes", "executed"), feedback=("oes", "J"), traj_ids=("oes", "traj"))
     torch.testing.assert_close(loss_fn(nested)["loss_oes"], reference)
+    # set_keys(noise=None) goes back to the actor's noise_key, not the class default "flow_noise"
+    loss_fn.set_keys(noise=("other", "z"))
+    loss_fn.set_keys(noise=None)
+    assert loss_fn.tensor_keys.noise == ("agent", "z")
+    torch.testing.assert_close(loss_fn(nested)["loss_oes"], reference)
     with pytest.raises(ValueError, match="not an accepted"):
         loss_fn.set_keys(sigma="x")
 
 
 # ---------------------------------------------------------------------------- (e) bad input
+def test_the_toy_policy_refuses_a_chunk_size_it_cannot_emit():
+    for bad in (None, 0, 2.5, True):
+        with pytest.raises(ValueError, match="ToyChunkPolicy: chunk_size must be an int >= 1"):
+            ToyChunkPolicy(OBS, bad, A)
+
+
 def test_missing_keys_are_named():
     policy = make_policy()
     td, _ = fresh_batch(policy)

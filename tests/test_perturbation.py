@@ -143,17 +143,27 @@ def test_a_split_pair_gets_independent_noise():
     assert 0.15 < eps[1].std().item() < 0.5  # the split row's own draw, std sigma
 
 
-def test_seeded_or_mirrored_inside_batched_env_workers_is_refused():
-    # each worker would hold a copy of the same noise stream (and colliding pair ids)
-    for kwargs in ({"seed": 0}, {"mirrored": True}, {"generator": torch.Generator()}):
+def test_the_perturbation_inside_batched_env_workers_is_refused():
+    # each worker would hold a copy of the same noise stream (seeded; unseeded under fork: the
+    # parent's global RNG), colliding pair ids, and a sigma schedule the loop cannot step
+    for kwargs in ({"sigma": 0.2, "seed": 0}, {"sigma": 0.2, "mirrored": True},
+                   {"sigma": 0.2, "generator": torch.Generator()}, {"sigma": 0.2},
+                   {"sigma_schedule": LinearSigma(0.3, 0.03, 10)}):
         def make(kwargs=kwargs):
-            return make_env(TrajectoryPerturbation(sigma=0.2, **kwargs), ())
+            return make_env(TrajectoryPerturbation(**kwargs), ())
 
         with pytest.raises(RuntimeError, match="cannot live inside a SerialEnv/ParallelEnv worker"):
             SerialEnv(2, make)
-    env = SerialEnv(2, lambda: make_env(TrajectoryPerturbation(sigma=0.2), ()))  # unseeded: allowed
-    assert env.reset().batch_size == (2,)
-    env.close()
+
+
+def test_an_invalid_scheduled_sigma_leaves_the_schedule_where_it_was():
+    t = TrajectoryPerturbation(sigma_schedule=lambda u: 0.05 if u < 2 else float("nan"))
+    assert t.step_schedule() == pytest.approx(0.05) and int(t.update_idx) == 1
+    with pytest.raises(ValueError, match="sigma"):
+        t.step_schedule()
+    assert int(t.update_idx) == 1 and float(t.sigma) == pytest.approx(0.05)
+    with pytest.raises(ValueError, match="LinearSigma: start and end must be finite"):
+        LinearSigma(0.3, float("inf"), 10)
 
 
 def test_clone_is_independent():

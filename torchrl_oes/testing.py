@@ -14,6 +14,7 @@ Both are deliberately tiny (CPU, a few parameters) so that tests run in millisec
 """
 from __future__ import annotations
 
+import operator
 from typing import Literal, Sequence
 
 import torch
@@ -351,10 +352,12 @@ class ToyChunkPolicy(TensorDictModuleBase):
         self.noise_key = noise_key
         self.action_key = action_key
         self.out_keys = [action_key, noise_key]
-        self.per_step = chunk_size is None
-        if self.per_step and task != "reach":
-            raise ValueError("chunk_size=None (per-step env) supports task='reach' only.")
-        chunk_size = 1 if chunk_size is None else chunk_size
+        try:
+            valid = not isinstance(chunk_size, bool) and operator.index(chunk_size) >= 1
+        except TypeError:
+            valid = False
+        if not valid:
+            raise ValueError(f"ToyChunkPolicy: chunk_size must be an int >= 1 (it emits chunks), got {chunk_size!r}.")
         self.chunk_size = int(chunk_size)
         self.action_dim = int(action_dim)
         self.generator = generator

@@ -289,9 +289,10 @@ class ManiSkillWrapper(_EnvWrapper):
         self._validate_actions = bool(validate_actions)
         self._worker_index = int(worker_index)
         self._num_workers = int(num_workers)
-        if not 0 <= self._worker_index < max(self._num_workers, 1):
+        if self._num_workers < 1 or not 0 <= self._worker_index < self._num_workers:
             raise ValueError(
-                f"worker_index={worker_index} must lie in [0, num_workers={num_workers})."
+                f"worker_index={worker_index} must lie in [0, num_workers={num_workers}), "
+                "num_workers >= 1."
             )
         super().__init__(
             env=env,
@@ -658,7 +659,7 @@ class ManiSkillEnv(ManiSkillWrapper):
 
     Keyword Args:
         num_envs: parallel envs in the simulator. The CPU sim runs one env per process: use
-            ``num_envs=1`` and vectorise with :func:`make_maniskill_env` (``num_workers``) or
+            ``num_envs=1`` and vectorise with :func:`make_maniskill_env` (its ``num_envs``) or
             :class:`~torchrl.envs.ParallelEnv`. Defaults to 1.
         obs_mode: ManiSkill observation mode (``"state"`` default, ``"state_dict"``, ``"rgb"``,
             ``"depth"``, ``"rgbd"``, ``"state+rgb"``, ...). With ``from_pixels=True`` it defaults to
@@ -709,8 +710,8 @@ class ManiSkillEnv(ManiSkillWrapper):
         if sim_backend == "physx_cpu" and num_envs != 1:
             raise ValueError(
                 f"num_envs={num_envs} on ManiSkill's CPU sim: the CPU sim runs one env per "
-                "process. Use num_envs=1 and vectorise with make_maniskill_env(..., "
-                "num_workers=N) (TorchRL ParallelEnv / SerialEnv), or use sim_backend='physx_cuda' "
+                "process. Use make_maniskill_env(..., num_envs=N), which runs N single-env "
+                "workers (TorchRL ParallelEnv / SerialEnv), or use sim_backend='physx_cuda' "
                 "on a GPU."
             )
         if obs_mode is None:
@@ -854,6 +855,11 @@ def make_maniskill_env(
 
     from torchrl_oes.envs.chunking import ChunkedAction
 
+    placed = sorted(k for k in ("worker_index", "num_workers") if k in kwargs)
+    if placed:
+        raise TypeError(
+            f"make_maniskill_env sets {placed} itself (one per CPU worker): give num_envs=N instead."
+        )
     backend = _resolve_backend(sim_backend)
     if backend == "physx_cuda" or num_envs == 1:
         env = ManiSkillEnv(env_id, num_envs=num_envs, sim_backend=backend, **kwargs)

@@ -186,10 +186,7 @@ class OnlineESLoss(LossModule):
         super().__init__()
         self.convert_to_functional(actor_network, "actor_network")
         # follow the actor's own keys for z / τ unless the user renames them
-        for name, attr in (("noise", "noise_key"), ("action", "action_key")):
-            key = getattr(actor_network, attr, None)
-            if key is not None:
-                setattr(self.tensor_keys, name, unravel_key(key))
+        self._restore_actor_keys(("noise", "action"))
         self.feedback = feedback
         self.baseline = None if baseline == "none" else baseline
         self.average = average
@@ -197,8 +194,19 @@ class OnlineESLoss(LossModule):
         self.reduction = reduction
 
     # ------------------------------------------------------------------ keys
+    def _restore_actor_keys(self, names) -> None:
+        """Sets ``noise`` / ``action`` to the actor's own ``noise_key`` / ``action_key`` (when it
+        has them): their defaults for this loss."""
+        for name in names:
+            key = getattr(self.actor_network, {"noise": "noise_key", "action": "action_key"}[name], None)
+            if key is not None:
+                setattr(self.tensor_keys, name, unravel_key(key))
+
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        # No value estimator. A new ``mask`` key becomes the loss mask entry.
+        # No value estimator. ``set_keys(noise=None)`` / ``(action=None)`` go back to the actor's
+        # keys (TorchRL's set_keys resets to the class defaults). A new ``mask`` key becomes the
+        # loss mask entry.
+        self._restore_actor_keys([k for k in ("noise", "action") if k in kwargs and kwargs[k] is None])
         if "mask" in kwargs:
             mask = kwargs["mask"]
             self.loss_mask_key = "auto" if mask is None else mask

@@ -41,9 +41,9 @@ class LinearSigma:
     """
 
     def __init__(self, start: float, end: float, num_updates: int) -> None:
-        if not (start > 0 and end > 0):
+        if not (0 < start < math.inf and 0 < end < math.inf):
             raise ValueError(
-                f"LinearSigma: start and end must be > 0, got start={start}, end={end}."
+                f"LinearSigma: start and end must be finite and > 0, got start={start}, end={end}."
             )
         if isinstance(num_updates, bool) or int(num_updates) != num_updates or num_updates < 1:
             raise ValueError(f"LinearSigma: num_updates must be an int >= 1, got {num_updates!r}.")
@@ -167,7 +167,9 @@ class TrajectoryPerturbation(Transform):
             :attr:`perturbing`); ``.eval()`` does not switch the noise off (TorchRL transforms do
             not follow the train / eval mode).
         generator (torch.Generator, optional): RNG for ``ε`` (on the chunk's device).
-        seed (int, optional): seeds a private generator (see :meth:`set_seed`).
+        seed (int, optional): seeds a private generator (see :meth:`set_seed`). On a
+            ``SerialEnv`` / ``ParallelEnv`` the transform goes on the outer env (one stream for
+            the batch, a schedule the loop can step); inside the workers it is refused.
         action_key (NestedKey, optional): the chunk ``τ``. Defaults to ``"action"``.
         noise_key (NestedKey, optional): defaults to ``"action_noise"``.
         perturbed_key (NestedKey, optional): defaults to ``"action_perturbed"``.
@@ -316,9 +318,12 @@ class TrajectoryPerturbation(Transform):
         Call it once after every optimizer step. With a constant ``sigma`` only ``update_idx``
         moves. ``update_idx`` and ``sigma`` are buffers, so a checkpoint resumes the schedule.
         """
-        self.update_idx += 1
+        nxt = int(self.update_idx) + 1
         if self.sigma_schedule is not None:
-            self._set_sigma(self.sigma_schedule(int(self.update_idx)))
+            # checked before anything moves: a schedule that gives an invalid sigma leaves the
+            # state as it was (a checkpoint taken after the error resumes where it stood)
+            self._set_sigma(self.sigma_schedule(nxt))
+        self.update_idx += 1
         return float(self.sigma)
 
     # ------------------------------------------------------------------ enable / seed
@@ -355,7 +360,10 @@ class TrajectoryPerturbation(Transform):
             self._enabled = previous
 
     def set_seed(self, seed: int) -> None:
-        """Seeds the noise generator (created on the chunk's device at the next step)."""
+        """Seeds the noise generator (created on the chunk's device at the next step).
+
+        Call it on the transform itself: TorchRL's ``TransformedEnv.set_seed`` seeds the base env
+        only, so ``env.set_seed(s)`` leaves ε's stream as it was."""
         self._seed = int(seed)
         self.generator = None
 
@@ -602,14 +610,17 @@ class TrajectoryPerturbation(Transform):
         return out
 
     def _check_batched_worker_compat(self) -> None:
-        # called by SerialEnv / ParallelEnv on the transforms of their worker envs
-        if self._seed is not None or self.generator is not None or self.mirrored:
-            raise RuntimeError(
-                f"{type(self).__name__} with a seed, a generator or mirrored=True cannot live "
-                "inside a SerialEnv/ParallelEnv worker: every worker would hold a copy of the same "
-                "noise stream (and pair ids that collide across workers). Put it on the outer "
-                f"env: TransformedEnv(ParallelEnv(N, make_env), {type(self).__name__}(...))."
-            )
+        # called by SerialEnv / ParallelEnv on the transforms of their worker envs. Refused in
+        # every form: seeded (or with a generator), the workers' copies draw the same noise; an
+        # unseeded one draws from each worker's global RNG, identical across forked workers and not
+        # reproducible under spawn; mirrored pair ids collide across workers; and the training
+        # loop cannot reach a worker's copy to step its sigma schedule or switch it off.
+        raise RuntimeError(
+            f"{type(self).__name__} cannot live inside a SerialEnv/ParallelEnv worker: the workers' "
+            "copies would draw the same noise (seeded, or forked), colliding mirrored pair ids, and "
+            "step_schedule() / set_enabled() could not reach them. Put it on the outer env: "
+            f"TransformedEnv(ParallelEnv(N, make_env), {type(self).__name__}(...))."
+        )
 
     def _reset_on_native_autoreset(self, tensordict, tensordict_reset):
         return self._reset(tensordict, tensordict_reset)
