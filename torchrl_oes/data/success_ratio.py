@@ -885,6 +885,14 @@ class SuccessRatioSampler(Sampler):
         )
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Restores a :meth:`state_dict` (refused when the Ω settings differ).
+
+        The stored trajectories come back as they were saved, the unfinished ones included: a
+        collector that goes on must not reuse their ids. TorchRL's ``Collector`` numbers its
+        trajectories from 0 again unless its own state is loaded too, and a new episode would then
+        join an unfinished stored one. When the collector starts afresh, call
+        :meth:`discard_stored` after loading (or load the collector's state with the buffer's).
+        """
         mine = {"max_staleness": -1 if self.max_staleness is None else self.max_staleness}
         for name in ("num_trajectories", "success_fraction", "feedback", "max_staleness", "in_flight_only", "mirrored"):
             if name in state_dict and _plain(state_dict[name]) != mine.get(name, getattr(self, name)):
