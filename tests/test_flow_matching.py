@@ -328,6 +328,25 @@ def test_bad_inputs_name_the_problem():
         actor.regenerate(td)
     with pytest.raises(ValueError, match="integrator"):
         _actor(integrator="rk4")
+    # an explicit noise= of the wrong shape is named as the argument, not as the td's entry
+    td = actor(_td(2))
+    with pytest.raises(ValueError, match=r"the noise argument has shape \(2, 4, 3\)"):
+        actor.regenerate(td, noise=torch.zeros(2, H, ACT + 1))
+    # a loss reading renamed observation keys names the entry it read
+    loss = FlowMatchingBCLoss(actor)
+    loss.set_keys(observation="state")
+    with pytest.raises(ValueError, match=r"observation 'state' has last dim 5"):
+        loss(TensorDict(state=torch.randn(2, 5), action=torch.zeros(2, H, ACT), batch_size=[2]))
+
+
+@pytest.mark.parametrize("net", ["mlp", "dit"])
+def test_an_empty_batch_gives_empty_chunks(net):
+    actor = _actor(net)
+    td = actor(_td(0))
+    assert td["action"].shape == (0, H, ACT) and td["flow_noise"].shape == (0, H, ACT)
+    assert actor.regenerate(td).shape == (0, H, ACT)
+    data = TensorDict(observation=torch.randn(0, OBS), action=torch.zeros(0, H, ACT), batch_size=[0])
+    FlowMatchingBCLoss(actor)(data)  # no reshape error on zero rows
 
 
 # ----------------------------------------------------------------------------- BC loss

@@ -182,6 +182,10 @@ def test_second_call_hits_cache(dirs, trained, monkeypatch):
     moved, _, _ = sft.load_or_train_sft(_tiny(dirs, "moved", eval={"fixed_scene_seed": 7}))
     assert moved.checkpoint_extra["eval_fixed_scene_seed"] == 7
     assert again.checkpoint_extra["eval_fixed_scene_seed"] == 1000
+    # the same through a spawned child (the GPU sim's default): the parent reads the file
+    isolated, iso_path, _ = sft.load_sft_baseline(_tiny(dirs, "moved", eval={"fixed_scene_seed": 7}), isolate=True)
+    assert iso_path == sft.cache_path(cfg) and isolated.checkpoint_extra["eval_fixed_scene_seed"] == 7
+    assert all(torch.equal(p, q) for p, q in zip(actor.state_dict().values(), isolated.state_dict().values()))
     # a training change is a miss
     with pytest.raises(AssertionError, match="cache miss"):
         sft.load_or_train_sft(_tiny(dirs, "third", train={"steps": 7}))

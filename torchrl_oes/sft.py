@@ -670,11 +670,16 @@ def load_or_train_sft(
             warnings.warn(f"ignoring unreadable cached SFT checkpoint {path}: {err}", stacklevel=2)
         else:
             if actor.checkpoint_extra.get("cache_key") == cache_key(cfg):
-                # the entry may come from a run with another eval section: the scene the caller
-                # (and the checkpoints it derives) calls "fixed" is the current config's
-                actor.checkpoint_extra["eval_fixed_scene_seed"] = int(cfg.eval.fixed_scene_seed)
-                return actor, path, results
+                return _as_configured(actor, cfg), path, results
     return train_sft(cfg, run_dir=run_dir)
+
+
+def _as_configured(actor, cfg):
+    """A cached SFT actor as the current config names it: the entry may come from a run with
+    another eval section, and the scene the caller (and the checkpoints it derives) calls "fixed"
+    is the current config's."""
+    actor.checkpoint_extra["eval_fixed_scene_seed"] = int(cfg.eval.fixed_scene_seed)
+    return actor
 
 
 def _sft_child(sft_yaml: str, run_dir: str | None) -> str:
@@ -713,7 +718,8 @@ def load_sft_baseline(
         with multiprocessing.get_context("spawn").Pool(1) as pool:
             path = Path(pool.apply(_sft_child, (
                 OmegaConf.to_yaml(cfg, resolve=True), None if run_dir is None else str(run_dir))))
-        actor, _ = load_sft_checkpoint(path)
+        # the child's copy was adjusted in the child: this one is read from the file
+        actor = _as_configured(load_sft_checkpoint(path)[0], cfg)
     else:
         actor, path, _ = load_or_train_sft(cfg, run_dir=run_dir)
     return actor.to(device), path, device

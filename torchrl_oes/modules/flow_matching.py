@@ -146,13 +146,18 @@ class MLPVelocityNet(nn.Module):
         n = a_t.shape[0]
         x = torch.cat(
             [
-                a_t.reshape(n, -1),
+                a_t.flatten(1),  # not reshape(n, -1): n may be 0
                 sinusoidal_time_embedding(t, self.time_embed_dim),
                 obs_feat,
             ],
             dim=-1,
         )
         return self.mlp(x).reshape(n, self.chunk_size, self.action_dim)
+
+
+def _rows(x: torch.Tensor) -> torch.Tensor:
+    """``x [N, ...]`` as ``[N, D]``; unlike ``reshape(N, -1)`` also for ``N = 0``."""
+    return x.reshape(x.shape[0], math.prod(x.shape[1:]))
 
 
 def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
@@ -379,8 +384,8 @@ class FlowMatchingActor(TensorDictModuleBase):
             ``(obs - obs_loc) / obs_scale``, broadcast to ``obs_shape``. Default ``0`` / ``1``.
         action_loc, action_scale (tensor or float, optional): action normalization, shape
             ``[action_dim]``. Default ``0`` / ``1``. See :func:`fit_normalization`.
-        mirror_noise (bool, optional): if ``True``, rows ``2i`` and ``2i + 1`` of the first batch
-            dim get the same ``z`` (for mirrored perturbation pairs ``±ε``); with an odd count
+        mirror_noise (bool, optional): if ``True``, rows ``2i`` and ``2i + 1`` of the flattened
+            batch get the same ``z`` (for mirrored perturbation pairs ``±ε``); with an odd count
             the last row has its own ``z``. Defaults to ``False``.
         generator (torch.Generator, optional): generator for ``z`` (must be on the
             observation's device); also settable as ``actor.generator`` or per call. Defaults
@@ -526,13 +531,15 @@ class FlowMatchingActor(TensorDictModuleBase):
             ) from err
 
     def observation_features(
-        self, obs: torch.Tensor
+        self, obs: torch.Tensor, keys: Sequence[NestedKey] | None = None
     ) -> tuple[torch.Tensor, torch.Size]:
         """Checks, normalizes and encodes an observation tensor.
 
         Args:
             obs (torch.Tensor): ``[*B, *obs_shape]`` observation (the ``in_keys`` entries,
                 concatenated).
+            keys (list of NestedKey, optional): the entries ``obs`` was read from, named in
+                the errors (e.g. a loss's renamed observation keys). Defaults to ``in_keys``.
 
         Returns:
             ``(features [N, D], batch_shape)`` with ``N = prod(batch_shape)``.
@@ -543,29 +550,30 @@ class FlowMatchingActor(TensorDictModuleBase):
                 got = tuple(obs.shape[obs.ndim - n_event :]) if obs.ndim >= n_event else tuple(obs.shape)
                 if n_event == 1:
                     raise ValueError(
-                        f"FlowMatchingActor: observation {self._obs_name()} has last dim "
+                        f"FlowMatchingActor: observation {self._obs_name(keys)} has last dim "
                         f"{obs.shape[-1] if obs.ndim else '(none: 0-dim tensor)'}, expected "
                         f"obs_dim={self.obs_shape[0]} (full shape {tuple(obs.shape)})."
                     )
                 raise ValueError(
-                    f"FlowMatchingActor: observation {self._obs_name()} has event shape {got}, "
+                    f"FlowMatchingActor: observation {self._obs_name(keys)} has event shape {got}, "
                     f"expected obs shape {self.obs_shape} (full shape {tuple(obs.shape)})."
                 )
             if obs.is_floating_point() and not torch.isfinite(obs).all():
                 raise ValueError(
-                    f"FlowMatchingActor: observation {self._obs_name()} contains NaN or inf "
+                    f"FlowMatchingActor: observation {self._obs_name(keys)} contains NaN or inf "
                     f"values (shape {tuple(obs.shape)})."
                 )
         batch_shape = obs.shape[: obs.ndim - n_event]
         flat = self.normalize_obs(obs.reshape(-1, *self.obs_shape))
         if self.encoder is None:
-            return flat.reshape(flat.shape[0], -1), batch_shape
+            return _rows(flat), batch_shape
         with torch.no_grad():
             features = self.encoder(flat)
-        return features.reshape(features.shape[0], -1), batch_shape
+        return _rows(features), batch_shape
 
-    def _obs_name(self) -> str:
-        return repr(self.in_keys[0]) if len(self.in_keys) == 1 else repr(self.in_keys)
+    def _obs_name(self, keys: Sequence[NestedKey] | None = None) -> str:
+        keys = self.in_keys if keys is None else list(keys)
+        return repr(keys[0]) if len(keys) == 1 else repr(keys)
 
     # ------------------------------------------------------------------ integration
     def _integrate(self, z: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
@@ -663,7 +671,9 @@ class FlowMatchingActor(TensorDictModuleBase):
             the chunk, ``[*B, H, action_dim]``, normalized action space.
         """
         features, batch_shape = self.observation_features(self.read_observation(tensordict))
+        name = "the noise argument"
         if noise is None:
+            name = f"noise {self.noise_key!r}"
             noise = tensordict.get(self.noise_key, default=None)
             if noise is None:
                 raise KeyError(
@@ -673,13 +683,13 @@ class FlowMatchingActor(TensorDictModuleBase):
         expected = (*batch_shape, self.chunk_size, self.action_dim)
         if tuple(noise.shape) != expected:
             raise ValueError(
-                f"FlowMatchingActor.regenerate: noise {self.noise_key!r} has shape "
+                f"FlowMatchingActor.regenerate: {name} has shape "
                 f"{tuple(noise.shape)}, expected {expected} ([*batch, chunk_size, action_dim])."
             )
         ref = self.action_loc
         if noise.dtype != ref.dtype or noise.device != ref.device:
             raise ValueError(
-                f"FlowMatchingActor.regenerate: noise {self.noise_key!r} is {noise.dtype} on "
+                f"FlowMatchingActor.regenerate: {name} is {noise.dtype} on "
                 f"{noise.device}, the actor is {ref.dtype} on {ref.device}: move one to the other."
             )
         return self._chunk_from_noise(noise, features, batch_shape)

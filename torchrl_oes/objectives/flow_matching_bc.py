@@ -170,8 +170,9 @@ class FlowMatchingBCLoss(LossModule):
         actor = self.actor_network
         horizon, action_dim = actor.chunk_size, actor.action_dim
         with self.actor_network_params.to_module(actor, preserve_module_state=False):
+            obs_keys = self._observation_keys()
             features, batch_shape = actor.observation_features(
-                actor.read_observation(tensordict, self._observation_keys())
+                actor.read_observation(tensordict, obs_keys), keys=obs_keys
             )
             target = tensordict.get(self.tensor_keys.action, default=None)
             if target is None:
