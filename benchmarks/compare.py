@@ -160,6 +160,16 @@ def _wilson(k: int, n: int) -> tuple[float, float]:
     return wilson_interval(k, n)
 
 
+def seed_interval(rates: list[float]) -> tuple[float, float] | None:
+    """95% Student-t interval of the mean over training seeds (``None`` with fewer than 2)."""
+    if len(rates) < 2:
+        return None
+    from scipy.stats import t
+
+    mean, half = statistics.mean(rates), t.ppf(0.975, len(rates) - 1) * statistics.stdev(rates) / len(rates) ** 0.5
+    return mean - half, mean + half
+
+
 def aggregate(runs: dict, target: float, chunk_size: int) -> dict:
     """Per (scenes, method): pooled final success + CI, per-seed values, time to ``target``."""
     out: dict = {}
@@ -181,9 +191,13 @@ def aggregate(runs: dict, target: float, chunk_size: int) -> dict:
                     reach_chunks.append(hit["chunks"])
                     reach_s.append(hit["train_s"])
             k, n = sum(f[0] for f in finals), sum(f[1] for f in finals)
+            per_seed = [f[0] / f[1] for f in finals if f[1]]
             out.setdefault(scenes, {})[method] = {
                 "success_once": k / n if n else float("nan"), "ci": _wilson(k, n) if n else None,
-                "per_seed": [f[0] / f[1] for f in finals if f[1]], "episodes": n,
+                # a training seed is one draw of the method: its spread is the method's, which the
+                # pooled Wilson interval (evaluation noise only) leaves out. SFT-only is one policy.
+                "seed_ci": None if method == "sft" else seed_interval(per_seed),
+                "per_seed": per_seed, "episodes": n,
                 "reached": len(reach_chunks), "seeds": len(finals),
                 "env_steps_to_target": statistics.median(reach_chunks) * chunk_size if reach_chunks else None,
                 "train_s_to_target": statistics.median(reach_s) if reach_s else None,
@@ -194,15 +208,19 @@ def aggregate(runs: dict, target: float, chunk_size: int) -> dict:
 
 def format_table(agg: dict, target: float, budget: int, chunk_size: int) -> str:
     lines = [f"budget: {budget} chunk steps (<= {budget * chunk_size} env steps) per run; "
-             f"success_once pooled over seeds (95% Wilson CI); time to {target:.0%} = first "
-             "evaluation point after update 0 at or above it (median over the seeds that reached it)"]
-    head = (f"{'scenes':8s}{'method':11s}{'success':>9s}{'95% CI':>17s}  {'per seed':22s}"
+             f"success_once pooled over seeds (95% Wilson CI: evaluation noise only; 'over seeds': "
+             "95% t-interval of the per-seed mean, the training seeds' spread too); time to "
+             f"{target:.0%} = first evaluation point after update 0 at or above it (median over the "
+             "seeds that reached it)"]
+    head = (f"{'scenes':8s}{'method':11s}{'success':>9s}{'95% CI':>17s}{'over seeds':>18s}  {'per seed':22s}"
             f"{'env steps to target':>21s}{'train s to target':>19s}{'chunks used':>16s}")
     lines.append(head)
     names = {"sft": "SFT-only", **METHODS}
     for scenes, by_method in agg.items():
         for method, a in by_method.items():
             ci = f"[{a['ci'][0]:.3f}, {a['ci'][1]:.3f}]" if a["ci"] else "-"
+            spread = a.get("seed_ci")
+            over = f"[{spread[0]:.3f}, {spread[1]:.3f}]" if spread else "-"
             seeds = " ".join(f"{v:.2f}" for v in a["per_seed"])
             if method == "sft":
                 steps = secs = "(no training)"
@@ -216,7 +234,7 @@ def format_table(agg: dict, target: float, budget: int, chunk_size: int) -> str:
             else:
                 steps = secs = "not reached"
                 used = ",".join(str(c) for c in a["chunks_used"])
-            lines.append(f"{scenes:8s}{names[method]:11s}{a['success_once']:9.3f}{ci:>17s}  "
+            lines.append(f"{scenes:8s}{names[method]:11s}{a['success_once']:9.3f}{ci:>17s}{over:>18s}  "
                          f"{seeds:22s}{steps:>21s}{secs:>19s}{used:>16s}")
     if any(a["x_estimated"] for m in agg.values() for a in m.values()):
         lines.append("≈: Online-ES curve points carry the update index only; env steps / wall "
@@ -320,7 +338,13 @@ def from_summaries(specs: list[str], target: float, out: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    args = parser().parse_args(argv)
+    p = parser()
+    args = p.parse_args(argv)
+    # the table reads every run's final evaluation: checked before any run starts
+    for flag, value in (("--final-episodes", args.final_episodes), ("--eval-episodes", args.eval_episodes),
+                        ("--budget-chunks", args.budget_chunks), ("--evals", args.evals)):
+        if value < 1:
+            p.error(f"{flag} must be >= 1, got {value}")
     torch.set_num_threads(1)
     out = args.out or ROOT / "outputs" / "compare" / time.strftime("%Y%m%d-%H%M%S")
     out.mkdir(parents=True, exist_ok=True)

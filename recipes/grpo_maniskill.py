@@ -139,7 +139,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         return batch, info
 
     # ---- 4. loop: G rollouts per scene, group-normalized advantages, epochs of ClipPPOLoss steps
-    if cfg.eval.every:
+    if recorder.curve_scheduled:  # eval.every or eval.every_chunks
         recorder.eval_point(0, chunks=0, episodes_run=0)
     updates, episodes_run, successes_run, chunks_run, resets = 0, 0, 0, 0, 0
     bar, advance = budget_bar("GRPO", int(grpo.iterations), grpo.max_chunks, disable=not cfg.logger.progress)
@@ -187,6 +187,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             if last:
                 break
     finally:
+        recorder.stop_training()  # the teardown below is not training
         bar.close()
         env.close()
 

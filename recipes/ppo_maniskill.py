@@ -95,7 +95,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     minibatches = -(-frames // int(ppo.minibatch_size))
 
     # ---- 4. loop: collect a batch of chunks, GAE, epochs of ClipPPOLoss steps, evaluate
-    if cfg.eval.every:
+    if recorder.curve_scheduled:  # eval.every or eval.every_chunks
         recorder.eval_point(0, chunks=0, episodes_run=0)
     updates, episodes_run, successes_run, chunks = 0, 0, 0, 0
     bar, advance = budget_bar("PPO", int(ppo.iterations), ppo.max_chunks, chunks_per_iteration=frames,
@@ -142,6 +142,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
             if last:
                 break
     finally:
+        recorder.stop_training()  # the teardown below is not training
         bar.close()
         collector.shutdown()
 

@@ -213,6 +213,20 @@ def test_evaluate_same_seed_same_result(pool_env):
     assert torch.equal(rng, torch.get_rng_state())  # the caller's RNG is untouched
 
 
+def test_two_unseeded_evaluations_draw_different_latents():
+    # seed=None: the latents come from the caller's RNG and advance it (a fork restored it, so two
+    # unseeded evaluations in a row replayed the same episodes)
+    from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
+
+    env = ToyChunkEnv(batch_size=[3], chunk_size=4, action_dim=2, max_chunks=6, init_noise=0.0)
+    policy = ToyChunkPolicy(2, 4, 2, noise_scale=3.0)
+    torch.manual_seed(5)
+    a, b = (evaluate_policy(policy, env, num_episodes=20, seed=None, progress=False) for _ in range(2))
+    assert [e["return"] for e in a.episodes] != [e["return"] for e in b.episodes]
+    c, d = (evaluate_policy(policy, env, num_episodes=20, seed=3, progress=False) for _ in range(2))
+    assert [e["return"] for e in c.episodes] == [e["return"] for e in d.episodes]
+
+
 def test_evaluate_parallel_env_matches_serial():
     """ParallelEnv workers (separate processes) count the same episodes as a SerialEnv."""
     actor = _actor()
@@ -521,12 +535,27 @@ def test_cli_pool_default_is_the_pool_the_checkpoint_was_adapted_on(tmp_path):
     ckpt = tmp_path / "actor.pt"
     _actor().save_checkpoint(ckpt, extra={
         "env_id": ENV_ID, "control_mode": CM, "chunk_size": H, "max_episode_steps": HORIZON,
-        "train_scenes": {"mode": "pool", "seed": 1000, "num_scenes": 50, "order": "random"},
+        "train_scenes": {"mode": "pool", "seed": 1000, "num_scenes": 2, "order": "random"},
     })
     out = tmp_path / "res.json"
-    assert main(["--checkpoint", str(ckpt), "--episodes", "2", "--scenes", "pool", "--no-progress",
+    # its first seed and size (cycled: every scene as often, whatever the training order)
+    assert main(["--checkpoint", str(ckpt), "--episodes", "3", "--scenes", "pool", "--no-progress",
                  "--json", str(out)]) == 0
-    assert [e["scene_seed"] for e in json.loads(out.read_text())["episodes"]] == [1000, 1001]
+    assert [e["scene_seed"] for e in json.loads(out.read_text())["episodes"]] == [1000, 1001, 1000]
+    assert main(["--checkpoint", str(ckpt), "--episodes", "3", "--scenes", "pool", "--no-progress",
+                 "--num-scenes", "3", "--json", str(out)]) == 0
+    assert [e["scene_seed"] for e in json.loads(out.read_text())["episodes"]] == [1000, 1001, 1002]
+
+
+def test_cli_refuses_zero_scenes_and_a_zero_horizon(tmp_path, capsys):
+    ckpt = tmp_path / "actor.pt"
+    _actor().save_checkpoint(ckpt, extra={"env_id": ENV_ID, "control_mode": CM, "chunk_size": H,
+                                          "max_episode_steps": HORIZON})
+    for flag, message in (("--num-scenes", "--num-scenes must be >= 1"),
+                          ("--max-episode-steps", "--max-episode-steps must be >= 1")):
+        with pytest.raises(SystemExit):
+            main(["--checkpoint", str(ckpt), "--episodes", "1", "--scenes", "pool", "--no-progress", flag, "0"])
+        assert message in capsys.readouterr().err
 
 
 def test_cli_refuses_an_output_folder_that_does_not_exist_before_evaluating(tmp_path, capsys):

@@ -378,9 +378,13 @@ def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
 def test_grpo_recipe_runs(caches, tmp_path):
     cfg = _cfg("grpo_maniskill", caches, "env.num_envs=1", "env.reward_mode=normalized_dense",
                "env.scenes.mode=pool", "env.scenes.num_scenes=3", "grpo.iterations=2",
-               "grpo.group_size=2", "grpo.groups_per_iteration=1", "grpo.minibatch_size=8")
+               "grpo.group_size=2", "grpo.groups_per_iteration=1", "grpo.minibatch_size=8",
+               "eval.every=0", "eval.every_chunks=1")  # the curve by chunks alone, from update 0
     summary = _recipe("grpo_maniskill").run_grpo(cfg, run_dir=tmp_path / "run")
     _check_summary(summary, tmp_path / "run", "GRPO")
+    # the checkpoint names the pool it was trained on (the evaluation CLI's default pool)
+    extra = FlowMatchingActor.load_checkpoint(summary["checkpoint"]).checkpoint_extra
+    assert extra["train_scenes"] == dict(summary["scenes"]) and extra["train_scenes"]["num_scenes"] == 3
     stats = summary["train_stats"]
     assert [len(s["scene_seeds"]) for s in stats] == [1, 1]  # one scene per group
     assert stats[0]["scene_seeds"] != stats[1]["scene_seeds"]  # the next group, the next scene
@@ -444,6 +448,7 @@ def test_compare_benchmark_smoke(caches, tmp_path):
     ])
     agg = result["aggregate"]["fixed"]
     assert set(agg) == {"sft", "oes", "ppo", "grpo"}
+    assert agg["ppo"]["seed_ci"] is None  # one training seed: no spread to show
     assert agg["ppo"]["chunks_used"] == [20] and agg["grpo"]["chunks_used"][0] >= 20
     assert "SFT-only" in result["table"] and Path(result["plot"]).is_file()
     assert (tmp_path / "results.json").is_file() and (tmp_path / "table.txt").is_file()
@@ -494,3 +499,15 @@ def test_target_kl_stops_before_stepping_on_a_minibatch_past_it():
     _, steps, _, stopped = clipped_policy_epochs(
         loss_fn, Buffer(), optim, [weight], epochs=2, minibatches=3, grad_clip=None, target_kl=None)
     assert not stopped and steps == 6 and float(weight) == 8.0
+
+
+def test_compare_reports_the_training_seeds_spread_and_refuses_no_final_episodes(tmp_path, capsys):
+    compare = load_script("benchmarks/compare.py")
+    # 120 / 180 / 190 of 200: the pooled Wilson interval is narrow, the seeds' t-interval is not
+    lo, hi = compare.seed_interval([0.6, 0.9, 0.95])
+    assert lo == pytest.approx(0.8167 - 4.3027 * 0.1893 / 3 ** 0.5, abs=1e-3) and hi > 1.0
+    assert compare.seed_interval([0.5]) is None
+    with pytest.raises(SystemExit):
+        compare.main(["--final-episodes", "0", "--out", str(tmp_path)])
+    assert "--final-episodes must be >= 1" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())  # nothing ran

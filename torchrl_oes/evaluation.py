@@ -557,7 +557,8 @@ def evaluate_policy(
     Keyword Args:
         num_episodes: episodes to count (>= 1).
         scenes: scene setting for a built env (see :func:`scene_config`).
-        seed: seeds env and policy sampling; ``None`` leaves both unseeded.
+        seed: seeds env and policy sampling; ``None`` leaves both unseeded (the latents then
+            come from, and advance, the caller's RNG: two unseeded calls differ).
         exploration_type: ``RANDOM`` (default: the flow policy samples its latent ``z``) or
             ``DETERMINISTIC`` (``z = 0``); an :class:`ExplorationType` or its name.
         num_envs: batch size when the env is built from an env id.
@@ -649,7 +650,10 @@ def _seeded_rollouts(policy, env: EnvBase, seed: int | None, etype: ExplorationT
         policy.eval()
         rng_devices = sorted({p.device.index or 0 for p in policy.parameters() if p.device.type == "cuda"})
     try:
-        with torch.random.fork_rng(devices=rng_devices), torch.no_grad(), set_exploration_type(etype):
+        # unseeded, the draws come from (and advance) the caller's RNG: a fork would restore it,
+        # and two unseeded evaluations in a row would replay the same latents
+        forked = torch.random.fork_rng(devices=rng_devices) if seed is not None else contextlib.nullcontext()
+        with forked, torch.no_grad(), set_exploration_type(etype):
             if seed is not None:
                 torch.manual_seed(int(seed))
                 env.set_seed(int(seed))
@@ -841,8 +845,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--scene-seed", type=int, default=None,
                    help="seed of the fixed scene / first seed of the pool (default: the "
                    "checkpoint's fixed scene, resp. the pool it was adapted on, else 0)")
-    p.add_argument("--num-scenes", type=int, default=50, help="pool size (--scenes pool)")
-    p.add_argument("--order", choices=["cycle", "random"], default="cycle", help="pool order")
+    p.add_argument("--num-scenes", type=int, default=None,
+                   help="pool size (--scenes pool; default: the pool it was trained on, else 50)")
+    p.add_argument("--order", choices=["cycle", "random"], default=None,
+                   help="pool order (default cycle: every scene as often)")
     p.add_argument("--num-envs", type=int, default=1, help="envs in the batch (CPU: processes)")
     p.add_argument("--parallel", action="store_true",
                    help="ParallelEnv workers for --num-envs > 1 (default: SerialEnv; on 2 shared "
@@ -881,6 +887,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"--num-envs must be >= 1, got {args.num_envs}")
     if args.num_frames < 1:
         parser.error(f"--num-frames must be >= 1, got {args.num_frames}")
+    if args.num_scenes is not None and args.num_scenes < 1:
+        parser.error(f"--num-scenes must be >= 1, got {args.num_scenes}")
+    if args.max_episode_steps is not None and args.max_episode_steps < 1:
+        parser.error(f"--max-episode-steps must be >= 1, got {args.max_episode_steps}")
     for flag, out in (("--json", args.json), ("--frames", args.frames)):
         if out and not Path(out).expanduser().resolve().parent.is_dir():
             parser.error(f"{flag}: the folder of {out} does not exist (checked before the evaluation runs)")
@@ -906,14 +916,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     if int(chunk) != actor.chunk_size:
         parser.error(f"{path}: extra chunk_size={chunk} but the actor's chunk_size is "
                      f"{actor.chunk_size}")
-    scene_seed = args.scene_seed
+    scene_seed, num_scenes, order = args.scene_seed, args.num_scenes, args.order
     if scene_seed is None and args.scenes == "fixed":
         scene_seed = extra.get("eval_fixed_scene_seed", 0)
+    # a checkpoint trained on a pool (Online-ES, PPO, GRPO) is evaluated on that pool by default
+    trained_on = extra.get("train_scenes") or {}
+    pool = trained_on if trained_on.get("mode") == "pool" and args.scenes == "pool" else {}
     if scene_seed is None and args.scenes == "pool":
-        trained_on = extra.get("train_scenes") or {}  # an Online-ES checkpoint adapted on a pool
-        scene_seed = int(trained_on["seed"]) if trained_on.get("mode") == "pool" else 0
-    scenes = scene_config(args.scenes, scene_seed=scene_seed, num_scenes=args.num_scenes,
-                          order=args.order)
+        scene_seed = int(pool.get("seed", 0))
+    order = "cycle" if order is None else order  # cycled: every scene as often (whatever the training order)
+    if pool.get("seeds") and args.scene_seed is None and num_scenes is None:
+        # the trained-on pool given as a seed list
+        scenes = SceneConfig.from_any({**pool, "order": order})
+    else:
+        num_scenes = int(pool.get("num_scenes", 50)) if num_scenes is None else num_scenes
+        scenes = scene_config(args.scenes, scene_seed=scene_seed, num_scenes=num_scenes, order=order)
     torch.set_num_threads(1)
     result = evaluate_policy(
         actor,

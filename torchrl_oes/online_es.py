@@ -1410,9 +1410,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
     except OmegaFillTimeout as err:
         print(f"Online-ES stopped after {updates} updates: {err}")
     finally:
+        train_time = train_clock()  # before the teardown: shutting the workers down is not training
         bar.close()
         collector.shutdown()
-    train_time = train_clock()
     ckpt = run_dir / "oes_actor.pt"
     save_actor(ckpt)  # the trained policy on disk before the final evaluation (saved again after)
     save_best()

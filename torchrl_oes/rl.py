@@ -410,7 +410,7 @@ class RunRecorder:
         self.eval_time = 0.0  # all evaluation time
         self._eval_in_training = 0.0  # evaluation time after start_training (not training time)
         self.t_start = time.perf_counter()
-        self.t_train = None
+        self.t_train, self._train_s = None, None  # _train_s: the clock frozen by stop_training
 
     # -- logging
     def log(self, metrics: Mapping[str, float], step: int) -> None:
@@ -433,9 +433,16 @@ class RunRecorder:
                                progress=bool(self.cfg.logger.progress), label=label)
 
     def start_training(self) -> None:
-        self.t_train = time.perf_counter()
+        self.t_train, self._train_s = time.perf_counter(), None
+
+    def stop_training(self) -> None:
+        """Freezes the training clock (call it before tearing the rollout env down: that is not
+        training); :meth:`finish` reads the frozen value."""
+        self._train_s = self.train_time()
 
     def train_time(self) -> float:
+        if self._train_s is not None:
+            return self._train_s
         if self.t_train is None:
             return 0.0
         return time.perf_counter() - self.t_train - self._eval_in_training
@@ -477,7 +484,7 @@ class RunRecorder:
         --checkpoint`` and ``base_checkpoint=`` read it), whose ``extra`` keeps the SFT
         checkpoint's ``env_id`` / ``control_mode`` / ``chunk_size`` and adds the method's config
         (``<method>_config``), the SDE config, the learned exploration ``sigma``, the number of
-        iterations and the SFT checkpoint's path.
+        iterations, the SFT checkpoint's path and the training scenes (``train_scenes``).
         """
         key = self.method.lower()
         path = self.run_dir / f"{key}_actor.pt"
@@ -487,8 +494,18 @@ class RunRecorder:
             "sde_config": OmegaConf.to_container(self.cfg.sde, resolve=True),
             "sigma": sde_policy.sigma.detach().tolist(), f"{key}_iterations": len(self.stats),
             "sft_checkpoint": str(sft_path),
+            # the scenes it was trained on (the evaluation CLI's defaults for --scenes fixed / pool)
+            "train_scenes": dict(self.scenes),
+            **({"eval_fixed_scene_seed": int(self.scenes["seed"])} if self.scenes["mode"] == "fixed" else {}),
         })
         return path
+
+    @property
+    def curve_scheduled(self) -> bool:
+        """Whether the run has a curve: ``eval.every`` or ``eval.every_chunks`` (which overrides
+        it) is set; its first point is the one at update 0."""
+        ev = self.cfg.eval
+        return bool(ev.every or ev.get("every_chunks", None))
 
     def finish(self, *, updates: int, chunks: int, episodes_run: int, checkpoint: Path,
                sft_path: Path, extra: Mapping[str, Any] | None = None) -> dict:
@@ -501,8 +518,7 @@ class RunRecorder:
             self.final["baseline"] = self._evaluate(self.baseline, n, "baseline (SFT, no updates)")
             self.final["adapted"] = self._evaluate(self.eval_policy, n, f"{self.method} ({updates} updates)")
         self.eval_time += time.perf_counter() - t0
-        scheduled = ev.every or ev.get("every_chunks", None)
-        if scheduled and (not self.curve or self.curve[-1]["update"] != updates) and self.final:
+        if self.curve_scheduled and (not self.curve or self.curve[-1]["update"] != updates) and self.final:
             self.curve.append({"update": updates, "chunks": chunks, "episodes": episodes_run,
                                "train_s": train_s,
                                **{k: v.to_dict(episodes=False) for k, v in self.final.items()}})
