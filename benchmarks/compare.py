@@ -314,7 +314,9 @@ def from_summaries(specs: list[str], target: float, out: Path) -> dict:
         method, sep, path = spec.partition("=")
         if not sep or method not in METHODS:
             raise SystemExit(f"--from-summaries: expected METHOD=PATH with METHOD in {sorted(METHODS)}, got {spec!r}")
-        summary = json.loads(Path(path).read_text())
+        from torchrl_oes.evaluation import load_result_json
+
+        summary = load_result_json(path)  # PATH or PATH.gz
         if "baseline" not in summary.get("final", {}):
             raise SystemExit(f"--from-summaries: {path} has no final baseline evaluation (eval.baseline=false?)")
         scenes = summary["scenes"]["mode"]

@@ -300,7 +300,9 @@ def replot(paths: list[Path], out: Path, omega: int) -> dict:
     """One table and plot of the settings of several earlier runs (their ``results.json``)."""
     results = {}
     for path in paths:
-        run = json.loads(Path(path).read_text())
+        from torchrl_oes.evaluation import load_result_json
+
+        run = load_result_json(path)  # PATH or PATH.gz
         if int(run["args"]["omega"]) != omega:
             raise ValueError(f"{path} was tabulated at --omega {run['args']['omega']}, not {omega}: "
                              "its cosine columns would not match (pass the same --omega).")

@@ -15,7 +15,7 @@ import argparse
 import itertools
 import json
 
-from torchrl_oes.evaluation import EvalResult, paired_comparison
+from torchrl_oes.evaluation import EvalResult, load_result_json, paired_comparison
 
 
 def main(argv=None) -> None:
@@ -35,8 +35,7 @@ def main(argv=None) -> None:
         if name in runs:
             parser.error(f"the name {name!r} is given twice: each run needs its own")
         try:
-            with open(path) as f:
-                runs[name] = json.load(f)
+            runs[name] = load_result_json(path)  # PATH or PATH.gz
         except FileNotFoundError:
             parser.error(f"{name}: no evaluation JSON at {path}")
         except json.JSONDecodeError as err:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from torchrl_oes.evaluation import wilson_interval
+from torchrl_oes.evaluation import load_result_json, wilson_interval
 
 
 def _pairs(items: list[str], what: str, parser) -> dict[str, str]:
@@ -95,8 +95,7 @@ def main(argv=None) -> None:
     runs = _pairs(args.runs, "runs", parser)
     points, baseline, last, best, restarts = {}, None, {}, {}, {}
     for name, path in runs.items():
-        with open(path) as f:
-            summary = json.load(f)
+        summary = load_result_json(path)  # PATH or PATH.gz
         if summary.get("best"):
             best[name] = int(summary["best"]["update"])
         if summary.get("lr_restarts"):  # oes.lr_schedule=plateau
@@ -123,8 +122,7 @@ def main(argv=None) -> None:
             upd = str(best[name])
         if at and not upd.isdigit():
             parser.error(f"--fresh {key!r}: expected NAME@UPDATES with an integer, or NAME@best")
-        with open(path) as f:
-            res = json.load(f)
+        res = load_result_json(path)
         u = None if name == "SFT baseline" else (int(upd) if at else last[name])
         got = (int(res["num_success_once"]), int(res["num_episodes"]))
         if fresh.get(name, {}).get(u, got) != got:  # e.g. NAME@best and NAME@12 naming one update

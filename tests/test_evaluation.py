@@ -635,3 +635,26 @@ def test_a_policy_on_another_device_than_the_sim_is_refused_before_any_env(monke
     with pytest.raises(ValueError, match="the policy is on meta"):
         evaluation.evaluate_policy(elsewhere, ENV_ID, num_episodes=1, scenes="fixed", control_mode=CM,
                                    max_episode_steps=HORIZON, progress=False)
+
+
+def test_result_files_are_read_plain_gzipped_or_through_their_plain_name(tmp_path, capsys):
+    import gzip
+
+    from torchrl_oes.evaluation import load_result_json
+
+    data = {"success_once": 0.5, "episodes": [{"index": 0}]}
+    (tmp_path / "a.json").write_text(json.dumps(data))
+    (tmp_path / "b.json.gz").write_bytes(gzip.compress(json.dumps(data).encode()))
+    assert load_result_json(tmp_path / "a.json") == data
+    assert load_result_json(tmp_path / "b.json.gz") == data
+    assert load_result_json(str(tmp_path / "b.json")) == data  # the name the command wrote
+    with pytest.raises(FileNotFoundError, match=r"c\.json \(nor .*c\.json\.gz\)"):
+        load_result_json(tmp_path / "c.json")
+    # the paired comparison reads them so too (docs/results keeps its large files gzipped)
+    episodes = [{"index": i, "env_row": 0, "scene_id": 0, "scene_seed": 0, "success_once": i < 3,
+                 "success_at_end": i < 3, "num_chunks": 1, "return": 0.0} for i in range(4)]
+    ev = EvalResult.from_episodes(episodes).to_dict()
+    (tmp_path / "x.json.gz").write_bytes(gzip.compress(json.dumps(ev).encode()))
+    (tmp_path / "y.json").write_text(json.dumps(ev))
+    load_script("benchmarks/paired_compare.py").main([f"x={tmp_path / 'x.json'}", f"y={tmp_path / 'y.json'}"])
+    assert capsys.readouterr().out.splitlines()[-1].split()[:5] == ["x", "vs", "y", "0", "0"]

@@ -973,6 +973,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def load_result_json(path) -> Any:
+    """A result file written as JSON: ``path`` itself, gzipped when it ends in ``.gz``, or, when
+    ``path`` does not exist, ``path + ".gz"`` (the results under ``docs/results`` larger than
+    64 KB are stored gzipped, and the commands that made them name the plain ``.json``).
+
+    Raises:
+        FileNotFoundError: naming both paths tried.
+    """
+    import gzip
+
+    path = Path(path)
+    if not path.is_file() and path.suffix != ".gz" and path.with_name(path.name + ".gz").is_file():
+        path = path.with_name(path.name + ".gz")
+    if not path.is_file():
+        tried = "" if path.suffix == ".gz" else f" (nor {path}.gz)"
+        raise FileNotFoundError(f"no result file at {path}{tried}")
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rt") as f:
+        return json.load(f)
+
+
 def check_eval_schedule(eval_cfg) -> None:
     """One clear error for a curve schedule that :func:`curve_point_due` cannot follow:
     ``eval.every`` must be an int >= 0 (0: no curve), ``eval.every_chunks`` null or an int >= 1.
