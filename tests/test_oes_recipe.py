@@ -118,6 +118,12 @@ def test_the_long_centered_experiment_is_the_measured_command():
         ("eval.every_chunks=0", "eval.every_chunks must be null or an int >= 1"),
         ("eval.every_chunks=1.5", "eval.every_chunks must be null or an int >= 1"),
         ("eval.every=-2", "eval.every must be an int >= 0"),
+        ("oes.max_chunks=0", "oes.max_chunks must be null or an int >= 1"),
+        ("oes.num_updates=true", "oes.num_updates must be an int >= 1"),
+        ("oes.omega_size=true", "oes.omega_size must be an int >= 1"),
+        ("oes.seed=abc", "oes.seed must be an int >= 0"),
+        ("eval.num_envs=0", "eval.num_envs must be an int >= 1"),
+        ("oes.step_check.z=2 oes.step_check.max_retries=true", "max_retries must be an int >= 0"),
         ("eval.every=true", "eval.every must be an int >= 0"),
         ("oes.judge_window=all", "oes.judge_window must be one of finished, cohort"),
         ("oes.step_check.z=-1", "oes.step_check.z must be >= 0"),
@@ -218,6 +224,16 @@ QUIET_RUN = (
     "env.num_envs=1", "eval.every=0", "eval.final_episodes=0", "logger.backend=none",
     "oes.step_check.z=null",
 )
+
+
+def test_resume_auto_does_not_overwrite_a_finished_run_without_a_state(tmp_path):
+    # a run saved with oes.checkpoint_every=0 leaves summary.json and no state: auto refuses
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "summary.json").write_text("{}")
+    with pytest.raises(FileExistsError, match="holds a finished run .* without a training state"):
+        run_online_es(_cfg(tmp_path, "oes.resume=auto", *QUIET_RUN), run_dir=run)
+    assert (run / "summary.json").read_text() == "{}" and not (tmp_path / "demos").exists()
 
 
 def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache):

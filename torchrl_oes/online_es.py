@@ -52,7 +52,7 @@ _ADDED_DEFAULTS = {"oes.step_check.z": None, "oes.step_check.shrink": 0.5, "oes.
                    "oes.in_flight_only": False, "oes.step_check.reference": "last", "oes.success": "once", "eval.clip_actions": False,
                    "oes.lr_milestones": [], "oes.lr_gamma": 0.3, "oes.lr_patience": 3, "oes.lr_restore_best": True,
                    "oes.feedback_baseline": None, "oes.sigma_steps": None,
-                   "oes.judge_window": "finished", "eval.every_chunks": None}
+                   "oes.judge_window": "finished", "eval.every_chunks": None, "base_checkpoint": None}
 
 
 # Every result measured before 2026-12-16 evaluated the chunks unclipped (only the simulator's
@@ -89,10 +89,19 @@ def validate_oes_config(cfg: DictConfig) -> None:
     base = cfg.get("base_checkpoint", None)
     if base is not None and not Path(str(base)).expanduser().is_file():
         raise FileNotFoundError(f"base_checkpoint: no such file: {base}")
-    if not (isinstance(oes.num_updates, int) and oes.num_updates >= 1):
+    def is_int(value, low: int) -> bool:  # an int (not a bool) >= low
+        return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+    if not is_int(oes.num_updates, 1):
         raise ValueError(f"oes.num_updates must be an int >= 1, got {oes.num_updates!r}.")
-    if not (isinstance(oes.omega_size, int) and oes.omega_size >= 1):
+    if not is_int(oes.omega_size, 1):
         raise ValueError(f"oes.omega_size must be an int >= 1, got {oes.omega_size!r}.")
+    if oes.get("max_chunks", None) is not None and not is_int(oes.max_chunks, 1):
+        raise ValueError(f"oes.max_chunks must be null or an int >= 1, got {oes.max_chunks!r}.")
+    if not is_int(oes.get("seed", 0), 0):
+        raise ValueError(f"oes.seed must be an int >= 0, got {oes.get('seed')!r}.")
+    if not is_int(cfg.eval.get("num_envs", 1), 1):
+        raise ValueError(f"eval.num_envs must be an int >= 1, got {cfg.eval.get('num_envs')!r}.")
     if not float(oes.sigma) > 0:
         raise ValueError(f"oes.sigma must be > 0, got {oes.sigma!r}.")
     if oes.sigma_end is not None and not float(oes.sigma_end) > 0:
@@ -421,7 +430,9 @@ class SuccessStepCheck:
     Args:
         params (iterable of tensors): the parameters the optimizer steps.
         z (float): rejection threshold in standard errors (``2.0``: a one-sided ~2% false
-            rejection rate when nothing changed).
+            rejection rate when nothing changed, for independent episodes; the standard error
+            treats every episode as one draw, so with ``oes.mirrored`` pairs, whose two outcomes
+            are correlated, it is too small: ~5% in a simulation of 430-episode windows at p = 0.75).
         shrink (float): the factor a rejected step's length is multiplied by, in (0, 1).
         max_retries (int): shrunk retries before going back to ``θ0``.
         reference (str): what a new rate is compared with: ``"last"`` (the last accepted point,
@@ -458,7 +469,7 @@ class SuccessStepCheck:
             raise ValueError(f"{prefix}z must be >= 0, got {z!r}.")
         if not 0.0 < float(shrink) < 1.0:
             raise ValueError(f"{prefix}shrink must be in (0, 1), got {shrink!r}.")
-        if not (isinstance(max_retries, int) and max_retries >= 0):
+        if not (isinstance(max_retries, int) and not isinstance(max_retries, bool) and max_retries >= 0):
             raise ValueError(f"{prefix}max_retries must be an int >= 0, got {max_retries!r}.")
         if reference not in ("last", "best"):
             raise ValueError(f"{prefix}reference must be last or best, got {reference!r}.")
@@ -780,8 +791,13 @@ def resume_mismatches(state: dict, cfg: DictConfig, sft_fingerprint: str | None 
     if cfg.get("base_checkpoint", None) is None and state["sft_cache_key"] != cache_key(cfg.sft):
         problems.append(f"SFT baseline: cache key {state['sft_cache_key']} in the state, {cache_key(cfg.sft)} now")
     elif sft_fingerprint is not None and state["sft_fingerprint"] != sft_fingerprint:
-        problems.append(f"SFT baseline: weights {state['sft_fingerprint']} in the state, {sft_fingerprint} now "
-                        "(same config, retrained weights)")
+        base = cfg.get("base_checkpoint", None)
+        if base is None:
+            problems.append(f"SFT baseline: weights {state['sft_fingerprint']} in the state, {sft_fingerprint} now "
+                            "(same config, retrained weights)")
+        else:
+            problems.append(f"base_checkpoint {base}: weights {state['sft_fingerprint']} in the state, "
+                            f"{sft_fingerprint} now (the file changed)")
     return problems
 
 
@@ -918,6 +934,12 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         raise FileNotFoundError(
             f"oes.resume=true, but there is no training state {state_path}: point run_dir at the "
             "run to resume, or use oes.resume=auto (resume if it is there, else start fresh)."
+        )
+    if resume == "auto" and not state_path.is_file() and (run_dir / "summary.json").is_file() and not overwrite:
+        raise FileExistsError(
+            f"oes.resume=auto: run_dir {run_dir} holds a finished run (summary.json) without a training "
+            f"state to resume (saved with oes.checkpoint_every=0?); a fresh run would overwrite it. "
+            "Choose another run_dir."
         )
     if not resume:
         earlier = [f for f in (STATE_FILE, "summary.json") if (run_dir / f).is_file()]
@@ -1121,7 +1143,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         window = JudgeWindow(oes.get("judge_window", "finished"), done_key=("next", "done"),
                              success_key=sampler.success_key, traj_key=sampler.traj_key)
         pairs_run, discordant_run = 0, 0  # mirrored pairs finished / with different outcomes
-        eval_time, t_train = 0.0, None
+        # evaluation time: eval_time during training (not training time), eval_outside before / after it
+        eval_time, eval_outside, t_train = 0.0, 0.0, None
         # earlier segments of a resumed run: their clocks, and the updates at which each resume began
         offsets, resumed = {"train_s": 0.0, "eval_s": 0.0, "total_s": 0.0}, []
         stats: list[dict] = []
@@ -1129,6 +1152,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         best = None  # oes.keep_best: the judged point with the highest online success so far
         if state is not None:
             best = state.get("best")
+            if best is not None:
+                # measured against the last policy of the saved run: this run's last is another
+                best = {k: v for k, v in best.items() if k != "same_as_last"}
             c = state["counters"]
             updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
             env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
@@ -1223,14 +1249,16 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 "stats": stats, "curve": curve, "rejections": rejections,
                 "baseline_results": {str(n): r.to_dict() for n, r in baseline_results.items()},
                 "time": {"train_s": train_clock() if train_s is None else train_s,
-                         "eval_s": offsets["eval_s"] + eval_time,
+                         "eval_s": offsets["eval_s"] + eval_time + eval_outside,
                          "total_s": offsets["total_s"] + time.perf_counter() - t_start},
                 "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes, "best": best,
             }, state_path)
 
         scheduled = bool(ev.every or ev.get("every_chunks", None))  # a curve at all (every_chunks overrides every)
         if scheduled and state is None:
+            t_eval0 = time.perf_counter()
             eval_point(0, int(ev.episodes))
+            eval_outside += time.perf_counter() - t_eval0
         bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
                    disable=not cfg.logger.progress)
         max_chunks = oes.get("max_chunks", None)
@@ -1387,7 +1415,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 # first Omega, so each batch judges (and updates) at most once
                 last_update = updates == int(oes.num_updates) or (max_chunks is not None and env_chunks >= int(max_chunks))
                 last_with_final = last_update and int(ev.final_episodes)
-                due = every_save and (updates % every_save == 0 or updates == int(oes.num_updates))
+                due = every_save and (updates % every_save == 0 or last_update)
                 if due:
                     save_state()  # before the evaluation: a crash there keeps this update
                 if updates in actor_checkpoints:
@@ -1409,6 +1437,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 break
     except OmegaFillTimeout as err:
         print(f"Online-ES stopped after {updates} updates: {err}")
+        if every_save and updates:
+            save_state()  # before the final evaluation: a kill there keeps every update
     finally:
         train_time = train_clock()  # before the teardown: shutting the workers down is not training
         bar.close()
@@ -1419,6 +1449,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
 
     # ---- final before/after evaluation (same seed, same scenes) and outputs
     final = {}
+    t_final = time.perf_counter()
     if int(ev.final_episodes):
         if with_baseline:
             final["baseline"] = evaluate_baseline(int(ev.final_episodes), f"baseline ({base_name}, no updates)")
@@ -1431,6 +1462,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 kept = copy.deepcopy(actor)
                 kept.load_state_dict(kept_sd)
                 final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
+    eval_outside += time.perf_counter() - t_final
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
     if scheduled and final:
         add_final_point(curve, finals, {"update": updates, "chunks": env_chunks, "episodes": episodes_run,
@@ -1485,7 +1517,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         "curve": curve, "train_stats": stats, "rejections": rejections,
         "final_check": final_verdict, "table": table, "plot": plot,
         "per_scene": per_scene, "per_scene_plot": per_scene_plot,
-        "time": {"train_s": train_time, "eval_s": offsets["eval_s"] + eval_time,
+        "time": {"train_s": train_time, "eval_s": offsets["eval_s"] + eval_time + eval_outside,
                  "total_s": offsets["total_s"] + time.perf_counter() - t_start},
         "checkpoint": str(ckpt), "sft_checkpoint": str(sft_path), "sft_fingerprint": sft_fingerprint,
         "provenance": provenance(),
@@ -1568,10 +1600,19 @@ def run_online_es_tasks(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         validate_oes_config(task_cfg)
         validate_config(task_cfg.sft)
     run_dir = Path(run_dir)
+    if cfg.oes.get("resume", False) is True:
+        started = [t for t in tasks if (run_dir / t / STATE_FILE).is_file()]
+        if started:
+            # a run stopped in one task: the tasks after it never began, and start fresh
+            for task in tasks:
+                if task not in started:
+                    with open_dict(cfgs[task]):
+                        cfgs[task].oes.resume = "auto"
     summaries = {task: run_online_es(task_cfg, run_dir=run_dir / task) for task, task_cfg in cfgs.items()}
+    method = "Online-ES" if cfg.oes.get("control", None) is None else "outcome-blind control"
 
-    lines = [f"Online-ES on {len(tasks)} tasks (one adapted policy per task), final success_once",
-             f"{'task':22s}{'updates':>8s}{'baseline':>10s}{'95% CI':>18s}{'Online-ES':>11s}{'95% CI':>18s}"]
+    lines = [f"{method} on {len(tasks)} tasks (one adapted policy per task), final success_once",
+             f"{'task':22s}{'updates':>8s}{'baseline':>10s}{'95% CI':>18s}{method[:10]:>11s}{'95% CI':>18s}"]
     pooled = {}
     for name in ("baseline", "adapted"):
         k = sum(s["final"][name]["num_success_once"] for s in summaries.values() if name in s["final"])
@@ -1591,13 +1632,14 @@ def run_online_es_tasks(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                      f"{cells(s['final'].get('adapted'))}")
     lines.append(f"{'pooled':22s}{'':8s}{cells(pooled.get('baseline'))}{cells(pooled.get('adapted'))}")
     table = "\n".join(lines)
-    plot = _plot_tasks(summaries, run_dir / "tasks.png") if any(s["final"] for s in summaries.values()) else None
+    plot = (_plot_tasks(summaries, run_dir / "tasks.png", method)
+            if any(s["final"] for s in summaries.values()) else None)
     result = {"tasks": summaries, "pooled": pooled, "table": table, "plot": plot}
     (run_dir / "tasks_summary.json").write_text(json.dumps(result, indent=1, default=str))
     return result
 
 
-def _plot_tasks(summaries: dict, path: Path) -> str:
+def _plot_tasks(summaries: dict, path: Path, method: str = "Online-ES") -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1605,7 +1647,7 @@ def _plot_tasks(summaries: dict, path: Path) -> str:
 
     fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(summaries)), 3.8))
     for i, (name, color, label) in enumerate((("baseline", "tab:gray", "SFT baseline (no updates)"),
-                                              ("adapted", "tab:blue", "Online-ES"))):
+                                              ("adapted", "tab:blue", method))):
         xs, ys, errs = [], [], [[], []]
         for j, s in enumerate(summaries.values()):
             res = s["final"].get(name)
@@ -1624,7 +1666,7 @@ def _plot_tasks(summaries: dict, path: Path) -> str:
     ax.set_ylim(0, 1.25)
     ax.set_yticks([0.0, 0.2, 0.4, 0.6, 0.8, 1.0])
     ax.legend(loc="upper center", ncol=2, fontsize=8)
-    ax.set_title("Online-ES per task")
+    ax.set_title(f"{method} per task")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
