@@ -821,6 +821,28 @@ def test_pool_run_reports_a_per_scene_breakdown(tmp_path, sft_cache):
     assert Path(summary["per_scene_plot"]).is_file() and "per scene (2 scenes" in summary["table"]
 
 
+def test_a_resumed_multi_task_run_starts_the_tasks_that_never_began(tmp_path, monkeypatch):
+    from torchrl_oes import online_es
+
+    seen = {}
+
+    def fake_run(task_cfg, *, run_dir):  # what each task would be run with
+        seen[task_cfg.sft.env.env_id] = task_cfg.oes.resume
+        return {"updates": 1, "final": {}}
+
+    monkeypatch.setattr(online_es, "run_online_es", fake_run)
+    (tmp_path / "run" / "PushCube-v1").mkdir(parents=True)
+    (tmp_path / "run" / "PushCube-v1" / online_es.STATE_FILE).write_bytes(b"")  # stopped in the first task
+    cfg = _cfg(tmp_path, "oes.resume=true", "logger.backend=none", "tasks=[PushCube-v1,PullCube-v1]")
+    online_es.run_online_es_tasks(cfg, run_dir=tmp_path / "run")
+    assert seen == {"PushCube-v1": True, "PullCube-v1": "auto"}
+    # no task begun: resume=true stays true everywhere (the first task says there is nothing to resume)
+    seen.clear()
+    (tmp_path / "other").mkdir()
+    online_es.run_online_es_tasks(cfg, run_dir=tmp_path / "other")
+    assert seen == {"PushCube-v1": True, "PullCube-v1": True}
+
+
 def test_several_tasks_run_one_after_another_with_one_table(tmp_path):
     from torchrl_oes.online_es import run_online_es_tasks
 
