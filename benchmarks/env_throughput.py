@@ -164,6 +164,10 @@ def main() -> None:
     parser.add_argument("--breakdown", action="store_true",
                         help="also split (b)'s time per step into the simulator, ManiSkillWrapper and TorchRL")
     args = parser.parse_args()
+    if args.steps < 4 * (args.chunk_size or 1):
+        # (c) collects 4 batches of steps // (4 H) chunks: at least one chunk each
+        parser.error(f"--steps ({args.steps}) must be >= 4 x --chunk-size ({args.chunk_size or 1}): (c) "
+                     "collects 4 batches of at least one chunk")
     torch.set_num_threads(1)
 
     common = dict(

@@ -71,14 +71,14 @@ def collect_trajectories(cfg, actor, num: int, *, progress: bool = False):
     from torchrl.collectors import Collector
     from tqdm.auto import tqdm
 
-    from torchrl_oes.online_es import make_oes_env
+    from torchrl_oes.online_es import feedback_success_key, make_oes_env
 
     env, perturbation = make_oes_env(cfg, actor)
     num_envs = int(cfg.env.num_envs)
     chunks_per_episode = -(-int(cfg.env.max_episode_steps) // actor.chunk_size)
     collector = Collector(env, actor, frames_per_batch=num_envs * chunks_per_episode,
                           total_frames=-1, auto_register_policy_transforms=False)
-    success_key = ("next", "success_once") if cfg.oes.mirrored else ("next", "success")
+    success_key = feedback_success_key(cfg.oes)  # J as the recipe reads it (oes.success, oes.mirrored)
     trajs, partial = [], {}
     bar = tqdm(total=num, desc="trajectories", disable=not progress)
     try:
@@ -356,6 +356,9 @@ def main(argv: list[str] | None = None) -> dict:
         raise ValueError(f"--trajectories ({args.trajectories}) must be >= 2 * --omega ({args.omega}).")
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)
+    names = [s[0] for s in (args.setting or [["default"]])]
+    if len(set(names)) != len(names):
+        parser().error(f"--setting: each setting needs its own name, got {names}")
     settings = {s[0]: s[1:] for s in (args.setting or [["default"]])}
     base = ["env.parallel=false", f"oes.seed={args.seed}", "logger.progress=false",
             *[f"sft.{o}" for o in args.sft], *args.oes]
@@ -363,6 +366,9 @@ def main(argv: list[str] | None = None) -> dict:
     for name, cfg in cfgs.items():  # every setting is checked before the first collects
         validate_oes_config(cfg)
         validate_config(cfg.sft)
+        if cfg.oes.get("control", None) is not None:
+            raise ValueError(f"setting {name!r}: oes.control={cfg.oes.control!r} is not applied here (the ES "
+                             "signal is measured on the real outcomes); drop it.")
         if cfg.oes.get("feedback_baseline", None) not in (None, "none"):
             raise ValueError(f"setting {name!r}: oes.feedback_baseline={cfg.oes.feedback_baseline!r} would zero every "
                              "per-trajectory gradient (each h_i is taken alone, at J = 1, where J - mean J = 0); "

@@ -192,7 +192,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="training seed (oes.seed), the same for every variant")
     p.add_argument("--sigma-start", type=float, default=0.15, help="sigma_anneal's first sigma")
     p.add_argument("--sigma-end", type=float, default=0.05,
-                   help="sigma_anneal's last sigma (the default's constant sigma)")
+                   help="sigma_anneal's last sigma (default 0.05, the ablations' constant oes.sigma: "
+                        "set it too when --oes changes oes.sigma)")
     p.add_argument("--num-envs", type=int, default=2, help="rollout envs")
     p.add_argument("--eval-num-envs", type=int, default=2, help="evaluation envs")
     p.add_argument("--window", type=int, default=100, help="episodes of the online-success window")
@@ -221,6 +222,12 @@ def main(argv: list[str] | None = None) -> dict:
     for cfg in cfgs.values():
         validate_oes_config(cfg)
         validate_config(cfg.sft)
+    if not args.resume:
+        # before any run: a variant folder that holds a run would be refused half-way through
+        held = [name for name in cfgs if any((out / name / f).is_file() for f in ("summary.json", "oes_state.pt"))]
+        if held:
+            raise SystemExit(f"--out {out} already holds runs of {held}: pass --resume to reuse the finished "
+                             "ones (a variant whose config changed is run again), or choose another --out.")
     t0 = time.perf_counter()
     results, baseline = {}, None
     for name, cfg in cfgs.items():
@@ -232,7 +239,8 @@ def main(argv: list[str] | None = None) -> dict:
         else:
             if saved is not None:
                 print(f"{name}: the run in {record.parent} used another config; running it again", flush=True)
-            summary = run_online_es(cfg, run_dir=out / name, overwrite=True)  # a changed variant is run again
+            # only a variant whose config changed (--resume) replaces its earlier run
+            summary = run_online_es(cfg, run_dir=out / name, overwrite=saved is not None)
             summary["oes_config"] = OmegaConf.to_container(cfg.oes, resolve=True)
             record.write_text(json.dumps({"config": config, "summary": summary}, indent=1, default=str))
         baseline = baseline or summary["final"].get("baseline")

@@ -161,13 +161,14 @@ def collection_benchmark(args) -> None:
         counter = SimStepCounter(env)  # the steps that ran (a chunk cut by its episode's end runs fewer)
         collector = Collector(env, actor, frames_per_batch=args.collect_chunks // 4,
                               total_frames=-1, auto_register_policy_transforms=False)
-        start = time.perf_counter()
-        for i, _ in enumerate(collector):
-            if i == 3:
-                break
+        batches = iter(collector)
+        next(batches)  # the first reset, buffer allocation and policy call: not timed (as env_throughput)
+        steps0, start = counter.steps, time.perf_counter()
+        for _ in range(4):
+            next(batches)
         elapsed = time.perf_counter() - start
         collector.shutdown()
-        return counter.steps / elapsed
+        return (counter.steps - steps0) / elapsed
 
     rates = {False: [], True: []}
     for _ in range(args.collect_repeats):

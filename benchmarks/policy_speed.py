@@ -8,6 +8,7 @@ Measured, interleaved over ``--repeats`` rounds (median reported):
 (b) policy: one :class:`~torchrl_oes.modules.FlowMatchingActor` forward (``K`` Euler steps,
     latent sampled, no grad) for ``--num-envs`` observations, per chunk and per env step (chunk
     time over the steps a chunk ran in (a): ``H`` but for the chunks cut by an episode's end);
+    the ratio to (a) is per env: a call of ``N`` rows serves ``N`` envs, so it is divided by ``N``;
 (c) SFT: flow-matching BC steps/s (``FlowMatchingBCLoss`` + backward + Adam) at
     ``--batch-size`` on random data of the task's shapes.
 
@@ -129,15 +130,20 @@ def main() -> None:
     env_step = statistics.median(env_t)
     chunk = statistics.median(pol_t)
     per_step = chunk / steps_per_chunk  # the same every repeat: the episodes are seeded and the horizon fixed
+    # one call of --num-envs rows serves that many envs, each of which steps once per row: the
+    # policy's share of an env step is its cost per row (the env timed in (a) is one CPU env)
+    per_env = per_step / args.num_envs
     sft = statistics.median(sft_r)
-    ratio = per_step / env_step
+    ratio = per_env / env_step
     print(f"{args.env_id} ({args.control_mode}), CPU sim, torch threads={args.threads}; policy "
           f"{type(actor.action_expert).__name__} ({n_params:,} params), H={args.chunk_size}, K={args.num_steps}, "
           f"batch {args.num_envs}; median of {args.repeats}")
     print(f"(a) env step:              {env_step * 1e3:8.3f} ms  ({1 / env_step:7.1f} steps/s)")
     print(f"(b) policy per chunk:      {chunk * 1e3:8.3f} ms")
     print(f"    policy per env step:   {per_step * 1e3:8.3f} ms  (chunk / {steps_per_chunk:.2f} steps a chunk ran)")
-    print(f"    ratio (b)/(a):         {ratio:8.3f}   target <= 0.20: "
+    if args.num_envs > 1:
+        print(f"    ... per env (row):     {per_env * 1e3:8.3f} ms  (/ {args.num_envs} rows a call)")
+    print(f"    ratio (b)/(a) per env: {ratio:8.3f}   target <= 0.20: "
           f"{'OK' if ratio <= 0.20 else 'OVER'}")
     print(f"(c) SFT training:          {sft:8.1f} steps/s at batch {args.batch_size} "
           f"({1e3 / sft:.2f} ms/step)")

@@ -84,7 +84,7 @@ def main(argv=None) -> None:
     parser.add_argument("--fresh-baseline", default=None, help="the SFT baseline's fresh evaluation JSON")
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--min-episodes", type=int, default=200,
-                        help="curve points evaluated on fewer episodes are left out")
+                        help="an update's column is left out when any run was evaluated there on fewer episodes")
     parser.add_argument("--plot", default=None, help="write success vs updates as a PNG")
     parser.add_argument("--online", action="store_true",
                         help="the online (perturbed) success of each accepted policy's Omega instead of "
@@ -100,14 +100,15 @@ def main(argv=None) -> None:
             best[name] = int(summary["best"]["update"])
         if summary.get("lr_restarts"):  # oes.lr_schedule=plateau
             restarts[name] = summary["lr_restarts"]
-        if args.online:
-            points[name] = online_points(summary, args.min_episodes)
-        else:
-            points[name] = curve_points(summary, args.min_episodes)
+        # every point first: a column is dropped below for all runs when any run that got that
+        # far was evaluated on fewer than --min-episodes there (a run is not silently left out)
+        points[name] = online_points(summary, 0) if args.online else curve_points(summary, 0)
         last[name] = int(summary.get("updates", max(points[name], default=0)))
         base = summary.get("final", {}).get("baseline")
         if base is not None and baseline is None and not args.online:
             baseline = (int(base["num_success_once"]), int(base["num_episodes"]))
+    short = {u for p in points.values() for u, (_, n) in p.items() if n < args.min_episodes}
+    points = {name: {u: kn for u, kn in p.items() if u not in short} for name, p in points.items()}
     fresh: dict[str, dict[int | None, tuple[int, int]]] = {}  # run -> updates -> (k, n)
     items = _pairs(args.fresh, "--fresh", parser)
     if args.fresh_baseline:
@@ -141,8 +142,8 @@ def main(argv=None) -> None:
     head = ["run"] + [f"{kind} {u} (n = {n_range(u)})" for u in updates]
     head += [f"fresh eval after {u} (n = {'/'.join(map(str, fresh_n))})" for u in fresh_updates]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    if baseline is not None:  # the frozen SFT policy, the same at every point (same eval seed)
-        row = ["SFT baseline (no updates)"] + [_cell(*baseline) for _ in updates]
+    if baseline is not None or "SFT baseline" in fresh:  # the frozen SFT policy (same eval seed at every point)
+        row = ["SFT baseline (no updates)"] + [_cell(*baseline) if baseline else "–" for _ in updates]
         sft = fresh.get("SFT baseline", {}).get(None)
         row += [_cell(*sft) if sft else "–" for _ in fresh_updates]
         lines.append("| " + " | ".join(row) + " |")

@@ -34,3 +34,14 @@ def test_breakdown_splits_the_time_and_restores_the_env(bench, chunk_size):
     assert counter.steps > before
     parts_again = bench.breakdown(env, counter, policy, 40)  # a second call times the same way
     assert parts_again["sim"] > 0
+
+
+def test_too_few_steps_for_the_chunk_size_is_refused_by_name():
+    import subprocess
+    import sys
+
+    from _scripts import ROOT
+
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "env_throughput.py"), "--steps", "24",
+                          "--chunk-size", "8"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "--steps (24) must be >= 4 x --chunk-size (8)" in out.stderr

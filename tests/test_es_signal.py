@@ -143,6 +143,14 @@ def test_the_es_baseline_setting_is_refused_before_any_work(tmp_path, es_signal)
                         "--setting", "centered", "oes.feedback_baseline=mean",
                         "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}"])
     assert not (tmp_path / "demos").exists()
+    common = ["--trajectories", "4", "--omega", "2", "--out", str(tmp_path / "out"),
+              "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}"]
+    # a control would not be applied (real outcomes only), and two settings of one name would merge
+    with pytest.raises(ValueError, match="oes.control='random_outcome' is not applied here"):
+        es_signal.main([*common, "--setting", "ctl", "oes.control=random_outcome"])
+    with pytest.raises(SystemExit):
+        es_signal.main([*common, "--setting", "a", "oes.sigma=0.02", "--setting", "a", "oes.sigma=0.05"])
+    assert not (tmp_path / "demos").exists()
 
 
 def test_base_checkpoint_is_the_measured_policy_and_targets_are_chosen(tmp_path, es_signal):

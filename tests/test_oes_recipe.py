@@ -715,6 +715,11 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_ca
     assert reran == ["sigma_anneal"]
     assert again["runs"]["omega1"]["final"] == runs["omega1"]["final"]
     assert again["runs"]["sigma_anneal"]["train_stats"][0]["sigma"] == pytest.approx(0.2)
+    # without --resume the folder's runs are not deleted: refused before any run
+    reran.clear()
+    with pytest.raises(SystemExit, match="already holds runs of"):
+        ablations.main(argv)
+    assert reran == [] and (tmp_path / "out" / "omega1" / "summary.json").is_file()
 
 
 def test_sft_baseline_can_be_made_in_a_child_process(tmp_path, sft_cache):
