@@ -116,7 +116,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--rules", nargs="+", default=list(RULES), choices=list(RULES))
     parser.add_argument("--oes", nargs="*", default=[], help="more recipe overrides for every rule")
     parser.add_argument("--progress", action="store_true", help="show the recipe's progress bars")
-    parser.add_argument("--out", type=Path, default=Path("staleness_rules"))
+    parser.add_argument("--out", type=Path, default=Path("outputs/staleness_rules"))
     args = parser.parse_args(argv)
     if args.num_envs < 1 or args.updates < 2:
         parser.error("--num-envs must be >= 1 and --updates >= 2 (update 1 has no older policy)")

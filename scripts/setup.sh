@@ -81,23 +81,35 @@ if [ "$CONSTRAINTS" = none ]; then pins=(); else pins=(-c "$CONSTRAINTS"); fi
 want="$(cat pyproject.toml "${pins[@]:1}" | sha1sum | cut -c1-16)-$TORCH_SPEC"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   log "installing python packages (torch spec: $TORCH_SPEC, constraints: $CONSTRAINTS)"
-  pipq() { "$VPY" -m pip install --quiet --disable-pip-version-check "$@" 2>&1 \
-      | grep -v -e "^WARNING: Location" -e "BuildBackendWarning" || true; }
-  pipq --upgrade pip
+  pipq() {  # pip install, its noise filtered out; returns pip's own exit status
+    local rc=0
+    "$VPY" -m pip install --quiet --disable-pip-version-check "$@" > "$VENV/pip.log" 2>&1 || rc=$?
+    grep -v -e "^WARNING: Location" -e "BuildBackendWarning" "$VENV/pip.log" || true
+    return "$rc"
+  }
+  pipq --upgrade pip || log "could not upgrade pip; going on with the venv's own"
   # torch first and pinned, so nothing later pulls a different (CUDA) build on a CPU machine.
   torch_index=()
   if ! command -v nvidia-smi >/dev/null 2>&1; then
     cpu_index=https://download.pytorch.org/whl/cpu
-    if "$VPY" -c "import urllib.request; urllib.request.urlopen('$cpu_index/torch/', timeout=10)" >/dev/null 2>&1; then
+    # the probe trusts pip's own CA bundle (a minimal image may lack the system's ca-certificates)
+    if "$VPY" -c "
+import ssl, urllib.request
+try:
+    from pip._vendor import certifi
+    ctx = ssl.create_default_context(cafile=certifi.where())
+except Exception:
+    ctx = ssl.create_default_context()
+urllib.request.urlopen('$cpu_index/torch/', timeout=10, context=ctx)" >/dev/null 2>&1; then
       torch_index=(--extra-index-url "$cpu_index")
     else  # e.g. a machine that reaches only its own package mirrors (whose torch may already be the CPU build)
       log "no NVIDIA GPU, and the PyTorch CPU index is not reachable: torch comes from pip's configured indexes"
     fi
   fi
-  pipq "$TORCH_SPEC" "${torch_index[@]}"
-  pipq -e ".[dev]" "$TORCH_SPEC" "${pins[@]}"
+  pipq "$TORCH_SPEC" "${torch_index[@]}" || { log "torch ($TORCH_SPEC) failed to install (see above)"; exit 1; }
+  pipq -e ".[dev]" "$TORCH_SPEC" "${pins[@]}" || { log "python packages failed to install (see above)"; exit 1; }
   opencv_libs
-  "$VPY" -c "import torch, torchrl, tensordict, mani_skill, sapien, hydra" \
+  "$VPY" -c "import torch, torchrl, tensordict, mani_skill, sapien, hydra, pytest" \
     || { log "python packages failed to install (see above)"; exit 1; }
   echo "$want" > "$stamp"
 else
@@ -124,7 +136,7 @@ else
   if [ "$distro" = debian ] && [ "$codename" = bookworm ]; then
     # Debian 12's own Mesa 22 lavapipe is rejected by SAPIEN; Mesa 25 from backports works.
     list=/etc/apt/sources.list.d/bookworm-backports.list
-    if ! grep -rqs "bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
+    if ! grep -rqsE "^[^#]*bookworm-backports" /etc/apt/sources.list /etc/apt/sources.list.d/; then
       echo "deb http://deb.debian.org/debian bookworm-backports main" | as_root tee "$list" >/dev/null
     fi
     APT_UPDATED=  # the new suite's lists
