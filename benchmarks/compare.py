@@ -161,13 +161,14 @@ def _wilson(k: int, n: int) -> tuple[float, float]:
 
 
 def seed_interval(rates: list[float]) -> tuple[float, float] | None:
-    """95% Student-t interval of the mean over training seeds (``None`` with fewer than 2)."""
+    """95% Student-t interval of the mean over training seeds, clipped to [0, 1] (``None`` with
+    fewer than 2)."""
     if len(rates) < 2:
         return None
     from scipy.stats import t
 
     mean, half = statistics.mean(rates), t.ppf(0.975, len(rates) - 1) * statistics.stdev(rates) / len(rates) ** 0.5
-    return mean - half, mean + half
+    return max(0.0, mean - half), min(1.0, mean + half)  # a rate: clipped to [0, 1]
 
 
 def aggregate(runs: dict, target: float, chunk_size: int) -> dict:

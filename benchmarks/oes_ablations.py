@@ -239,8 +239,9 @@ def main(argv: list[str] | None = None) -> dict:
         else:
             if saved is not None:
                 print(f"{name}: the run in {record.parent} used another config; running it again", flush=True)
-            # only a variant whose config changed (--resume) replaces its earlier run
-            summary = run_online_es(cfg, run_dir=out / name, overwrite=saved is not None)
+            # with --resume a variant whose config changed, or whose run was cut off before its
+            # record, is run again in its folder (without --resume a held folder was refused above)
+            summary = run_online_es(cfg, run_dir=out / name, overwrite=bool(args.resume))
             summary["oes_config"] = OmegaConf.to_container(cfg.oes, resolve=True)
             record.write_text(json.dumps({"config": config, "summary": summary}, indent=1, default=str))
         baseline = baseline or summary["final"].get("baseline")

@@ -84,7 +84,8 @@ def main(argv=None) -> None:
     parser.add_argument("--fresh-baseline", default=None, help="the SFT baseline's fresh evaluation JSON")
     parser.add_argument("--target", type=float, default=0.95)
     parser.add_argument("--min-episodes", type=int, default=200,
-                        help="an update's column is left out when any run was evaluated there on fewer episodes")
+                        help="curve points evaluated on fewer episodes are left out of the table (and named "
+                             "in the 'k of m runs' lines)")
     parser.add_argument("--plot", default=None, help="write success vs updates as a PNG")
     parser.add_argument("--online", action="store_true",
                         help="the online (perturbed) success of each accepted policy's Omega instead of "
@@ -100,15 +101,15 @@ def main(argv=None) -> None:
             best[name] = int(summary["best"]["update"])
         if summary.get("lr_restarts"):  # oes.lr_schedule=plateau
             restarts[name] = summary["lr_restarts"]
-        # every point first: a column is dropped below for all runs when any run that got that
-        # far was evaluated on fewer than --min-episodes there (a run is not silently left out)
+        # every point first: a run's points on fewer than --min-episodes are left out of the table
+        # below, and named in the "k of m runs" lines (not silently dropped from them)
         points[name] = online_points(summary, 0) if args.online else curve_points(summary, 0)
         last[name] = int(summary.get("updates", max(points[name], default=0)))
         base = summary.get("final", {}).get("baseline")
         if base is not None and baseline is None and not args.online:
             baseline = (int(base["num_success_once"]), int(base["num_episodes"]))
-    short = {u for p in points.values() for u, (_, n) in p.items() if n < args.min_episodes}
-    points = {name: {u: kn for u, kn in p.items() if u not in short} for name, p in points.items()}
+    raw = points
+    points = {name: {u: kn for u, kn in p.items() if kn[1] >= args.min_episodes} for name, p in raw.items()}
     fresh: dict[str, dict[int | None, tuple[int, int]]] = {}  # run -> updates -> (k, n)
     items = _pairs(args.fresh, "--fresh", parser)
     if args.fresh_baseline:
@@ -156,7 +157,9 @@ def main(argv=None) -> None:
     for u in updates:
         got = [name for name in runs if u in points[name]]
         hit = [name for name in got if points[name][u][0] / points[name][u][1] >= args.target]
-        print(f"{kind} {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} ({', '.join(hit) or 'none'})")
+        few = [f"{name} (n = {raw[name][u][1]})" for name in runs if u in raw[name] and u not in points[name]]
+        print(f"{kind} {u} updates: {len(hit)} of {len(got)} runs at or above {args.target} ({', '.join(hit) or 'none'})"
+              + (f"; not counted, evaluated on fewer than {args.min_episodes}: {', '.join(few)}" if few else ""))
     for u in fresh_updates:
         got = [name for name in runs if u in fresh.get(name, {})]
         hit = [name for name in got if fresh[name][u][0] / fresh[name][u][1] >= args.target]

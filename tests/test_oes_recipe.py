@@ -715,6 +715,11 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_ca
     assert reran == ["sigma_anneal"]
     assert again["runs"]["omega1"]["final"] == runs["omega1"]["final"]
     assert again["runs"]["sigma_anneal"]["train_stats"][0]["sigma"] == pytest.approx(0.2)
+    # a variant cut off before its record (a state, no variant.json) is run again under --resume
+    reran.clear()
+    (tmp_path / "out" / "omega1" / "variant.json").unlink()
+    ablations.main(argv + ["--resume", "--sigma-start", "0.2", "--variants", "omega1", "sigma_anneal"])
+    assert reran == ["omega1"]
     # without --resume the folder's runs are not deleted: refused before any run
     reran.clear()
     with pytest.raises(SystemExit, match="already holds runs of"):

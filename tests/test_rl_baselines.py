@@ -505,7 +505,7 @@ def test_compare_reports_the_training_seeds_spread_and_refuses_no_final_episodes
     compare = load_script("benchmarks/compare.py")
     # 120 / 180 / 190 of 200: the pooled Wilson interval is narrow, the seeds' t-interval is not
     lo, hi = compare.seed_interval([0.6, 0.9, 0.95])
-    assert lo == pytest.approx(0.8167 - 4.3027 * 0.1893 / 3 ** 0.5, abs=1e-3) and hi > 1.0
+    assert lo == pytest.approx(0.8167 - 4.3027 * 0.1893 / 3 ** 0.5, abs=1e-3) and hi == 1.0  # clipped
     assert compare.seed_interval([0.5]) is None
     with pytest.raises(SystemExit):
         compare.main(["--final-episodes", "0", "--out", str(tmp_path)])

@@ -93,15 +93,17 @@ def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(t
         mod.main([f"c={tmp_path / 'c.json'}", "--online"])
 
 
-def test_a_run_evaluated_on_too_few_episodes_drops_the_column_for_all_and_the_fresh_baseline_shows(tmp_path, capsys):
+def test_a_run_evaluated_on_too_few_episodes_is_named_and_the_fresh_baseline_shows(tmp_path, capsys):
     mod = _module()
-    # s1 reached update 5 but was evaluated there on 50 episodes: the column goes (for s0 too),
-    # rather than counting "1 of 1 runs" with s1 left out
+    # s1 reached update 5 but was evaluated there on 50 episodes: its cell is "–", and the count
+    # says it was not counted (it used to vanish from "1 of 1 runs")
     s0 = _summary(tmp_path / "s0.json", {5: (196, 200), 6: (390, 400)})
     s1 = _summary(tmp_path / "s1.json", {5: (20, 50), 6: (300, 400)})
     mod.main([f"s0={s0}", f"s1={s1}", "--target", "0.95"])
     out = capsys.readouterr().out
-    assert "after 5" not in out and "after 6 updates: 1 of 2 runs at or above 0.95 (s0)" in out
+    assert ("after 5 updates: 1 of 1 runs at or above 0.95 (s0); not counted, evaluated on fewer than 200: "
+            "s1 (n = 50)") in out
+    assert "after 6 updates: 1 of 2 runs at or above 0.95 (s0)\n" in out  # both counted there
     # a summary without a baseline (eval.baseline=false): the fresh baseline still gets its row
     (tmp_path / "nb.json").write_text(json.dumps({"curve": [{"update": 4, "adapted": _res(380, 400)}], "final": {}}))
     fresh = tmp_path / "fb.json"

@@ -557,9 +557,9 @@ class SuccessRatioSampler(Sampler):
         Exact over the five kinds of group (a success, a failure; a pair of successes, of a
         success and a failure, of failures): of the counts per kind that make ``|Ω|`` trajectories
         with at most the target's failures, the one with the most failures (up to the target),
-        then the freshest (its oldest group the most recent, then the most recent in all); each
-        kind gives its most recent groups. Without pairs this is: the most recent failures up to
-        the target, the rest the most recent successes.
+        then the freshest (its oldest group the most recent); each kind gives its most recent
+        groups. Without pairs this is: the most recent failures up to the target, the rest the
+        most recent successes. Cost: a few candidates per count of the failure-holding pairs.
         """
         n, n_f_max = self.num_trajectories, self.num_failures_target
         single_s, single_f, pair_ss, pair_sf, pair_ff = (1, 0), (1, 1), (2, 0), (2, 1), (2, 2)
@@ -567,26 +567,53 @@ class SuccessRatioSampler(Sampler):
         for g in sorted(groups, key=lambda g: max(t["last"] for t in g), reverse=True):
             kind = (len(g), sum(not t["success"] for t in g))
             if kind not in kinds:
-                raise RuntimeError(f"SuccessRatioSampler: a group of {len(g)} trajectories; this is a bug.")
+                raise ValueError(
+                    f"SuccessRatioSampler: {len(g)} finished trajectories {[t['tid'] for t in g]} share one "
+                    "mirrored pair id: pair ids must be unique across everything that extends this "
+                    "buffer (several perturbation transforms or collectors feeding one buffer?).")
             kinds[kind].append(g)
         avail = {k: len(v) for k, v in kinds.items()}
         recency = {k: [max(t["last"] for t in g) for g in v] for k, v in kinds.items()}  # newest first
         prefix = {k: [0, *itertools.accumulate(r)] for k, r in recency.items()}
         best, best_score = None, None
+        inf = float("inf")
+
+        def newest_of(kind, count):  # the recency of the oldest of a kind's `count` newest groups
+            return recency[kind][count - 1] if count else inf
+
         for c_ff in range(min(avail[pair_ff], n_f_max // 2, n // 2) + 1):
             for c_sf in range(min(avail[pair_sf], n_f_max - 2 * c_ff, n // 2 - c_ff) + 1):
                 base = n - 2 * (c_ff + c_sf)  # trajectories left for success pairs and singles
                 pair_fails = c_sf + 2 * c_ff
                 low = max(0, -(-(base - avail[single_s] - avail[single_f]) // 2))
-                for c_ss in range(low, min(avail[pair_ss], base // 2) + 1):
+                high = min(avail[pair_ss], base // 2)
+                if low > high:
+                    continue
+                # singles take as many failures as the target still allows, m where rest >= m: the
+                # success pairs c_ss of the window [w_lo, w_hi] give the most failures. In it, the
+                # oldest success pair gets older and the oldest success single newer as c_ss grows,
+                # so the freshest pick is where they cross (a bisection); below the window only
+                # its first point can be best (fewer failures, more the fewer pairs)
+                m = min(avail[single_f], n_f_max - pair_fails)
+                w_lo = max(low, -(-(base - m - avail[single_s]) // 2))
+                w_hi = min(high, (base - m) // 2)
+                candidates = {low, min(high, max(low, (base - m) // 2 + 1))}
+                if w_lo <= w_hi:
+                    lo, hi = w_lo, w_hi  # the last c_ss whose pairs are still as new as the singles
+                    while lo < hi:
+                        mid = (lo + hi + 1) // 2
+                        if newest_of(pair_ss, mid) >= newest_of(single_s, base - 2 * mid - m):
+                            lo = mid
+                        else:
+                            hi = mid - 1
+                    candidates |= {w_lo, w_hi, lo, min(lo + 1, w_hi)}
+                for c_ss in candidates:
                     rest = base - 2 * c_ss
-                    # singles: as many failures as the target still allows (fewer would need
-                    # more successes, never fewer), the rest successes
                     c_f = min(avail[single_f], n_f_max - pair_fails, rest)
                     if rest - c_f > avail[single_s]:
                         continue
                     take = {single_s: rest - c_f, single_f: c_f, pair_ss: c_ss, pair_sf: c_sf, pair_ff: c_ff}
-                    oldest = min(recency[k][c - 1] for k, c in take.items() if c)
+                    oldest = min(newest_of(k, c) for k, c in take.items())
                     score = (pair_fails + c_f, oldest, sum(prefix[k][c] for k, c in take.items()))
                     if best_score is None or score > best_score:
                         best, best_score = take, score
