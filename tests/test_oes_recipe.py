@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -1279,6 +1280,30 @@ def test_a_state_saved_before_the_judge_window_resumes_with_its_unjudged_episode
     # every episode finished after the resume is judged, with the 3 carried over
     assert row["judged_episodes"] == 3 + row["episodes"] - first["episodes"]
     assert row["judged_successes"] >= 1 and row["judge_left_out"] == 0
+
+
+def test_eval_time_counts_every_evaluation_and_the_budget_end_saves_the_state(tmp_path, sft_cache, monkeypatch):
+    import torchrl_oes.evaluation as evaluation
+    from torchrl_oes.online_es import STATE_FILE
+
+    real = evaluation.evaluate_policy
+    state_at_eval = []  # the saved updates when each evaluation starts
+
+    def slow(*args, **kwargs):  # each evaluation takes a second more: evaluation time, not training
+        path = tmp_path / "run" / STATE_FILE
+        state_at_eval.append(torch.load(path, weights_only=True)["updates"] if path.is_file() else None)
+        time.sleep(1.0)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "evaluate_policy", slow)
+    # no curve: only the final baseline and adapted evaluations; the chunk budget ends the run at its
+    # second update, not at a multiple of oes.checkpoint_every=4
+    summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=50", "oes.max_chunks=56",
+                                 "oes.checkpoint_every=4", "eval.final_episodes=1", "eval.reuse_baseline=false",
+                                 cache=sft_cache), run_dir=tmp_path / "run")
+    assert summary["time"]["eval_s"] >= 2.0 and summary["updates"] < 4
+    # the final evaluations start from a state saved at the run's last update (a kill there loses nothing)
+    assert state_at_eval[-2:] == [summary["updates"]] * 2
 
 
 def test_the_final_evaluation_replaces_a_smaller_point_of_the_same_weights_only():
