@@ -1282,6 +1282,24 @@ def test_a_state_saved_before_the_judge_window_resumes_with_its_unjudged_episode
     assert row["judged_successes"] >= 1 and row["judge_left_out"] == 0
 
 
+def test_a_resumed_run_does_not_inherit_the_kept_best_same_as_last(tmp_path, sft_cache):
+    from torchrl_oes.online_es import STATE_FILE
+
+    run = tmp_path / "run"
+    first = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=1", "oes.keep_best=true",
+                               cache=sft_cache), run_dir=run)
+    assert first["best"] is not None
+    # the saved run had found its kept policy the same as its last one
+    state = torch.load(run / STATE_FILE, weights_only=True)
+    state["best"]["same_as_last"] = True
+    torch.save(state, run / STATE_FILE)
+    # resumed without a final evaluation (nothing compares them again): the flag is not carried over
+    again = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=1", "oes.keep_best=true", "oes.resume=true",
+                               cache=sft_cache), run_dir=run)
+    assert "same_as_last" not in again["best"]
+    assert "the same weights as the last policy" not in again["table"]
+
+
 def test_eval_time_counts_every_evaluation_and_the_budget_end_saves_the_state(tmp_path, sft_cache, monkeypatch):
     import torchrl_oes.evaluation as evaluation
     from torchrl_oes.online_es import STATE_FILE
