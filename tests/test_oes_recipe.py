@@ -1282,6 +1282,22 @@ def test_a_state_saved_before_the_judge_window_resumes_with_its_unjudged_episode
     assert row["judged_successes"] >= 1 and row["judge_left_out"] == 0
 
 
+def test_a_curve_point_lost_to_a_stop_during_its_evaluation_is_taken_on_resume(tmp_path, sft_cache):
+    from torchrl_oes.online_es import STATE_FILE
+
+    run = tmp_path / "run"
+    first = run_online_es(_cfg(tmp_path, "oes.num_updates=2", *RESUME_RUN, cache=sft_cache), run_dir=run)
+    assert [p["update"] for p in first["curve"]] == [0, 1, 2]
+    # as if the run had stopped during update 2's point: saved before it, without it
+    state = torch.load(run / STATE_FILE, weights_only=True)
+    state["curve"] = state["curve"][:-1]
+    torch.save(state, run / STATE_FILE)
+    second = run_online_es(_cfg(tmp_path, "oes.num_updates=3", "oes.resume=true", *RESUME_RUN,
+                                cache=sft_cache), run_dir=run)
+    assert [p["update"] for p in second["curve"]] == [0, 1, 2, 3]
+    assert second["curve"][2]["chunks"] == first["chunks"]  # taken before any new collection
+
+
 def test_a_resumed_run_does_not_inherit_the_kept_best_same_as_last(tmp_path, sft_cache):
     from torchrl_oes.online_es import STATE_FILE
 

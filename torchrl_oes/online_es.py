@@ -1255,9 +1255,18 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             }, state_path)
 
         scheduled = bool(ev.every or ev.get("every_chunks", None))  # a curve at all (every_chunks overrides every)
+        budget_left = oes.get("max_chunks", None) is None or env_chunks < int(oes.max_chunks)
         if scheduled and state is None:
             t_eval0 = time.perf_counter()
             eval_point(0, int(ev.episodes))
+            eval_outside += time.perf_counter() - t_eval0
+        elif (scheduled and 0 < updates < int(oes.num_updates) and budget_left
+              and (not curve or curve[-1]["update"] != updates)
+              and curve_point_due(curve, update=updates, chunks=env_chunks, eval_cfg=ev)):
+            # the saved run stopped during this update's point of the curve (the state is saved
+            # before it): the weights are the saved ones, so the point is taken now
+            t_eval0 = time.perf_counter()
+            eval_point(updates, int(ev.episodes))
             eval_outside += time.perf_counter() - t_eval0
         bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
                    disable=not cfg.logger.progress)
