@@ -6,7 +6,9 @@
 # Only what the simulator-free CUDA checks import (torchrl_oes on a stand-in batched env): the GPU
 # sim itself also needs mani-skill (a 97 MiB wheel), sapien and SAPIEN's PhysX GPU library, which
 # comes from GitHub releases only and cannot be had on a machine without the internet (see
-# scripts/gpu_check.sh, step 2). Versions: this checkout's pins (scripts/constraints.txt).
+# scripts/gpu_check.sh, step 2). Versions: this checkout's pins (scripts/constraints.txt). Their
+# other needs (torch >= 2.11, numpy, cloudpickle, packaging, typing-extensions) and pytest /
+# pytest-timeout are in the device image (the library's device/KINDS.md lists it).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
