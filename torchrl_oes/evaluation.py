@@ -1007,6 +1007,12 @@ def check_eval_schedule(eval_cfg) -> None:
         raise ValueError(f"eval.every_chunks must be null or an int >= 1, got {every_chunks!r}.")
 
 
+def curve_scheduled(eval_cfg) -> bool:
+    """Whether a training run has a curve at all: ``eval.every`` or ``eval.every_chunks`` (which
+    overrides it) is set; its first point is the one at update 0."""
+    return bool(eval_cfg.every or eval_cfg.get("every_chunks", None))
+
+
 def curve_point_due(curve: list, *, update: int, chunks: int, eval_cfg) -> bool:
     """Whether a training run's curve gets a point now: each time ``chunks`` crossed another
     multiple of ``eval_cfg.every_chunks`` since the last point (when set; the comparison's schedule

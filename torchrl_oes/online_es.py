@@ -76,8 +76,12 @@ LR_SCHEDULES = ("constant", "cosine", "failure_rate", "step", "plateau")  # oes.
 
 def _update_counts(value) -> bool:
     """Whether ``value`` is a list of update counts (ints >= 1): oes.actor_checkpoints, oes.lr_milestones."""
-    return isinstance(value, (list, ListConfig)) and all(
-        isinstance(u, int) and not isinstance(u, bool) and u >= 1 for u in value)
+    return isinstance(value, (list, ListConfig)) and all(_is_int(u, 1) for u in value)
+
+
+def _is_int(value, low: int) -> bool:
+    """An int (not a bool) >= ``low``: the settings' integer checks."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
 
 
 def validate_oes_config(cfg: DictConfig) -> None:
@@ -89,18 +93,15 @@ def validate_oes_config(cfg: DictConfig) -> None:
     base = cfg.get("base_checkpoint", None)
     if base is not None and not Path(str(base)).expanduser().is_file():
         raise FileNotFoundError(f"base_checkpoint: no such file: {base}")
-    def is_int(value, low: int) -> bool:  # an int (not a bool) >= low
-        return isinstance(value, int) and not isinstance(value, bool) and value >= low
-
-    if not is_int(oes.num_updates, 1):
+    if not _is_int(oes.num_updates, 1):
         raise ValueError(f"oes.num_updates must be an int >= 1, got {oes.num_updates!r}.")
-    if not is_int(oes.omega_size, 1):
+    if not _is_int(oes.omega_size, 1):
         raise ValueError(f"oes.omega_size must be an int >= 1, got {oes.omega_size!r}.")
-    if oes.get("max_chunks", None) is not None and not is_int(oes.max_chunks, 1):
+    if oes.get("max_chunks", None) is not None and not _is_int(oes.max_chunks, 1):
         raise ValueError(f"oes.max_chunks must be null or an int >= 1, got {oes.max_chunks!r}.")
-    if not is_int(oes.get("seed", 0), 0):
+    if not _is_int(oes.get("seed", 0), 0):
         raise ValueError(f"oes.seed must be an int >= 0, got {oes.get('seed')!r}.")
-    if not is_int(cfg.eval.get("num_envs", 1), 1):
+    if not _is_int(cfg.eval.get("num_envs", 1), 1):
         raise ValueError(f"eval.num_envs must be an int >= 1, got {cfg.eval.get('num_envs')!r}.")
     if not float(oes.sigma) > 0:
         raise ValueError(f"oes.sigma must be > 0, got {oes.sigma!r}.")
@@ -469,7 +470,7 @@ class SuccessStepCheck:
             raise ValueError(f"{prefix}z must be >= 0, got {z!r}.")
         if not 0.0 < float(shrink) < 1.0:
             raise ValueError(f"{prefix}shrink must be in (0, 1), got {shrink!r}.")
-        if not (isinstance(max_retries, int) and not isinstance(max_retries, bool) and max_retries >= 0):
+        if not _is_int(max_retries, 0):
             raise ValueError(f"{prefix}max_retries must be an int >= 0, got {max_retries!r}.")
         if reference not in ("last", "best"):
             raise ValueError(f"{prefix}reference must be last or best, got {reference!r}.")
@@ -602,7 +603,7 @@ class PlateauRestart:
     def check_settings(*, patience, gamma, restore, prefix: str = "PlateauRestart: ",
                        names: tuple[str, str, str] = ("patience", "gamma", "restore")) -> None:
         """One clear error for a bad setting (``prefix`` + ``names``: what the caller calls them)."""
-        if not (isinstance(patience, int) and not isinstance(patience, bool) and patience >= 1):
+        if not _is_int(patience, 1):
             raise ValueError(f"{prefix}{names[0]} must be an int >= 1 (judged policies without a new best "
                              f"online success before the lr is lowered), got {patience!r}.")
         if not 0 < float(gamma) <= 1:
@@ -872,6 +873,11 @@ def make_oes_env(cfg: DictConfig, actor):
     return env, perturbation
 
 
+def method_label(oes: DictConfig) -> str:
+    """What the adapted policy is called in tables and plots: a control run is not the method."""
+    return "Online-ES" if oes.get("control", None) is None else "outcome-blind control"
+
+
 def add_final_point(curve: list, finals: dict, point: dict) -> None:
     """Puts the final evaluation (``finals``: ``{"adapted": ..., "baseline": ...}``) on the curve.
 
@@ -910,7 +916,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
 
     from torchrl_oes.data import OmegaFillTimeout
     from torchrl_oes.evaluation import (
-        EvalResult, curve_point_due, evaluate_policy, make_policy_env, per_scene_comparison, plot_per_scene,
+        EvalResult, curve_point_due, curve_scheduled, evaluate_policy, make_policy_env, per_scene_comparison,
+        plot_per_scene,
         plot_success_curve,
     )
     from torchrl_oes.provenance import provenance
@@ -1254,26 +1261,28 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 "resumed": resumed, "optimizer_resets": optimizer_resets, "lr_changes": lr_changes, "best": best,
             }, state_path)
 
-        scheduled = bool(ev.every or ev.get("every_chunks", None))  # a curve at all (every_chunks overrides every)
-        budget_left = oes.get("max_chunks", None) is None or env_chunks < int(oes.max_chunks)
-        if scheduled and state is None:
+        scheduled = curve_scheduled(ev)
+        max_chunks = oes.get("max_chunks", None)
+
+        def budget_reached() -> bool:
+            """Whether the chunks collected reached ``oes.max_chunks`` (the run ends after this batch)."""
+            return max_chunks is not None and env_chunks >= int(max_chunks)
+
+        # the curve's first point: update 0 of a fresh run, or, on resume, the saved update's when
+        # the saved run stopped during that point's evaluation (the state is saved before it, and
+        # the weights are the saved ones)
+        first_point = 0 if state is None else updates
+        if scheduled and (state is None or (
+                0 < updates < int(oes.num_updates) and not budget_reached()
+                and (not curve or curve[-1]["update"] != updates)
+                and curve_point_due(curve, update=updates, chunks=env_chunks, eval_cfg=ev))):
             t_eval0 = time.perf_counter()
-            eval_point(0, int(ev.episodes))
-            eval_outside += time.perf_counter() - t_eval0
-        elif (scheduled and 0 < updates < int(oes.num_updates) and budget_left
-              and (not curve or curve[-1]["update"] != updates)
-              and curve_point_due(curve, update=updates, chunks=env_chunks, eval_cfg=ev)):
-            # the saved run stopped during this update's point of the curve (the state is saved
-            # before it): the weights are the saved ones, so the point is taken now
-            t_eval0 = time.perf_counter()
-            eval_point(updates, int(ev.episodes))
+            eval_point(first_point, int(ev.episodes))
             eval_outside += time.perf_counter() - t_eval0
         bar = tqdm(total=int(oes.num_updates), initial=updates, desc="Online-ES updates",
                    disable=not cfg.logger.progress)
-        max_chunks = oes.get("max_chunks", None)
         control = oes.get("control", None)
-        # what the adapted policy is called in the table and plots: a control run is not the method
-        method = "Online-ES" if control is None else "outcome-blind control"
+        method = method_label(oes)
         # oes.step_check.final: the last step is judged like the others before the run ends (one
         # more Omega of episodes; rejected -> shortened / reverted, then judged again)
         final_check = step_check is not None and bool((oes.get("step_check", None) or {}).get("final", False))
@@ -1422,7 +1431,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 # chunk budget ends the run after this batch too, and no other update can follow in
                 # it: take() empties the window, and a batch's episodes are counted before its
                 # first Omega, so each batch judges (and updates) at most once
-                last_update = updates == int(oes.num_updates) or (max_chunks is not None and env_chunks >= int(max_chunks))
+                last_update = updates == int(oes.num_updates) or budget_reached()
                 last_with_final = last_update and int(ev.final_episodes)
                 due = every_save and (updates % every_save == 0 or last_update)
                 if due:
@@ -1441,7 +1450,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 # an update can take minutes of collection: show how far Omega has filled
                 bar.set_postfix(_fill_postfix(sampler.last_status, updates + 1, episodes_run, successes_run))
                 t_postfix = time.perf_counter()
-            if max_chunks is not None and env_chunks >= int(max_chunks):
+            if budget_reached():
                 print(f"Online-ES: chunk budget oes.max_chunks={max_chunks} reached after {updates} updates.")
                 break
     except OmegaFillTimeout as err:
@@ -1618,7 +1627,7 @@ def run_online_es_tasks(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                     with open_dict(cfgs[task]):
                         cfgs[task].oes.resume = "auto"
     summaries = {task: run_online_es(task_cfg, run_dir=run_dir / task) for task, task_cfg in cfgs.items()}
-    method = "Online-ES" if cfg.oes.get("control", None) is None else "outcome-blind control"
+    method = method_label(cfg.oes)
 
     lines = [f"{method} on {len(tasks)} tasks (one adapted policy per task), final success_once",
              f"{'task':22s}{'updates':>8s}{'baseline':>10s}{'95% CI':>18s}{method[:10]:>11s}{'95% CI':>18s}"]

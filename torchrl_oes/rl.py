@@ -33,7 +33,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_oes.evaluation import check_eval_schedule, curve_point_due, plot_success_curve
+from torchrl_oes.evaluation import check_eval_schedule, curve_point_due, curve_scheduled, plot_success_curve
 from torchrl_oes.sft import inherited_extra
 
 __all__ = [
@@ -502,10 +502,8 @@ class RunRecorder:
 
     @property
     def curve_scheduled(self) -> bool:
-        """Whether the run has a curve: ``eval.every`` or ``eval.every_chunks`` (which overrides
-        it) is set; its first point is the one at update 0."""
-        ev = self.cfg.eval
-        return bool(ev.every or ev.get("every_chunks", None))
+        """Whether the run has a curve (:func:`torchrl_oes.evaluation.curve_scheduled`)."""
+        return curve_scheduled(self.cfg.eval)
 
     def finish(self, *, updates: int, chunks: int, episodes_run: int, checkpoint: Path,
                sft_path: Path, extra: Mapping[str, Any] | None = None) -> dict:
