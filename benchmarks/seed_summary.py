@@ -41,12 +41,12 @@ def _pairs(items: list[str], what: str, parser) -> dict[str, str]:
     return out
 
 
-def curve_points(summary: dict, min_episodes: int) -> dict[int, tuple[int, int]]:
-    """update -> (successes, episodes) of the adapted policy, for points with enough episodes."""
+def curve_points(summary: dict) -> dict[int, tuple[int, int]]:
+    """update -> (successes, episodes) of the adapted policy at each point after update 0."""
     points = {}
     for point in summary.get("curve", []):
         res = point.get("adapted")
-        if res is None or int(point["update"]) == 0 or int(res["num_episodes"]) < min_episodes:
+        if res is None or int(point["update"]) == 0:
             continue  # update 0 is the SFT policy (the baseline row)
         points[int(point["update"])] = (int(res["num_success_once"]), int(res["num_episodes"]))
     if not points and "curve" not in summary:
@@ -54,17 +54,17 @@ def curve_points(summary: dict, min_episodes: int) -> dict[int, tuple[int, int]]
     return points
 
 
-def online_points(summary: dict, min_episodes: int) -> dict[int, tuple[int, int]]:
+def online_points(summary: dict) -> dict[int, tuple[int, int]]:
     """update -> (successes, episodes) online: the perturbed episodes of the Omega that the
     accepted policy after that many updates filled (update 0: the SFT policy)."""
     if "train_stats" not in summary:
         raise ValueError("not an Online-ES recipe summary (no 'train_stats'): pass RUN/summary.json")
     points = {}
     for row in summary["train_stats"]:
-        if "judged_episodes" in row and int(row["judged_episodes"]) >= min_episodes:
+        if "judged_episodes" in row:
             points[int(row["update"]) - 1] = (int(row["judged_successes"]), int(row["judged_episodes"]))
     last = summary.get("final_check")
-    if last and int(last["judged_episodes"]) >= min_episodes:
+    if last:
         points[int(last["after_update"])] = (int(last["judged_successes"]), int(last["judged_episodes"]))
     return points
 
@@ -103,7 +103,7 @@ def main(argv=None) -> None:
             restarts[name] = summary["lr_restarts"]
         # every point first: a run's points on fewer than --min-episodes are left out of the table
         # below, and named in the "k of m runs" lines (not silently dropped from them)
-        points[name] = online_points(summary, 0) if args.online else curve_points(summary, 0)
+        points[name] = online_points(summary) if args.online else curve_points(summary)
         last[name] = int(summary.get("updates", max(points[name], default=0)))
         base = summary.get("final", {}).get("baseline")
         if base is not None and baseline is None and not args.online:
