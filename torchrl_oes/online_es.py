@@ -433,7 +433,7 @@ class SuccessStepCheck:
         z (float): rejection threshold in standard errors (``2.0``: a one-sided ~2% false
             rejection rate when nothing changed, for independent episodes; the standard error
             treats every episode as one draw, so with ``oes.mirrored`` pairs, whose two outcomes
-            are correlated, it is too small: ~5% in a simulation of 430-episode windows at p = 0.75).
+            are correlated, it is too small and false rejections are more frequent than that).
         shrink (float): the factor a rejected step's length is multiplied by, in (0, 1).
         max_retries (int): shrunk retries before going back to ``θ0``.
         reference (str): what a new rate is compared with: ``"last"`` (the last accepted point,
