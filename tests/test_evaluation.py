@@ -329,7 +329,7 @@ def test_provenance_differences_name_what_changed():
 
 
 def test_provenance_records_the_kernels_torch_dispatches_to():
-    # same packages, other vector ISA: the SFT weights differ (README "Reproducing across machines")
+    # same packages, other vector ISA: the SFT weights differ (docs/reproducibility.md)
     import torch
 
     from torchrl_oes.provenance import provenance, provenance_differences

@@ -3,14 +3,14 @@
 Runs on one machine and software stack repeat episode for episode (the SFT baseline regenerated
 from empty caches has the same weights fingerprint). Across stacks they need not: on
 2026-12-17 a fresh machine's install regenerated an SFT baseline whose episodes differ from an
-earlier session's (README, "Reproducing across machines"). The recipe's ``summary.json`` and the
+earlier session's (`docs/reproducibility.md`). The recipe's ``summary.json`` and the
 evaluation CLI's ``--json`` therefore record :func:`provenance`, and
 ``benchmarks/paired_compare.py`` says when two evaluations it pairs were made on different stacks.
 
 The CPU matters even with identical packages: torch dispatches its CPU kernels by the vector
 instruction set it finds (``torch.backends.cpu.get_cpu_capability()``: ``AVX2``, ``AVX512``, ...),
 and the SFT baseline trained from the same demos with ``ATEN_CPU_CAPABILITY=default`` has other
-weights than with ``AVX2`` on the same machine (README, "Reproducing across machines"). The record
+weights than with ``AVX2`` on the same machine (`docs/reproducibility.md`). The record
 therefore keeps that capability and torch's intra-op thread count beside the CPU model.
 """
 from __future__ import annotations
