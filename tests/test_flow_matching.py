@@ -418,6 +418,23 @@ def test_bc_loss_reduction_none_and_collector_mask():
     assert not torch.equal(masked, full)
 
 
+def test_bc_loss_rows_masked_by_the_collector_mask_may_hold_nan():
+    """Rows outside ``("collector", "mask")`` are dropped by the reduction; a NaN target or
+    observation there must reach neither the loss nor, through 0 * NaN, the gradients."""
+    actor = _actor()
+    td = TensorDict(observation=torch.randn(8, OBS), action=torch.randn(8, H, ACT), batch_size=[8])
+    td["collector", "mask"] = torch.tensor([True] * 6 + [False] * 2).unsqueeze(-1)
+    torch.manual_seed(3)
+    clean = FlowMatchingBCLoss(actor)(td.clone())["loss_flow"]
+    td["action"][-2:] = float("nan")
+    td["observation"][-1] = float("nan")
+    torch.manual_seed(3)
+    loss = FlowMatchingBCLoss(actor)(td)["loss_flow"]
+    loss.backward()
+    assert torch.isfinite(loss) and torch.equal(loss, clean)
+    assert all(torch.isfinite(p.grad).all() for p in actor.action_expert.parameters())
+
+
 def test_bc_loss_normalizes_targets():
     """With ``normalize_targets=True`` (default) env-unit targets are mapped with the actor's buffers."""
     actor = _actor(action_loc=torch.tensor([3.0, -2.0]), action_scale=torch.tensor([2.0, 4.0]))

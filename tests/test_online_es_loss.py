@@ -306,9 +306,51 @@ def test_nan_and_bad_feedback():
     with pytest.raises(ValueError, match="success_only"):
         OnlineESLoss(policy, feedback="success_only")(td)  # -1 is not success-only feedback
     bad = td.clone()
+    bad["feedback"][0] = 0.5  # neither mode's value: the hint must not send the user to the other mode
+    with pytest.raises(ValueError, match="No feedback mode takes these values") as err:
+        OnlineESLoss(policy)(bad)
+    assert "Use feedback=" not in str(err.value)
+    bad = td.clone()
     bad["feedback"][0] = -bad["feedback"][0]
     with pytest.raises(ValueError, match="same trajectory"):
         OnlineESLoss(policy)(bad)
+
+
+def test_a_per_step_mask_is_refused_by_name():
+    policy = make_policy()
+    td, _ = fresh_batch(policy)
+    td["collector", "mask"] = torch.ones(12, H, dtype=torch.bool)
+    with pytest.raises(ValueError, match=r"mask \('collector', 'mask'\) has shape \(12, 4\).*one value per chunk"):
+        OnlineESLoss(policy)(td)
+
+
+def test_the_actor_s_input_errors_name_the_renamed_data_keys():
+    """The loss hands the actor its inputs under the actor's key names; an error the actor raises
+    about them must also name the keys of the user's batch."""
+    modules = pytest.importorskip("torchrl_oes.modules")
+    torch.manual_seed(0)
+    actor = modules.make_flow_actor(obs_dim=OBS, action_dim=A, chunk_size=H, hidden=16, num_steps=3)
+    td = TensorDict({"observation": torch.randn(6, OBS)}, batch_size=[6])
+    with torch.no_grad():
+        actor(td)
+    data = TensorDict({("agent", "obs"): td["observation"], ("agent", "z"): td["flow_noise"],
+                       ("next", "action_executed"): td["action"], "feedback": torch.ones(6)}, batch_size=[6])
+    loss_fn = OnlineESLoss(actor)
+    loss_fn.set_keys(observation=("agent", "obs"), noise=("agent", "z"))
+    loss_fn(data)  # fine as it is
+    bad = data.clone()
+    bad["agent", "obs"] = torch.randn(6, OBS + 1)
+    with pytest.raises(ValueError, match=r"last dim 4.*'observation' from \('agent', 'obs'\)"):
+        loss_fn(bad)
+    bad = data.clone()
+    bad["agent", "z"] = bad["agent", "z"].double()
+    with pytest.raises(ValueError, match=r"float64.*'flow_noise' from \('agent', 'z'\)"):
+        loss_fn(bad)
+    # without renaming, the actor's own message is passed on unchanged
+    with pytest.raises(ValueError) as err:
+        OnlineESLoss(actor)(td.set("observation", torch.randn(6, OBS + 1)).set(
+            ("next", "action_executed"), td["action"]).set("feedback", torch.ones(6)))
+    assert "OnlineESLoss hands" not in str(err.value)
 
 
 def test_bad_construction():

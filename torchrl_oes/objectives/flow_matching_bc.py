@@ -5,7 +5,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, expand_as_right
 from torchrl.objectives.common import LossModule
 
 from torchrl_oes.modules.flow_matching import FlowMatchingActor
@@ -171,9 +171,14 @@ class FlowMatchingBCLoss(LossModule):
         horizon, action_dim = actor.chunk_size, actor.action_dim
         with self.actor_network_params.to_module(actor, preserve_module_state=False):
             obs_keys = self._observation_keys()
-            features, batch_shape = actor.observation_features(
-                actor.read_observation(tensordict, obs_keys), keys=obs_keys
-            )
+            obs = actor.read_observation(tensordict, obs_keys)
+            # rows masked out by ("collector", "mask") (or the loss's mask key) may hold anything,
+            # NaN included: they are zeroed before they enter the graph, since 0 * NaN in the
+            # backward would reach the gradients even though the reduction drops them
+            row_mask = self._masked_rows(tensordict, obs, len(getattr(actor, "obs_shape", (None,))))
+            if row_mask is not None:
+                obs = torch.where(expand_as_right(row_mask, obs), obs, torch.zeros_like(obs))
+            features, batch_shape = actor.observation_features(obs, keys=obs_keys)
             target = tensordict.get(self.tensor_keys.action, default=None)
             if target is None:
                 raise KeyError(
@@ -192,10 +197,16 @@ class FlowMatchingBCLoss(LossModule):
                 target = actor.normalize_action(target)
 
             valid = self._valid_steps(tensordict, batch_shape, horizon, target.device)
-            if valid is not None:
-                # Padded targets may hold anything (NaN included): zero them so that nothing
-                # non-finite reaches the graph; their steps are masked out below.
-                target = torch.where(valid.unsqueeze(-1), target, torch.zeros_like(target))
+            if row_mask is not None:
+                steps = row_mask.reshape(*batch_shape, 1).expand(*batch_shape, horizon)
+                zeroed = steps if valid is None else valid & steps
+            else:
+                zeroed = valid
+            if zeroed is not None:
+                # Padded targets (and those of masked rows) may hold anything (NaN included):
+                # zero them so that nothing non-finite reaches the graph; their steps are masked
+                # out below.
+                target = torch.where(zeroed.unsqueeze(-1), target, torch.zeros_like(target))
 
             noise = torch.randn_like(target)
             t = torch.rand(batch_shape, dtype=target.dtype, device=target.device)
@@ -215,6 +226,26 @@ class FlowMatchingBCLoss(LossModule):
         else:
             loss = self._reduce_loss(loss, tensordict, mask=valid)
         return TensorDict({"loss_flow": loss}, batch_size=[])
+
+    def _masked_rows(
+        self, tensordict: TensorDictBase, obs: torch.Tensor, n_event: int
+    ) -> torch.Tensor | None:
+        """The rows the reduction keeps (``[*B]`` bool) under the loss's mask keys
+        (``("collector", "mask")`` by default), or ``None`` when there is no such entry. A mask
+        that varies over the chunk steps is left to the reduction."""
+        batch_shape = obs.shape[: obs.ndim - n_event]
+        mask = None
+        for key in self._loss_mask_keys():
+            entry = tensordict.get(key, default=None)
+            if entry is None:
+                continue
+            entry = entry.to(device=obs.device, dtype=torch.bool)
+            while entry.ndim > len(batch_shape) and entry.shape[-1] == 1:
+                entry = entry.squeeze(-1)
+            if tuple(entry.shape) != tuple(batch_shape):
+                return None  # per-step or other shapes: _reduce_loss checks and applies them
+            mask = entry if mask is None else mask & entry
+        return mask
 
     def _valid_steps(
         self,

@@ -305,9 +305,27 @@ class OnlineESLoss(LossModule):
             entry = entry.bool()
             while entry.ndim > len(batch_shape) and entry.shape[-1] == 1:
                 entry = entry.squeeze(-1)
-            entry = entry.expand(batch_shape)
+            try:
+                entry = entry.expand(batch_shape)
+            except RuntimeError:
+                raise ValueError(
+                    f"OnlineESLoss: the mask {key!r} has shape {tuple(tensordict.get(key).shape)}; it "
+                    f"needs one value per chunk, shape {tuple(batch_shape)} or {(*batch_shape, 1)} "
+                    "(the loss masks whole chunks, not chunk steps)."
+                ) from None
             mask = entry if mask is None else mask & entry
         return mask
+
+    def _renamed_error(self, err: Exception, obs_keys) -> Exception:
+        """The actor's error about an input, with the data keys the loss read it from: the loss
+        hands the actor its inputs under the actor's own key names, so the actor's message names
+        those, not the (renamed) keys of the user's batch."""
+        renamed = [(a, d) for d, a in [*obs_keys, (self.tensor_keys.noise, self._actor_noise_key)] if a != d]
+        if not renamed:
+            return err
+        message = err.args[0] if err.args else str(err)
+        where = ", ".join(f"{a!r} from {d!r}" for a, d in renamed)
+        return type(err)(f"{message} (OnlineESLoss hands the actor {where} of the input tensordict.)")
 
     def _check_feedback(self, feedback: torch.Tensor, valid: torch.Tensor) -> None:
         values = feedback[valid]
@@ -322,11 +340,18 @@ class OnlineESLoss(LossModule):
             ok |= values == a
         if not ok.all():
             bad = sorted({float(v) for v in values[~ok].unique()[:8]})
+            other = "success_only" if self.feedback == "failure_aware" else "failure_aware"
+            if all(v in _FEEDBACK_VALUES[other] for v in bad):
+                hint = f"Use feedback={other!r} or fix the sampler's feedback setting."
+            else:  # neither mode takes these values: the data is wrong, not the mode
+                hint = (
+                    f"No feedback mode takes these values ({'failure_aware'!r}: "
+                    f"{set(_FEEDBACK_VALUES['failure_aware'])}, {'success_only'!r}: "
+                    f"{set(_FEEDBACK_VALUES['success_only'])}): check what writes that entry."
+                )
             raise ValueError(
                 f"OnlineESLoss(feedback={self.feedback!r}) expects J in {set(allowed)}, got "
-                f"{bad} in {self.tensor_keys.feedback!r}. Use feedback="
-                f"{'success_only' if self.feedback == 'failure_aware' else 'failure_aware'!r} "
-                "or fix the sampler's feedback setting."
+                f"{bad} in {self.tensor_keys.feedback!r}. {hint}"
             )
 
     # ------------------------------------------------------------------ forward
@@ -378,7 +403,10 @@ class OnlineESLoss(LossModule):
             )
 
         with self.actor_network_params.to_module(self.actor_network):
-            chunk = self.actor_network.regenerate(regen_td)
+            try:
+                chunk = self.actor_network.regenerate(regen_td)
+            except (KeyError, ValueError) as err:
+                raise self._renamed_error(err, obs_keys) from err
         if chunk.shape != executed.shape:
             raise ValueError(
                 f"OnlineESLoss: shape mismatch between the executed chunk {keys.executed_action!r} "
