@@ -6,7 +6,7 @@ import functools
 import pytest
 import torch
 from tensordict import TensorDict
-from torchrl.envs import Compose, ParallelEnv, SerialEnv, TransformedEnv
+from torchrl.envs import Compose, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.transforms import ActionScaling
 from torchrl.envs.utils import check_env_specs
 
@@ -166,20 +166,42 @@ def test_an_invalid_scheduled_sigma_leaves_the_schedule_where_it_was():
         LinearSigma(0.3, float("inf"), 10)
 
 
-def test_clone_is_independent():
+def test_clone_shares_the_state_and_deepcopy_does_not():
+    """TorchRL clones the transforms of a nested TransformedEnv: the clone must stay steered by the
+    original (σ schedule, on / off, noise stream, pair ids); ``copy.deepcopy`` is independent."""
+    import copy
+
     t = TrajectoryPerturbation(sigma_schedule=LinearSigma(0.3, 0.03, 10), seed=0)
-    first = t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32)
+    t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32)
     c = t.clone()
-    c.step_schedule()
-    assert int(t.update_idx) == 0 and float(t.sigma) == pytest.approx(0.3)  # the original did not move
-    assert int(c.update_idx) == 1 and float(c.sigma) < 0.3
-    c.sigma = 0.3
-    # both continue the same stream from the same state, each on its own generator
-    torch.testing.assert_close(
-        c.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32),
-        t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32),
-    )
-    assert c.generator is not t.generator and not torch.equal(first, t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32))
+    t.step_schedule()
+    assert int(c.update_idx) == 1 and float(c.sigma) == pytest.approx(float(t.sigma)) and float(c.sigma) < 0.3
+    with t.disabled():
+        assert not c.enabled
+    assert c.enabled and c.generator is t.generator
+    d = copy.deepcopy(t)
+    # the same state, then its own way
+    torch.testing.assert_close(d.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32),
+                               t.draw_noise(torch.Size([2, H, A]), 1, "cpu", torch.float32))
+    d.step_schedule()
+    d.set_enabled(False)
+    assert int(t.update_idx) == 1 and t.enabled and d.generator is not t.generator
+
+
+def test_the_handle_steers_the_env_after_torchrl_clones_it():
+    pert = TrajectoryPerturbation(sigma_schedule=LinearSigma(0.3, 0.03, 2), seed=0)
+    env = make_env(Compose(ActionScaling(loc=0.0, scale=1.0), pert), batch_size=(2,))
+    env = TransformedEnv(env, StepCounter())  # TorchRL flattens the nesting and clones the transforms
+    inner = next(t for t in env.transform if isinstance(t, TrajectoryPerturbation))
+    assert inner is not pert
+    pert.step_schedule()
+    pert.step_schedule()
+    assert float(inner.sigma) == pytest.approx(0.03)
+    policy = ToyChunkPolicy(A, H, A)
+    with pert.disabled():
+        rollout = env.rollout(2, policy, break_when_any_done=False)
+    assert (rollout["next", "action_noise"] == 0).all()
+    assert (env.rollout(2, policy, break_when_any_done=False)["next", "action_noise"] != 0).any()
 
 
 def test_mirrored_odd_batch_errors():

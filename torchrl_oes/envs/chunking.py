@@ -23,60 +23,81 @@ class ChunkedAction(MultiAction):
 
     Keyword Args:
         reward_aggregation: how the executed steps' rewards are combined (``"sum"`` default,
-            ``"mean"``, ``"last"``, ``"stack"``); see ``MultiAction``.
+            ``"mean"``, ``"last"``, ``"stack"``); see ``MultiAction``. ``stack_rewards=True`` /
+            ``False`` alone means ``"stack"`` / the last reward, as in ``MultiAction``; giving both
+            so that they disagree is refused.
         **kwargs: other ``MultiAction`` keyword arguments.
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
         >>> from torchrl_oes.envs import ManiSkillEnv, ChunkedAction
-        >>> env = TransformedEnv(ManiSkillEnv("PushCube-v1", sim_backend="cpu"), ChunkedAction(8))
+        >>> base = ManiSkillEnv("PushCube-v1", sim_backend="cpu", control_mode="pd_ee_delta_pos")
+        >>> env = TransformedEnv(base, ChunkedAction(8))
         >>> env.action_spec.shape
         torch.Size([1, 8, 4])
     """
 
-    def __init__(self, chunk_size: int, *, reward_aggregation: str = "sum", **kwargs) -> None:
+    def __init__(self, chunk_size: int, *, reward_aggregation: str | None = None, **kwargs) -> None:
         if isinstance(chunk_size, bool) or int(chunk_size) != chunk_size or chunk_size < 1:
             raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}.")
         if kwargs.get("dim", 1) != 1:
             raise ValueError("ChunkedAction stacks actions right after the batch dims (dim=1).")
+        stack = kwargs.get("stack_rewards")
+        if reward_aggregation is None and stack is None:
+            reward_aggregation = "sum"
+        elif reward_aggregation is not None and stack is not None and stack != (reward_aggregation == "stack"):
+            raise ValueError(
+                f"ChunkedAction: stack_rewards={stack!r} and reward_aggregation={reward_aggregation!r} "
+                "disagree; give one of them (reward_aggregation='stack' stacks the rewards)."
+            )
         super().__init__(reward_aggregation=reward_aggregation, **kwargs)
         self.chunk_size = int(chunk_size)
+        self._chunk_event_shapes: dict | None = None  # chunk key -> (H, *one action's event shape)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        parent = self.parent
-        chunk_keys = self.out_keys_inv or parent.action_keys
-        for key in chunk_keys:
+        if self._chunk_event_shapes is None:  # the specs were not built through this transform yet
+            self._event_shapes_from_parent()
+        for key, event in self._chunk_event_shapes.items():
             chunk = tensordict.get(key, None)
-            if chunk is not None and (
-                chunk.ndim <= tensordict.ndim or chunk.shape[tensordict.ndim] != self.chunk_size
-            ):
+            if chunk is not None and tuple(chunk.shape[tensordict.ndim :]) != event:
                 raise ValueError(
-                    f"ChunkedAction expects {key!r} of shape [*batch, {self.chunk_size}, "
-                    f"action_dim] (batch {tuple(tensordict.shape)}), got {tuple(chunk.shape)}."
+                    f"ChunkedAction expects {key!r} of shape [*batch, {self.chunk_size}, action_dim] "
+                    f"([*batch, {', '.join(map(str, event))}] here; batch "
+                    f"{tuple(tensordict.shape)}), got {tuple(chunk.shape)}."
                 )
         return super()._inv_call(tensordict)
 
+    def _event_shapes_from_parent(self) -> None:
+        parent = self.parent
+        spec = parent.full_action_spec
+        ndim = len(parent.batch_size)
+        self._chunk_event_shapes = self._event_shapes(spec, ndim)
+
+    def _keys(self, action_spec) -> list[tuple]:
+        action_keys = self.in_keys_inv or list(action_spec.keys(True, True))
+        return list(zip(action_keys, self.out_keys_inv or action_keys))
+
+    def _event_shapes(self, action_spec, ndim: int) -> dict:
+        return {
+            chunk_key: (self.chunk_size, *action_spec[action_key].shape[ndim:])
+            for action_key, chunk_key in self._keys(action_spec)
+        }
+
     def transform_input_spec(self, input_spec: TensorSpec) -> TensorSpec:
+        ndim = input_spec.ndim
+        base = input_spec["full_action_spec"] if "full_action_spec" in input_spec.keys() else None
+        fixed = {}
+        if base is not None:
+            self._chunk_event_shapes = self._event_shapes(base, ndim)
+            for action_key, chunk_key in self._keys(base):
+                # MultiAction makes the chunk dim dynamic (-1); the same spec at the fixed length,
+                # whatever its kind (Bounded, Categorical, OneHot, ...): one action's spec repeated H times
+                leaf = base[action_key]
+                shape = (*leaf.shape[:ndim], self.chunk_size, *leaf.shape[ndim:])
+                fixed[chunk_key] = leaf.unsqueeze(ndim).expand(shape).clone()
         input_spec = super().transform_input_spec(input_spec)
         action_spec = input_spec["full_action_spec"]
-        ndim = input_spec.ndim
-        for key in self.out_keys_inv or list(action_spec.keys(True, True)):
-            # MultiAction made this dim dynamic (-1): rebuild it at the fixed length
-            action_spec[key] = _fix_dim(action_spec[key], ndim, self.chunk_size)
+        for chunk_key, leaf in fixed.items():
+            action_spec[chunk_key] = leaf
         input_spec["full_action_spec"] = action_spec
         return input_spec
-
-
-def _fix_dim(spec: TensorSpec, dim: int, size: int) -> TensorSpec:
-    """A copy of ``spec`` whose (dynamic) dimension ``dim`` has length ``size``."""
-    shape = list(spec.shape)
-    shape[dim] = size
-    space = getattr(spec, "space", None)
-    low = getattr(space, "low", None)
-    if low is not None:
-        from torchrl.data.tensor_specs import Bounded
-
-        lo = space.low.select(dim, 0).unsqueeze(dim).expand(shape).clone()
-        hi = space.high.select(dim, 0).unsqueeze(dim).expand(shape).clone()
-        return Bounded(low=lo, high=hi, shape=shape, dtype=spec.dtype, device=spec.device)
-    return type(spec)(shape=shape, dtype=spec.dtype, device=spec.device)

@@ -179,7 +179,7 @@ class ManiSkillWrapper(_EnvWrapper):
         >>> env = ManiSkillWrapper(gym.make("PushCube-v1", sim_backend="cpu"), scenes=0)
         >>> td = env.rollout(3)
         >>> td["next", "success"].shape
-        torch.Size([3, 1, 1])
+        torch.Size([1, 3, 1])
     """
 
     git_url = "https://github.com/haosulab/ManiSkill"

@@ -18,7 +18,7 @@ _FEEDBACK_VALUES = {"failure_aware": (-1.0, 1.0), "success_only": (0.0, 1.0)}
 class OnlineESLoss(LossModule):
     r"""Online-ES loss for flow-matching (or any regenerable) chunk policies.
 
-    Implements step 4 of Online-ES (``docs/method.md``): for the trajectories ``i`` of a buffer
+    Implements the Online-ES update (the README's "Online-ES" section): for the trajectories ``i`` of a buffer
     ``Ω`` with feedback ``J_i`` and chunks ``k`` generated from ``(o_ik, z_ik)`` and executed as
     ``τ̂_ik``,
 

@@ -14,7 +14,7 @@ from torchrl.envs.transforms import Transform
 from torchrl.envs.transforms.utils import _get_reset
 from torchrl.envs.utils import ExplorationType, exploration_type
 
-__all__ = ["LinearSigma", "TrajectoryPerturbation"]
+__all__ = ["LinearSigma", "StepwiseSigma", "TrajectoryPerturbation"]
 
 
 def _next(key: NestedKey) -> tuple[str, ...]:
@@ -95,10 +95,20 @@ class StepwiseSigma:
         return f"{type(self).__name__}(values={self.values})"
 
 
+class _SharedControl:
+    """What a :class:`TrajectoryPerturbation` and its clones share besides their buffers: on / off,
+    the seed and the noise generator (plain attributes, which ``Transform.clone`` would copy)."""
+
+    __slots__ = ("enabled", "seed", "generator")
+
+    def __init__(self, enabled: bool, seed: int | None, generator: torch.Generator | None) -> None:
+        self.enabled, self.seed, self.generator = enabled, seed, generator
+
+
 class TrajectoryPerturbation(Transform):
     r"""Executes a Gaussian-perturbed action chunk ``τ̂ = τ + ε``, ``ε ~ N(0, σ² I)``, and records it.
 
-    Online-ES (see ``docs/method.md``) perturbs every chunk ``τ`` the policy generates and lets the
+    Online-ES (the README's "Online-ES" section) perturbs every chunk ``τ`` the policy generates and lets the
     robot execute ``τ̂``. This transform sits on the env side (outermost, i.e. last in the
     ``Compose``), in the policy's **normalized** action space::
 
@@ -263,7 +273,7 @@ class TrajectoryPerturbation(Transform):
         self.noise = noise
         self.noise_length_scale = float(noise_length_scale)
         self.mirrored = bool(mirrored)
-        self._enabled = bool(enabled)
+        self._control = _SharedControl(bool(enabled), seed, generator)
         self.action_key = action_key
         self.noise_key = unravel_key(noise_key)
         self.perturbed_key = unravel_key(perturbed_key)
@@ -283,8 +293,6 @@ class TrajectoryPerturbation(Transform):
         first = sigma if sigma is not None else sigma_schedule(0)
         self._set_sigma(first)
 
-        self.generator = generator
-        self._seed = seed
         self._projections: dict = {}
         self._kernels: dict = {}
         self._records = None
@@ -327,6 +335,35 @@ class TrajectoryPerturbation(Transform):
         return float(self.sigma)
 
     # ------------------------------------------------------------------ enable / seed
+    # on / off, the seed and the generator live in one object that clones share, as they share the
+    # buffers (sigma, update_idx, the pair counter): TorchRL clones the transforms of a nested
+    # TransformedEnv (and in insert_transform), and the handle the training loop keeps must go on
+    # steering the copy the env runs
+    @property
+    def _enabled(self) -> bool:
+        return self._control.enabled
+
+    @_enabled.setter
+    def _enabled(self, value: bool) -> None:
+        self._control.enabled = bool(value)
+
+    @property
+    def _seed(self) -> int | None:
+        return self._control.seed
+
+    @_seed.setter
+    def _seed(self, value: int | None) -> None:
+        self._control.seed = value
+
+    @property
+    def generator(self) -> torch.Generator | None:
+        """The noise generator (``None``: torch's global RNG, or not created yet after a seed)."""
+        return self._control.generator
+
+    @generator.setter
+    def generator(self, value: torch.Generator | None) -> None:
+        self._control.generator = value
+
     @property
     def enabled(self) -> bool:
         """Whether chunks are perturbed (``False``: ``ε = 0``, for evaluation)."""
@@ -594,17 +631,15 @@ class TrajectoryPerturbation(Transform):
         return tensordict_reset
 
     def clone(self) -> TrajectoryPerturbation:
-        """An independent copy: its own σ schedule, pair counter and noise stream.
+        """TorchRL's shallow copy: the clone shares this one's state (σ and its schedule index, the
+        pair counter, on / off, the seed and the noise stream), so ``step_schedule()`` /
+        ``disabled()`` on either steer both, and the clones' pair ids never collide.
 
-        TorchRL's :meth:`Transform.clone` copies shallowly, so a clone would share this one's
-        buffers (``step_schedule`` on either would move both) and generator. The copy starts from
-        the same state (the same next draws) and goes its own way.
+        TorchRL clones transforms when it flattens a nested ``TransformedEnv`` and in
+        ``insert_transform``, so the env may run a clone of the transform the training loop holds;
+        sharing keeps that handle in control. For an independent copy use ``copy.deepcopy``.
         """
         out = super().clone()
-        out._buffers = {k: None if v is None else v.clone() for k, v in self._buffers.items()}
-        if self.generator is not None:
-            out.generator = torch.Generator(device=self.generator.device)
-            out.generator.set_state(self.generator.get_state())
         out._records = None
         out._reset_key = None
         return out
