@@ -627,9 +627,62 @@ def test_empty_buffer():
     with pytest.raises(OmegaNotReady, match="empty"):
         rb.sample()
     rb.extend(chunks([(0, 1, True), (1, 1, True)]))
-    rb.empty()
+    with pytest.warns(UserWarning, match="emptied before any can_sample / sample saw its storage"):
+        rb.empty()  # the sampler never saw what was running: it says so
     with pytest.raises(OmegaNotReady, match="empty"):
         rb.sample()
+
+
+def test_an_episode_running_at_an_empty_is_not_returned_without_its_start():
+    """rb.empty() after each update is TorchRL's usual on-policy loop: an episode running then goes
+    on in the next batches, and what it adds is not a whole trajectory."""
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 2, True), (2, 3, None)]))
+    assert sorted(traj_summary(rb.sample())) == [0, 1]
+    sampler.update_policy_version()
+    rb.empty()
+    tail = chunks([(2, 2, True), (3, 2, True), (4, 1, True)])
+    tail["step"][:2] += 3
+    rb.extend(tail)
+    omega = traj_summary(rb.sample())
+    assert sorted(omega) == [3, 4]  # not trajectory 2's steps 3, 4
+    assert sampler.omega_status(rb.storage)["num_dropped_broken"] == 1
+    # a later episode under no suspicion is whole again
+    rb.extend(chunks([(5, 2, True), (6, 2, True)]))
+    assert sorted(traj_summary(rb.sample())) == [5, 6]
+
+
+def test_one_extend_larger_than_the_storage_warns():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler, size=4)
+    with pytest.warns(UserWarning, match="no can_sample / sample had seen"):
+        rb.extend(chunks([(0, 3, True), (1, 3, True)]))  # 6 chunks into 4 slots: it overwrote itself
+
+
+def test_storages_it_cannot_read_are_refused_by_name():
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = ReplayBuffer(sampler=sampler, batch_size=1)  # TorchRL's default: a ListStorage
+    rb.extend(chunks([(0, 2, True)]))
+    with pytest.raises(TypeError, match="TensorStorage.*got ListStorage.*LazyTensorStorage"):
+        rb.can_sample()
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = ReplayBuffer(storage=LazyTensorStorage(8, ndim=2), sampler=sampler, batch_size=1)
+    with pytest.raises(ValueError, match="1-D storage of chunks: build it with ndim=1"):
+        rb.extend(chunks([(0, 2, True), (1, 2, True)]).reshape(2, 2))
+
+
+def test_the_sampler_pickles_after_a_scan():
+    import copy
+    import pickle
+
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True)]))
+    assert rb.can_sample()
+    clone = pickle.loads(pickle.dumps(sampler))
+    assert clone.state_dict()["write_count"] == 2
+    copy.deepcopy(sampler)
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ from __future__ import annotations
 import itertools
 import math
 import warnings
+import weakref
 from collections import OrderedDict
 from collections.abc import Mapping
 from pathlib import Path
@@ -312,18 +313,22 @@ class SuccessRatioSampler(Sampler):
         self._live = torch.cat([self._live, torch.zeros(pad, dtype=torch.bool)])
 
     def extend(self, index: torch.Tensor) -> None:
-        if isinstance(index, tuple):
+        index_ndim = index.ndim if isinstance(index, torch.Tensor) else None
+        if isinstance(index, tuple) or (index_ndim is not None and index_ndim > 1):
+            # a storage with ndim > 1 (LazyTensorStorage(n, ndim=2)) hands its writes as index
+            # tuples or [N, ndim] tensors; each element must be one chunk
             raise ValueError(
-                "SuccessRatioSampler needs a 1-D storage of chunks; extend the buffer with "
-                "data.reshape(-1)."
+                "SuccessRatioSampler needs a 1-D storage of chunks: build it with ndim=1 (the "
+                "default, e.g. LazyTensorStorage(n)) and extend the buffer with data.reshape(-1)."
             )
         index = torch.as_tensor(index, dtype=torch.long).reshape(-1).cpu()
         if not index.numel():
             return
         self._grow(int(index.max()) + 1)
         n = index.numel()
-        if not self._warned_unscanned and bool(
-            (self._live[index] & (self._stamp[index] >= self._checked_write_count)).any()
+        if not self._warned_unscanned and (
+            bool((self._live[index] & (self._stamp[index] >= self._checked_write_count)).any())
+            or torch.unique(index).numel() < n  # one extend larger than the storage: it overwrote itself
         ):
             # chunks overwritten before any scan saw them: a trajectory that lost its first
             # chunks this way can't be told from a whole one
@@ -357,7 +362,12 @@ class SuccessRatioSampler(Sampler):
         else:
             data = storage.get(torch.arange(n))
             if not is_tensor_collection(data):
-                raise TypeError("SuccessRatioSampler needs tensordict data in the storage.")
+                raise TypeError(
+                    f"SuccessRatioSampler needs tensordict data in a TensorStorage (LazyTensorStorage "
+                    f"or LazyMemmapStorage), got {type(storage).__name__} holding "
+                    f"{type(data).__name__}: ReplayBuffer's default storage is a ListStorage; pass "
+                    "storage=LazyTensorStorage(n)."
+                )
             sl = slice(None)
         out = {}
         for key in keys:
@@ -394,9 +404,11 @@ class SuccessRatioSampler(Sampler):
         if storage.ndim != 1:
             raise ValueError(
                 "SuccessRatioSampler needs a 1-D storage of chunks, got "
-                f"storage.ndim={storage.ndim}. Extend the buffer with data.reshape(-1)."
+                f"storage.ndim={storage.ndim}: build it with ndim=1 (the default, e.g. "
+                "LazyTensorStorage(n)) and extend the buffer with data.reshape(-1)."
             )
         n = len(storage)
+        self._storage_ref = weakref.ref(storage)
         self._grow(n)
         if n and (self._stamp[:n] < 0).any():
             # slots written without the extend hook (e.g. a pre-filled storage): adopt them, in
@@ -682,6 +694,7 @@ class SuccessRatioSampler(Sampler):
         trajectory before the next scan).
         """
         n = len(storage)
+        self._storage_ref = weakref.ref(storage)
         if n == 0 or n > self._stamp.numel():
             return False
         stamp = self._stamp[:n]
@@ -861,7 +874,34 @@ class SuccessRatioSampler(Sampler):
     def ran_out(self, value) -> None:
         return
 
+    def _running_at_empty(self) -> set[int]:
+        """The trajectories still running when the buffer is emptied (``ReplayBuffer.empty`` calls
+        the sampler's ``_empty`` before the storage's, so the storage still holds them): what they
+        go on with after the empty lacks their first chunks, so it is dropped as broken."""
+        running = set(getattr(self, "_broken_ids", set()))
+        ref = getattr(self, "_storage_ref", None)
+        storage = None if ref is None else ref()
+        n = 0 if storage is None else len(storage)
+        if n == 0:
+            if storage is None and getattr(self, "_write_count", 0) > 0:
+                warnings.warn(
+                    "SuccessRatioSampler: the buffer was emptied before any can_sample / sample saw "
+                    "its storage, so the trajectories running then are not known; what they go on "
+                    "with may be returned without its first chunks. Call rb.can_sample() before "
+                    "rb.empty(), or empty only between episodes.",
+                    stacklevel=3,
+                )
+            return running
+        self._grow(n)
+        cols = self._read(storage, n)
+        traj = cols[self.traj_key]
+        live = (self._live[:n] | (self._stamp[:n] < 0)) & (traj >= 0)
+        ids = set(traj[live].tolist())
+        finished = set(traj[live & cols[self.done_key]].tolist())
+        return running | (ids - finished)
+
     def _empty(self) -> None:
+        carried = self._running_at_empty() if hasattr(self, "_stamp") else set()
         self._stamp = torch.zeros(0, dtype=torch.long)
         self._version = torch.zeros(0, dtype=torch.long)
         self._live = torch.zeros(0, dtype=torch.bool)
@@ -880,6 +920,13 @@ class SuccessRatioSampler(Sampler):
         self._pending = None
         self._last_counts = (0, 0, 0)
         self._checked_write_count = 0
+        self._broken_ids |= carried  # running at the empty: the rest of them is not whole
+        self._num_dropped_broken = len(carried)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state.pop("_storage_ref", None)  # a weak reference (not picklable); the next scan sets it
+        return state
 
     def state_dict(self) -> dict[str, Any]:
         first_ids = sorted(self._first_stamp)
