@@ -382,6 +382,32 @@ def test_in_flight_only_keeps_a_mirrored_pair_together_across_an_update(version_
     assert sampler.last_omega["num_in_flight"] == 1 and sampler.last_omega["num_left_over"] == 1
 
 
+@pytest.mark.parametrize("quick_check_first", [False, True])
+def test_a_pair_whose_finished_member_is_overwritten_is_not_returned_split(quick_check_first):
+    """Pair 0 = trajectories 0 (ε) and 1 (−ε). Trajectory 0 finishes first, then the storage
+    overwrites it whole while 1 still runs: 1 alone must not fill Ω as if it were a single."""
+    def rows(r):  # (tid, step, done, success, pair)
+        return TensorDict({"collector": {"traj_ids": torch.tensor([x[0] for x in r])},
+                           "step": torch.tensor([x[1] for x in r]),
+                           "mirror_pair_id": torch.tensor([x[4] for x in r])[:, None],
+                           "next": {"done": torch.tensor([x[2] for x in r])[:, None],
+                                    "success": torch.tensor([x[3] for x in r])[:, None]}}, [len(r)])
+
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, mirrored=True)
+    rb = ReplayBuffer(storage=LazyTensorStorage(5), sampler=sampler, batch_size=2)
+    rb.extend(rows([(0, 0, True, True, 0), (1, 0, False, False, 0)]))
+    if quick_check_first:  # only the quick check sees the pair whole (too few successes for a scan)
+        assert not rb.can_sample()
+    else:
+        sampler.omega_status(rb.storage)
+    rb.extend(rows([(2, 0, False, False, 1), (1, 1, False, False, 0)]))  # row 0 reset alone: pair 1
+    rb.extend(rows([(2, 1, True, True, 1), (1, 2, True, True, 0)]))  # overwrites trajectory 0 whole
+    assert not rb.can_sample()  # 2 (a single) and 1 (half of pair 0): not a whole Ω
+    assert sampler.omega_status(rb.storage)["num_successes"] == 1
+    rb.extend(rows([(3, 0, True, True, 2), (4, 0, True, True, 2)]))  # a whole pair
+    assert sorted(traj_summary(rb.sample())) == [3, 4]
+
+
 def test_mirrored_singletons_and_missing_key():
     sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=1.0, mirrored=True)
     rb = make_rb(sampler)
@@ -790,6 +816,24 @@ def test_a_storage_filled_outside_the_sampler_is_adopted_once():
     assert rb.can_sample()  # adopted at this policy version
     sampler.update_policy_version()
     assert not rb.can_sample()  # max_staleness=0: the next version drops them
+
+
+def test_a_prefilled_storage_that_wrapped_is_adopted_in_write_order():
+    """Writes that wrapped around a full storage before the sampler saw it: the newest come first,
+    and the oldest trajectory, which may have lost its first chunks to the wrap, is not returned."""
+    from torchrl.data import RandomSampler
+
+    storage = LazyTensorStorage(6)
+    filler = ReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=1)
+    filler.extend(chunks([(0, 2, True), (1, 2, True)]))  # slots 0-3
+    filler.extend(chunks([(2, 2, True), (3, 3, True)]))  # slots 4, 5, 0, 1, 2: trajectory 1 keeps step 1 only
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = ReplayBuffer(storage=storage, sampler=sampler, batch_size=1)
+    taken = [traj_summary(rb.sample()) for _ in range(2)]
+    assert [list(t) for t in taken] == [[3], [2]]  # the newest first
+    assert [t[k][0] for t, k in zip(taken, (3, 2))] == [[0, 1, 2], [0, 1]]
+    with pytest.raises(OmegaNotReady):
+        rb.sample()  # trajectory 1 ([1] only) is never returned
 
 
 def test_a_restored_sampler_knows_which_writes_were_already_scanned():

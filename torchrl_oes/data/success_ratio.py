@@ -410,11 +410,20 @@ class SuccessRatioSampler(Sampler):
         n = len(storage)
         self._storage_ref = weakref.ref(storage)
         self._grow(n)
+        wrapped_oldest = None
         if n and (self._stamp[:n] < 0).any():
             # slots written without the extend hook (e.g. a pre-filled storage): adopt them, in
-            # slot order, as writes of now (a negative stamp is "never written": they would be
+            # write order, as writes of now (a negative stamp is "never written": they would be
             # adopted again, used again and never go stale, at every later scan)
             fresh = torch.nonzero(self._stamp[:n] < 0).squeeze(-1)
+            cursor = getattr(storage, "_last_cursor_index", None)
+            if isinstance(cursor, int) and n == getattr(storage, "max_size", None) and cursor < n - 1:
+                # a full storage whose writes wrapped: the slots after the last write are the older,
+                # and the trajectory of the oldest may have lost its first chunks to the wrap
+                # (nothing tells): it is dropped as broken
+                fresh = fresh[torch.argsort((fresh - (cursor + 1)) % n)]
+                if bool((fresh == cursor + 1).any()):
+                    wrapped_oldest = cursor + 1
             self._stamp[fresh] = torch.arange(self._write_count, self._write_count + fresh.numel())
             self._write_count += fresh.numel()
             self._version[fresh] = self._policy_version
@@ -428,6 +437,11 @@ class SuccessRatioSampler(Sampler):
             self._last_counts = (0, 0, 0)
             return status
         cols = self._read(storage, n)
+        if wrapped_oldest is not None:
+            tid = int(cols[self.traj_key][wrapped_oldest])
+            if tid >= 0 and tid not in self._broken_ids:
+                self._broken_ids.add(tid)
+                self._num_dropped_broken += 1
         traj = cols[self.traj_key][live]
         # slots without a trajectory id (e.g. collector padding) are never used
         bad = traj < 0
@@ -485,6 +499,14 @@ class SuccessRatioSampler(Sampler):
             else set()
         )
         present = set(tids)
+        if self.mirrored:
+            # the members each stored pair has had: a finished member that the storage overwrote
+            # whole leaves its partner alone, and a pair is never split (pairs no longer stored
+            # are forgotten)
+            now: dict[int, set[int]] = {}
+            for j, tid in enumerate(tids):
+                now.setdefault(pair[j], set()).add(tid)
+            self._pair_members = {k: self._pair_members.get(k, set()) | v for k, v in now.items()}
         for tid in list(self._first_stamp):
             if tid not in present and tid not in self._seen_complete and tid not in self._broken_ids:
                 # a running trajectory whose every stored chunk was overwritten: what it goes on
@@ -545,6 +567,10 @@ class SuccessRatioSampler(Sampler):
                 "versions": (min_version[j], end_version[j]),
             }
             groups.setdefault(pair[j] if self.mirrored else tid, []).append(traj_info)
+        if self.mirrored:
+            for key, g in groups.items():
+                if key not in incomplete_pairs and len(g) < len(self._pair_members.get(key, ())):
+                    self._broken_pairs.add(key)  # a member is gone (overwritten): its partner goes too
         if self.mirrored and self._broken_pairs:
             # the finished partners of broken members: dropped (a pair is never split)
             for key in [k for k in groups if k in self._broken_pairs]:
@@ -714,6 +740,10 @@ class SuccessRatioSampler(Sampler):
             0, inverse, stamp[idx], reduce="amin"
         )
         first_of = dict(zip(uniq.tolist(), first.tolist()))
+        if self.mirrored:  # as the scan does: which trajectories each stored pair has had
+            combos = torch.unique(torch.stack([cols[self.pair_key][idx], traj[idx]]), dim=1)
+            for pid, tid in combos.t().tolist():
+                self._pair_members.setdefault(pid, set()).add(tid)
         for tid, f in first_of.items():
             if tid not in self._broken_ids:
                 self._first_stamp.setdefault(tid, f)
@@ -910,6 +940,7 @@ class SuccessRatioSampler(Sampler):
         self._seen_complete: set[int] = set()
         self._broken_ids: set[int] = set()  # dropped as broken and still running
         self._broken_pairs: set[int] = set()  # mirrored pairs with a broken member (partner waits)
+        self._pair_members: dict[int, set[int]] = {}  # mirrored: the trajectories seen under each stored pair id
         self._discard_before: int | None = None  # discard_stored with version_key: write count
         self._warned_unscanned = False
         self._episodes_since_fill = 0
@@ -954,6 +985,12 @@ class SuccessRatioSampler(Sampler):
             seen_complete=torch.as_tensor(sorted(self._seen_complete), dtype=torch.long),
             broken_ids=torch.as_tensor(sorted(self._broken_ids), dtype=torch.long),
             broken_pairs=torch.as_tensor(sorted(self._broken_pairs), dtype=torch.long),
+            pair_member_pairs=torch.as_tensor(
+                [k for k in sorted(self._pair_members) for _ in sorted(self._pair_members[k])], dtype=torch.long
+            ),
+            pair_member_ids=torch.as_tensor(
+                [t for k in sorted(self._pair_members) for t in sorted(self._pair_members[k])], dtype=torch.long
+            ),
             # discard_stored with version_key: the write count before which trajectories are dropped
             **({} if self._discard_before is None else {"discard_before": self._discard_before}),
         )
@@ -994,6 +1031,11 @@ class SuccessRatioSampler(Sampler):
         self._broken_ids = set() if broken is None else set(torch.as_tensor(broken).tolist())
         pairs = state_dict.get("broken_pairs")
         self._broken_pairs = set() if pairs is None else set(torch.as_tensor(pairs).tolist())
+        self._pair_members = {}
+        if state_dict.get("pair_member_pairs") is not None:  # absent in older state dicts
+            for k, t in zip(torch.as_tensor(state_dict["pair_member_pairs"]).tolist(),
+                            torch.as_tensor(state_dict["pair_member_ids"]).tolist()):
+                self._pair_members.setdefault(k, set()).add(t)
         before = state_dict.get("discard_before")
         self._discard_before = None if before is None else int(_plain(before))
         self._last_omega, self._last_counts = None, (0, 0, 0)  # logging: as of the next scan

@@ -17,6 +17,7 @@ from __future__ import annotations
 import difflib
 import functools
 import importlib.util
+import operator
 import platform
 import warnings
 from collections.abc import Mapping
@@ -89,6 +90,100 @@ def _check_env_id(env_id: str) -> None:
         )
 
 
+def _env_attr(env: Any, name: str) -> Any:
+    """``name`` from the outermost layer of ``env`` that sets it: a ManiSkill wrapper such as
+    ``FlattenActionSpaceWrapper`` replaces ``single_action_space`` on itself, not on
+    ``env.unwrapped``, and gymnasium's wrappers forward attributes through ``get_wrapper_attr``
+    only (a stand-in without it is read directly)."""
+    get = getattr(env, "get_wrapper_attr", None)
+    return get(name) if callable(get) else getattr(env, name)
+
+
+def _check_wrappers(env: Any) -> None:
+    """Refuse ManiSkill's wrappers whose outputs TorchRL cannot step, wherever they sit in ``env``."""
+    import gymnasium as gym
+
+    layer = env
+    while True:
+        name = type(layer).__name__
+        if name == "ManiSkillVectorEnv":
+            raise TypeError(
+                "ManiSkillWrapper expects the env returned by gymnasium.make, not a "
+                "ManiSkillVectorEnv: TorchRL drives (partial) resets itself and the vector env's "
+                "auto-reset would reset episodes twice. Pass vec_env._env instead."
+            )
+        if name == "CPUGymWrapper":
+            raise TypeError(
+                "ManiSkillWrapper expects the env returned by gymnasium.make, not one wrapped in "
+                "ManiSkill's CPUGymWrapper: it turns the simulator's batched torch tensors into "
+                "unbatched numpy arrays, which the TorchRL env cannot step. Pass the plain "
+                "gym.make env (the CPUGymWrapper's .env) instead."
+            )
+        if not isinstance(layer, gym.Wrapper):
+            return
+        layer = layer.env
+
+
+def _check_num_envs(num_envs: Any) -> int:
+    try:
+        if isinstance(num_envs, bool):
+            raise TypeError
+        num_envs = operator.index(num_envs)
+    except TypeError:
+        raise TypeError(f"num_envs must be an int >= 1, got {num_envs!r}.") from None
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+    return num_envs
+
+
+def _gym_make_kwargs(
+    gym_kwargs: Mapping | None,
+    *,
+    num_envs: int,
+    sim_backend: str,
+    obs_mode: str | None = None,
+    control_mode: str | None = None,
+    reward_mode: str | None = None,
+    max_episode_steps: int | None = None,
+    render_mode: str | None = None,
+    from_pixels: bool = False,
+    pixels_only: bool = False,
+) -> dict:
+    """The keyword arguments of ManiSkillEnv's ``gymnasium.make`` call: ``gym_kwargs`` plus what
+    ManiSkillEnv sets itself (``sim_backend`` resolved). A ``gym_kwargs`` entry that would be
+    overridden with another value is refused."""
+    if obs_mode is None:
+        obs_mode = "state"
+        if from_pixels:
+            obs_mode = "rgb" if pixels_only else "state+rgb"
+    own: dict[str, Any] = dict(num_envs=num_envs, obs_mode=obs_mode, sim_backend=sim_backend)
+    for key, value in (
+        ("control_mode", control_mode),
+        ("reward_mode", reward_mode),
+        ("max_episode_steps", max_episode_steps),
+        ("render_mode", render_mode),
+    ):
+        if value is not None:
+            own[key] = value
+    make_kwargs = dict(gym_kwargs or {})
+    for key, value in own.items():
+        if key not in make_kwargs:
+            continue
+        given = make_kwargs[key]
+        same = (
+            _BACKEND_ALIASES.get(given, given) == value if key == "sim_backend" and isinstance(given, str)
+            else isinstance(given, bool) == isinstance(value, bool) and given == value
+        )
+        if not same:
+            raise ValueError(
+                f"gym_kwargs sets {key}={given!r}, which ManiSkillEnv passes to gymnasium.make itself "
+                f"({key}={value!r} here): pass {key}={given!r} as a keyword argument instead of in "
+                "gym_kwargs."
+            )
+    make_kwargs.update(own)
+    return make_kwargs
+
+
 def _flat_bool(value: Any, n: int, device: torch.device) -> torch.Tensor:
     return torch.as_tensor(value, device=device).to(torch.bool).reshape(n, 1)
 
@@ -110,13 +205,16 @@ class ManiSkillWrapper(_EnvWrapper):
 
     Args:
         env: the ManiSkill env (``gym.make("PickCube-v1", ...)``, optionally wrapped by
-            ManiSkill's own gymnasium wrappers such as its time limit). Not a
-            ``ManiSkillVectorEnv``: its auto-reset would fight TorchRL's resets.
+            ManiSkill's own gymnasium wrappers such as its time limit; the action and observation
+            spaces are read from the outermost wrapper). Not a ``ManiSkillVectorEnv`` (its
+            auto-reset would fight TorchRL's resets) nor a ``CPUGymWrapper`` (numpy outputs). A
+            multi-agent task (a Dict action space) is refused: wrap it in ManiSkill's
+            ``FlattenActionSpaceWrapper`` first.
 
     Keyword Args:
-        device: must match the simulator's device (``cuda:N`` for ``physx_cuda``, ``cpu`` for the
-            CPU sim); a mismatch raises instead of copying tensors in the hot path. Defaults to the
-            env's device.
+        device: must match the simulator's device (``cuda`` / ``cuda:N`` for ``physx_cuda``,
+            ``cpu`` / ``cpu:0`` for the CPU sim); a mismatch raises instead of copying tensors in the
+            hot path. Defaults to the env's device.
         batch_size: must be ``[num_envs]``; defaults to it.
         scenes (SceneConfig, dict, str or int): which scene each reset starts from (see
             :class:`~torchrl_oes.envs.SceneConfig`): ``"random"`` (default, a fresh scene drawn from
@@ -221,27 +319,28 @@ class ManiSkillWrapper(_EnvWrapper):
     ) -> None:
         if env is None:
             raise TypeError("ManiSkillWrapper requires a ManiSkill env built with gymnasium.make.")
-        if type(env).__name__ == "ManiSkillVectorEnv":
-            raise TypeError(
-                "ManiSkillWrapper expects the env returned by gymnasium.make, not a "
-                "ManiSkillVectorEnv: TorchRL drives (partial) resets itself and the vector env's "
-                "auto-reset would reset episodes twice. Pass vec_env._env instead."
-            )
+        import gymnasium as gym
+
+        _check_wrappers(env)
         unwrapped = env.unwrapped
+        action_space = _env_attr(env, "single_action_space")
+        if isinstance(action_space, gym.spaces.Dict):  # a multi-agent task
+            task = getattr(getattr(unwrapped, "spec", None), "id", None) or type(unwrapped).__name__
+            raise ValueError(
+                f"{task} has a Dict action space (one action per agent: {list(action_space.spaces)}), "
+                "which ManiSkillWrapper does not map: TorchRL steps one action entry. Flatten it with "
+                "ManiSkill's mani_skill.utils.wrappers.FlattenActionSpaceWrapper: "
+                "ManiSkillWrapper(FlattenActionSpaceWrapper(gym.make(...)))."
+            )
         env_device = torch.device(unwrapped.device)
         if env_device.type == "cuda" and env_device.index is None:
             env_device = torch.device("cuda", torch.cuda.current_device())
-        if device is None:
-            device = env_device
-        else:
-            device = torch.device(device)
-            if device.type == "cuda" and device.index is None:
-                device = torch.device("cuda", torch.cuda.current_device())
-            if device != env_device:
-                raise ValueError(
-                    f"device={device} does not match the ManiSkill simulator's device {env_device}. "
-                    "Build the env with sim_backend='physx_cuda' for a CUDA device or omit device."
-                )
+        if device is not None and _device_key(device) != _device_key(env_device):
+            raise ValueError(
+                f"device={torch.device(device)} does not match the ManiSkill simulator's device "
+                f"{env_device}. Build the env with sim_backend='physx_cuda' for a CUDA device or omit device."
+            )
+        device = env_device  # cpu / cpu:0, cuda / the current cuda:N name one device
         num_envs = int(unwrapped.num_envs)
         if batch_size is None:
             batch_size = torch.Size([num_envs])
@@ -340,9 +439,9 @@ class ManiSkillWrapper(_EnvWrapper):
         return 1 if self._squeeze else self.batch_size[0]
 
     def _make_specs(self, env: Any) -> None:
-        base = env.unwrapped
+        base = env.unwrapped  # the sim (obs_mode, info); the spaces come from the outermost wrapper
         n = self.batch_size
-        obs_space = base.single_observation_space
+        obs_space = _env_attr(env, "single_observation_space")
         if self._from_pixels:
             obs_spec = self._pixel_specs(obs_space, n, base)
             self._dict_obs = False
@@ -370,7 +469,7 @@ class ManiSkillWrapper(_EnvWrapper):
         obs_spec["scene_id"] = Unbounded(shape=(*n, 1), dtype=torch.long, device=self.device)
         obs_spec["scene_seed"] = Unbounded(shape=(*n, 1), dtype=torch.long, device=self.device)
         self.observation_spec = obs_spec
-        action_spec = _space_to_spec(base.single_action_space, n, self.device)
+        action_spec = _space_to_spec(_env_attr(env, "single_action_space"), n, self.device)
         self.action_spec = action_spec
         self._action_shape = tuple(action_spec.shape)
         self.reward_spec = Unbounded(shape=(*n, 1), dtype=torch.float32, device=self.device)
@@ -673,7 +772,8 @@ class ManiSkillEnv(ManiSkillWrapper):
         max_episode_steps: the time limit; defaults to the task's (50 for PickCube-v1 — shorter
             than many motion-planning demos).
         render_mode: ManiSkill render mode (e.g. ``"rgb_array"``).
-        gym_kwargs: extra keyword arguments for ``gymnasium.make``.
+        gym_kwargs: extra keyword arguments for ``gymnasium.make``; not the ones set by the
+            arguments above (``obs_mode``, ``num_envs``, ``sim_backend``, ...) unless equal.
         **kwargs: :class:`ManiSkillWrapper` options (``scenes``, ``scene_reset``,
             ``ignore_terminations``, ``device``, ...).
 
@@ -714,20 +814,18 @@ class ManiSkillEnv(ManiSkillWrapper):
                 "workers (TorchRL ParallelEnv / SerialEnv), or use sim_backend='physx_cuda' "
                 "on a GPU."
             )
-        if obs_mode is None:
-            obs_mode = "state"
-            if kwargs.get("from_pixels", False):
-                obs_mode = "rgb" if kwargs.get("pixels_only", False) else "state+rgb"
-        make_kwargs = dict(gym_kwargs or {})
-        make_kwargs.update(num_envs=num_envs, obs_mode=obs_mode, sim_backend=sim_backend)
-        for key, value in (
-            ("control_mode", control_mode),
-            ("reward_mode", reward_mode),
-            ("max_episode_steps", max_episode_steps),
-            ("render_mode", render_mode),
-        ):
-            if value is not None:
-                make_kwargs[key] = value
+        make_kwargs = _gym_make_kwargs(
+            gym_kwargs,
+            num_envs=num_envs,
+            sim_backend=sim_backend,
+            obs_mode=obs_mode,
+            control_mode=control_mode,
+            reward_mode=reward_mode,
+            max_episode_steps=max_episode_steps,
+            render_mode=render_mode,
+            from_pixels=kwargs.get("from_pixels", False),
+            pixels_only=kwargs.get("pixels_only", False),
+        )
         self._env_id = env_id
         env = gym.make(env_id, **make_kwargs)
         super().__init__(env=env, **kwargs)
@@ -855,6 +953,9 @@ def make_maniskill_env(
 
     from torchrl_oes.envs.chunking import ChunkedAction
 
+    if not _has_maniskill:
+        raise ImportError("mani_skill is not installed: pip install mani-skill")
+    num_envs = _check_num_envs(num_envs)
     placed = sorted(k for k in ("worker_index", "num_workers") if k in kwargs)
     if placed:
         raise TypeError(
@@ -865,6 +966,16 @@ def make_maniskill_env(
         env = ManiSkillEnv(env_id, num_envs=num_envs, sim_backend=backend, **kwargs)
     else:
         _check_env_id(env_id)
+        # what each worker's ManiSkillEnv checks, here once (the workers start lazily)
+        _gym_make_kwargs(
+            kwargs.get("gym_kwargs"),
+            num_envs=1,
+            sim_backend=backend,
+            **{k: kwargs.get(k) for k in ("obs_mode", "control_mode", "reward_mode",
+                                          "max_episode_steps", "render_mode")},
+            from_pixels=kwargs.get("from_pixels", False),
+            pixels_only=kwargs.get("pixels_only", False),
+        )
         fns = [
             functools.partial(_make_worker, env_id, i, num_envs, dict(kwargs, sim_backend=backend))
             for i in range(num_envs)
