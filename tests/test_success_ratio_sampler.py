@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import random
+import warnings
 
 import pytest
 import torch
@@ -406,6 +407,80 @@ def test_a_pair_whose_finished_member_is_overwritten_is_not_returned_split(quick
     assert sampler.omega_status(rb.storage)["num_successes"] == 1
     rb.extend(rows([(3, 0, True, True, 2), (4, 0, True, True, 2)]))  # a whole pair
     assert sorted(traj_summary(rb.sample())) == [3, 4]
+
+
+def test_mirrored_streams_give_whole_trajectories_and_whole_pairs():
+    """Random mirrored collector streams (4 env rows in 2 pairs, a row that ends alone starts its
+    own pair id), small circular storages that overwrite: the quick check answers as the full scan,
+    and every Ω holds whole trajectories and whole pairs, none returned twice."""
+    def rows(r):  # (tid, step, done, success, pair)
+        return TensorDict({"collector": {"traj_ids": torch.tensor([x[0] for x in r])},
+                           "step": torch.tensor([x[1] for x in r]),
+                           "mirror_pair_id": torch.tensor([x[4] for x in r])[:, None],
+                           "next": {"done": torch.tensor([x[2] for x in r])[:, None],
+                                    "success": torch.tensor([x[3] for x in r])[:, None]}}, [len(r)])
+
+    omegas = 0
+    for seed in range(24):
+        rng = random.Random(seed)
+        n = rng.choice([2, 4])
+        kwargs = dict(num_trajectories=n, success_fraction=rng.choice([0.8, 1.0]) if n == 4 else 1.0,
+                      mirrored=True, max_staleness=rng.choice([0, 1]), in_flight_only=rng.choice([False, True]))
+        quick, full = SuccessRatioSampler(**kwargs), SuccessRatioSampler(**kwargs)
+        full._cannot_fill_yet = lambda storage: False
+        size = rng.choice([8, 12, 20, 200])
+        rb_q, rb_f = make_rb(quick, size=size), make_rb(full, size=size)
+        length, outcome, members, used = {}, {}, {}, set()
+        cur, pair_of, next_tid, next_pair = [None] * 4, [0, 0, 1, 1], 0, 2
+        p_success = rng.random()
+
+        def start(e):
+            nonlocal next_tid
+            length[next_tid], outcome[next_tid] = rng.randint(1, 4), rng.random() < p_success
+            cur[e], next_tid = [next_tid, 0], next_tid + 1
+            members.setdefault(pair_of[e], set()).add(cur[e][0])
+
+        for e in range(4):
+            start(e)
+        for _ in range(120):
+            batch = []
+            for e in range(4):
+                tid, t = cur[e]
+                last = t == length[tid] - 1
+                batch.append((tid, t, last, last and outcome[tid], pair_of[e]))
+                cur[e][1] += 1
+            ended = [e for e in range(4) if cur[e][1] == length[cur[e][0]]]
+            for e in (0, 2):  # a pair restarts together only if both rows ended at once
+                if e in ended and e + 1 in ended:
+                    pair_of[e] = pair_of[e + 1] = next_pair
+                    next_pair += 1
+                else:
+                    for r in (e, e + 1):
+                        if r in ended:
+                            pair_of[r], next_pair = next_pair, next_pair + 1
+            for e in ended:
+                start(e)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # unscanned overwrites of the small storages
+                rb_q.extend(rows(batch))
+                rb_f.extend(rows(batch))
+            answer = rb_q.can_sample()
+            assert answer == rb_f.can_sample()
+            if not answer:
+                continue
+            a, b = rb_q.sample(), rb_f.sample()
+            assert a["collector", "traj_ids"].tolist() == b["collector", "traj_ids"].tolist()
+            summary = traj_summary(a)
+            assert len(summary) == n and not used & set(summary)
+            used |= set(summary)
+            for tid, (steps, _) in summary.items():
+                assert steps == list(range(length[tid])), (seed, tid, steps)
+            pairs = {int(p) for p in a["mirror_pair_id"].flatten()}
+            assert set(summary) == set().union(*(members[p] for p in pairs)), (seed, summary, pairs)
+            omegas += 1
+            quick.update_policy_version()
+            full.update_policy_version()
+    assert omegas > 50  # the streams do fill Ω
 
 
 def test_mirrored_singletons_and_missing_key():
