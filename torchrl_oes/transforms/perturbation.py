@@ -135,10 +135,12 @@ class TrajectoryPerturbation(Transform):
 
     The three keys are declared as observations (``Unbounded``, the chunk's shape), so
     ``check_env_specs`` passes and the root copies are zero right after a reset (like
-    :class:`~torchrl.envs.transforms.LastAction`). :class:`~torchrl_oes.objectives.OnlineESLoss`
-    reads ``("next", executed_key)``: the feedback ``J`` was earned by the executed motion, so
-    ``τ̂ - τ`` must be the perturbation that was actually evaluated (clipping / refit included);
-    regressing onto the unclipped ``τ + ε`` would pull the policy toward chunks that never ran.
+    :class:`~torchrl.envs.transforms.LastAction`). Which one the loss regresses onto is a choice,
+    and both are kept for it: :class:`~torchrl_oes.objectives.OnlineESLoss` reads
+    ``("next", executed_key)`` by default (the feedback ``J`` was earned by the executed motion,
+    clipping / refit included), while the recipe's default ``oes.target=perturbed`` points it at
+    ``("next", perturbed_key)``, so that ``τ̂ - τ = ε`` exactly (the ES estimator): the executed chunk
+    adds a pull back inside the bounds that does not depend on the outcome (``docs/design.md``).
 
     Args:
         sigma (float, optional): constant noise std in normalized action units. Exactly one of
