@@ -773,6 +773,18 @@ def test_storages_it_cannot_read_are_refused_by_name():
         rb.extend(chunks([(0, 2, True), (1, 2, True)]).reshape(2, 2))
 
 
+def test_iterating_the_buffer_yields_the_omegas_that_fill_then_stops():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(i, 2, True) for i in range(5)] + [(5, 3, None)]))
+    assert rb.can_sample()
+    omegas = [sorted(traj_summary(o)) for o in rb]
+    assert omegas == [[3, 4], [1, 2]]  # newest first; trajectory 0 alone cannot fill one
+    assert list(rb) == []
+    rb.extend(chunks([(6, 1, True)]))
+    assert [sorted(traj_summary(o)) for o in rb] == [[0, 6]]
+
+
 def test_the_sampler_pickles_after_a_scan():
     import copy
     import pickle

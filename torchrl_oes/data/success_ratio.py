@@ -898,7 +898,15 @@ class SuccessRatioSampler(Sampler):
 
     @property
     def ran_out(self) -> bool:
-        return False
+        """Whether Ω cannot be filled now from the storage the sampler last read (TorchRL's
+        iteration protocol): ``for omega in rb`` yields Ω's while they can be filled, then stops.
+        ``False`` before any ``can_sample`` / ``sample`` has seen the storage (the first ``sample``
+        then says why it cannot fill, if it cannot)."""
+        ref = getattr(self, "_storage_ref", None)
+        storage = None if ref is None else ref()
+        if storage is None:
+            return False
+        return not self.can_sample(storage)
 
     @ran_out.setter
     def ran_out(self, value) -> None:
