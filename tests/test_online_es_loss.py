@@ -314,6 +314,12 @@ def test_nan_and_bad_feedback():
     bad["feedback"][0] = -bad["feedback"][0]
     with pytest.raises(ValueError, match="same trajectory"):
         OnlineESLoss(policy)(bad)
+    bad = td.clone()
+    bad["trajectory_weight"] = torch.ones(12)
+    OnlineESLoss(policy)(bad)  # one weight per trajectory: fine
+    bad["trajectory_weight"][0] = 2.0
+    with pytest.raises(ValueError, match="weights 'trajectory_weight' differ between chunks of the same trajectory"):
+        OnlineESLoss(policy)(bad)
 
 
 def test_a_per_step_mask_is_refused_by_name():

@@ -438,6 +438,17 @@ class OnlineESLoss(LossModule):
             traj_ids = self._per_chunk(traj_ids, batch_shape, keys.traj_ids)
             uniq, inverse = torch.unique(traj_ids[valid_or_all], return_inverse=True)
             trajectories = (uniq.numel(), inverse)
+            if weight is not None:  # one weight per trajectory, as J: checked the same way
+                w_valid = weight[valid_or_all]
+                first = torch.full((uniq.numel(),), w_valid.numel(), dtype=torch.long, device=w_valid.device)
+                first = first.scatter_reduce(
+                    0, inverse, torch.arange(w_valid.numel(), device=w_valid.device), reduce="amin"
+                )
+                if not torch.equal(w_valid[first][inverse], w_valid):
+                    raise ValueError(
+                        f"OnlineESLoss: the weights {keys.weight!r} differ between chunks of the same "
+                        f"trajectory ({keys.traj_ids!r}); they are one value per trajectory."
+                    )
 
         if self.baseline == "mean":
             b = self._trajectory_mean(feedback, valid_or_all, weight, trajectories)
