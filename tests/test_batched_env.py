@@ -182,7 +182,7 @@ def test_unseeded_workers_draw_different_random_scenes():
     env.close()
 
 
-def test_a_task_without_success_gets_one_clear_error():
+def test_a_task_without_success_runs_without_it_and_refuses_ignore_terminations():
     import pytest
 
     class NoSuccess(FakeManiSkillEnv):
@@ -191,8 +191,21 @@ def test_a_task_without_success_gets_one_clear_error():
             del info["success"]
             return info
 
-    with pytest.raises(ValueError, match="no 'success' entry.*'elapsed_steps', 'fail'"):
-        ManiSkillWrapper(NoSuccess(2), scenes=3)
+        def step(self, action):  # the stand-in's step reads its own success for the reward
+            self.get_info = super().get_info
+            try:
+                out = super().step(action)
+            finally:
+                del self.get_info
+            del out[-1]["success"]
+            return out
+
+    env = ManiSkillWrapper(NoSuccess(2, max_episode_steps=3), scenes=3)
+    check_env_specs(env)
+    rollout = env.rollout(5, break_when_any_done=False)  # partial resets included
+    assert "success" not in rollout["next"].keys() and rollout["next", "done"].any()
+    with pytest.raises(ValueError, match="no 'success' entry.*'elapsed_steps', 'fail'.*ignore_terminations=False"):
+        ManiSkillWrapper(NoSuccess(2), scenes=3, ignore_terminations=True)
 
 
 def test_rows_outside_the_step_mask_keep_their_last_output_across_resets():

@@ -134,3 +134,15 @@ def test_make_maniskill_env_without_mani_skill(monkeypatch, num_envs):
     monkeypatch.setattr(ms, "_registered_envs", missing)
     with pytest.raises(ImportError, match=r"mani_skill is not installed: pip install mani-skill"):
         make_maniskill_env("PushCube-v1", num_envs=num_envs, parallel=False, **CPU)
+
+
+def test_a_task_without_success_runs_without_the_entry():
+    """ManiSkill's DM-control ports (e.g. MS-CartpoleBalance-v1) define no ``success``: the env
+    runs without that entry; ignore_terminations, which reports success_once from it, is refused."""
+    env = ManiSkillEnv("MS-CartpoleBalance-v1", scenes=0, **CPU)
+    check_env_specs(env)
+    rollout = env.rollout(3)
+    assert "success" not in rollout["next"].keys() and "fail" in rollout["next"].keys()
+    env.close()
+    with pytest.raises(ValueError, match=r"no 'success' entry.*ignore_terminations=False"):
+        ManiSkillEnv("MS-CartpoleBalance-v1", ignore_terminations=True, **CPU)

@@ -260,7 +260,7 @@ class ManiSkillWrapper(_EnvWrapper):
         allow_done_after_reset: passed to :class:`~torchrl.envs.EnvBase`.
 
     Output entries (besides the observation): ``"reward"``, ``"done"``, ``"terminated"``,
-    ``"truncated"``, ``"success"``, ``"fail"`` (when the task defines it), ``"scene_id"``,
+    ``"truncated"``, ``"success"`` and ``"fail"`` (when the task defines them), ``"scene_id"``,
     ``"scene_seed"``, and with ``ignore_terminations`` ``"success_once"`` / ``"success_at_end"``.
     State observations go to ``"observation"``; dict observations (``rgb``, ``depth``,
     ``state_dict``, ...) keep ManiSkill's nesting (e.g. ``("sensor_data", "base_camera", "rgb")``)
@@ -453,14 +453,16 @@ class ManiSkillWrapper(_EnvWrapper):
         bool_spec = Categorical(n=2, shape=(*n, 1), dtype=torch.bool, device=self.device)
         self._row_batch = torch.Size([self._num_rows])
         info = base.get_info()
-        if "success" not in info:
+        self._has_success = "success" in info
+        if not self._has_success and self._ignore_terminations:
             raise ValueError(
                 f"{base.spec.id if base.spec else type(base).__name__}: the task's info has no "
-                f"'success' entry (it has {sorted(info)}); ManiSkillWrapper reports success every "
-                "step and needs a task whose evaluate() defines it."
+                f"'success' entry (it has {sorted(info)}), and ignore_terminations=True reports "
+                "success_once / success_at_end from it: build it with ignore_terminations=False."
             )
         self._has_fail = "fail" in info
-        obs_spec["success"] = bool_spec.clone()
+        if self._has_success:  # tasks without it (e.g. the DM-control ports) report no "success"
+            obs_spec["success"] = bool_spec.clone()
         if self._has_fail:
             obs_spec["fail"] = bool_spec.clone()
         if self._ignore_terminations:
@@ -631,12 +633,13 @@ class ManiSkillWrapper(_EnvWrapper):
     def _make_output(self, obs: Any, info: Mapping, **entries: torch.Tensor) -> TensorDictBase:
         """One step's (or reset's) output; ``entries`` are extra ``[rows, 1]`` columns."""
         n = self._num_rows
-        success = _flat_bool(info["success"], n, self.device)
         if self._from_pixels:
             source = self._pixel_obs(obs)
         else:
             source = {} if self._dict_obs else {"observation": obs}
-        source["success"] = success
+        if self._has_success:
+            success = _flat_bool(info["success"], n, self.device)
+            source["success"] = success
         if self._has_fail:
             source["fail"] = _flat_bool(info["fail"], n, self.device)
         if self._ignore_terminations:
@@ -686,7 +689,6 @@ class ManiSkillWrapper(_EnvWrapper):
             action = torch.where(active.unsqueeze(-1), action, torch.zeros_like(action))
         obs, reward, terminated, truncated, info = self._env.step(action)
         n = self._num_rows
-        success = _flat_bool(info["success"], n, self.device)
         truncated = _flat_bool(truncated, n, self.device)
         if self._ignore_terminations:
             terminated = torch.zeros_like(truncated)
@@ -697,9 +699,11 @@ class ManiSkillWrapper(_EnvWrapper):
             obs, info, reward=reward, terminated=terminated, truncated=truncated,
             done=terminated | truncated,
         )
-        if active is not None:
-            success = success & active.unsqueeze(-1)  # a row outside the mask is not in an episode
-        self._success_once = self._success_once | success
+        if self._has_success:
+            success = _flat_bool(info["success"], n, self.device)
+            if active is not None:
+                success = success & active.unsqueeze(-1)  # a row outside the mask is not in an episode
+            self._success_once = self._success_once | success
         if active is not None and self._last_next is not None and not active.all():
             td = _masked_merge(td, self._last_next, active)
         self._last_next = td
