@@ -47,3 +47,15 @@ def test_stack_rewards_is_honoured_and_a_conflict_refused():
     assert ChunkedAction(4, reward_aggregation="stack", stack_rewards=True).stack_rewards
     with pytest.raises(ValueError, match="disagree"):
         ChunkedAction(4, reward_aggregation="sum", stack_rewards=True)
+
+
+def test_a_cloned_chunked_action_reads_its_new_env_s_action_shape():
+    first = TransformedEnv(ToyChunkEnv(batch_size=(2,), chunk_size=None, action_dim=2), ChunkedAction(4))
+    assert first.action_spec.shape == (2, 4, 2)
+    second = TransformedEnv(ToyChunkEnv(batch_size=(2,), chunk_size=None, action_dim=3), first.transform.clone())
+    td = second.reset()  # no spec access before the step
+    td["action"] = torch.zeros(2, 4, 3)
+    second.step(td)
+    td["action"] = torch.zeros(2, 4, 2)
+    with pytest.raises(ValueError, match=r"\[\*batch, 4, 3\] here"):
+        second.step(td)

@@ -320,6 +320,7 @@ def test_nan_and_bad_feedback():
     bad["trajectory_weight"][0] = 2.0
     with pytest.raises(ValueError, match="weights 'trajectory_weight' differ between chunks of the same trajectory"):
         OnlineESLoss(policy)(bad)
+    OnlineESLoss(policy, average="chunks")(bad)  # per-chunk weights are well defined there
 
 
 def test_a_per_step_mask_is_refused_by_name():

@@ -783,6 +783,12 @@ def test_iterating_the_buffer_yields_the_omegas_that_fill_then_stops():
     assert list(rb) == []
     rb.extend(chunks([(6, 1, True)]))
     assert [sorted(traj_summary(o)) for o in rb] == [[0, 6]]
+    # before any scan the sampler does not know the storage: the first sample says why it cannot fill
+    fresh = make_rb(SuccessRatioSampler(num_trajectories=2, success_fraction=1.0))
+    fresh.extend(chunks([(0, 1, True)]))
+    with pytest.raises(OmegaNotReady):
+        list(fresh)
+    assert list(fresh) == []  # that sample showed it the storage
 
 
 def test_the_sampler_pickles_after_a_scan():
@@ -795,7 +801,8 @@ def test_the_sampler_pickles_after_a_scan():
     assert rb.can_sample()
     clone = pickle.loads(pickle.dumps(sampler))
     assert clone.state_dict()["write_count"] == 2
-    copy.deepcopy(sampler)
+    deep = copy.deepcopy(sampler)
+    assert deep.state_dict()["write_count"] == 2 and torch.equal(deep.state_dict()["live"], sampler.state_dict()["live"])
 
 
 @pytest.mark.parametrize(
@@ -921,6 +928,24 @@ def test_a_prefilled_storage_that_wrapped_is_adopted_in_write_order():
     assert [t[k][0] for t, k in zip(taken, (3, 2))] == [[0, 1, 2], [0, 1]]
     with pytest.raises(OmegaNotReady):
         rb.sample()  # trajectory 1 ([1] only) is never returned
+
+
+def test_a_prefilled_storage_whose_last_write_ended_on_its_last_slot_still_drops_its_oldest():
+    """8 writes into 4 slots end on the last slot: slot order is write order, but trajectory 0
+    (steps 0..5) keeps only steps 4, 5, and nothing tells it from a whole one."""
+    from torchrl.data import RandomSampler
+
+    storage = LazyTensorStorage(4)
+    filler = ReplayBuffer(storage=storage, sampler=RandomSampler(), batch_size=1)
+    data = chunks([(0, 6, True), (1, 1, True)])
+    filler.extend(data[:3])
+    filler.extend(torch.cat([data[3:], chunks([(2, 1, True)])]))
+    assert storage["collector", "traj_ids"].tolist() == [0, 0, 1, 2]
+    sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
+    rb = ReplayBuffer(storage=storage, sampler=sampler, batch_size=1)
+    assert [list(traj_summary(rb.sample())) for _ in range(2)] == [[2], [1]]
+    with pytest.raises(OmegaNotReady):
+        rb.sample()
 
 
 def test_a_restored_sampler_knows_which_writes_were_already_scanned():

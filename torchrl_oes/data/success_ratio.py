@@ -416,14 +416,16 @@ class SuccessRatioSampler(Sampler):
             # write order, as writes of now (a negative stamp is "never written": they would be
             # adopted again, used again and never go stale, at every later scan)
             fresh = torch.nonzero(self._stamp[:n] < 0).squeeze(-1)
-            cursor = getattr(storage, "_last_cursor_index", None)
-            if isinstance(cursor, int) and n == getattr(storage, "max_size", None) and cursor < n - 1:
-                # a full storage whose writes wrapped: the slots after the last write are the older,
-                # and the trajectory of the oldest may have lost its first chunks to the wrap
-                # (nothing tells): it is dropped as broken
-                fresh = fresh[torch.argsort((fresh - (cursor + 1)) % n)]
-                if bool((fresh == cursor + 1).any()):
-                    wrapped_oldest = cursor + 1
+            if n == getattr(storage, "max_size", None):
+                # a full storage may have wrapped (nothing tells, even when its last write ended on
+                # the last slot): the slots after the last write are the older, and the trajectory
+                # of the oldest may have lost its first chunks to the wrap, so it is dropped as
+                # broken (a storage filled exactly once loses one whole trajectory to this)
+                cursor = getattr(storage, "_last_cursor_index", None)
+                oldest = (cursor + 1) % n if isinstance(cursor, int) else 0
+                fresh = fresh[torch.argsort((fresh - oldest) % n)]
+                if bool((fresh == oldest).any()):
+                    wrapped_oldest = oldest
             self._stamp[fresh] = torch.arange(self._write_count, self._write_count + fresh.numel())
             self._write_count += fresh.numel()
             self._version[fresh] = self._policy_version
@@ -741,9 +743,16 @@ class SuccessRatioSampler(Sampler):
         )
         first_of = dict(zip(uniq.tolist(), first.tolist()))
         if self.mirrored:  # as the scan does: which trajectories each stored pair has had
-            combos = torch.unique(torch.stack([cols[self.pair_key][idx], traj[idx]]), dim=1)
-            for pid, tid in combos.t().tolist():
-                self._pair_members.setdefault(pid, set()).add(tid)
+            pair_of = cols[self.pair_key][idx]
+            span = int(uniq.max()) + 1 if uniq.numel() else 1
+            combos = torch.unique(pair_of * span + traj[idx])  # 1-D: far cheaper than unique(dim=1)
+            members = self._pair_members
+            for pid, tid in zip((combos // span).tolist(), (combos % span).tolist()):
+                known = members.get(pid)
+                if known is None:
+                    members[pid] = {tid}
+                elif tid not in known:
+                    known.add(tid)
         for tid, f in first_of.items():
             if tid not in self._broken_ids:
                 self._first_stamp.setdefault(tid, f)
@@ -915,7 +924,10 @@ class SuccessRatioSampler(Sampler):
     def _running_at_empty(self) -> set[int]:
         """The trajectories still running when the buffer is emptied (``ReplayBuffer.empty`` calls
         the sampler's ``_empty`` before the storage's, so the storage still holds them): what they
-        go on with after the empty lacks their first chunks, so it is dropped as broken."""
+        go on with after the empty lacks their first chunks, so it is dropped as broken, until
+        their done chunk. A collector started afresh after the empty must not reuse those ids
+        (TorchRL's ``Collector`` numbers its trajectories from 0): its episode under such an id
+        would be dropped too."""
         running = set(getattr(self, "_broken_ids", set()))
         ref = getattr(self, "_storage_ref", None)
         storage = None if ref is None else ref()

@@ -53,9 +53,18 @@ class ChunkedAction(MultiAction):
         super().__init__(reward_aggregation=reward_aggregation, **kwargs)
         self.chunk_size = int(chunk_size)
         self._chunk_event_shapes: dict | None = None  # chunk key -> (H, *one action's event shape)
+        self._shapes_owner: int | None = None  # id() of the env they were read from
+
+    def _owner_id(self) -> int | None:
+        try:
+            return id(self.container)
+        except AttributeError:  # not in an env yet
+            return None
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self._chunk_event_shapes is None:  # the specs were not built through this transform yet
+        # the chunk shapes of the env this transform is in (read once per env: a clone, or a
+        # Compose moved to another env, reads its new parent's)
+        if self._chunk_event_shapes is None or self._shapes_owner != self._owner_id():
             self._event_shapes_from_parent()
         for key, event in self._chunk_event_shapes.items():
             chunk = tensordict.get(key, None)
@@ -72,6 +81,7 @@ class ChunkedAction(MultiAction):
         spec = parent.full_action_spec
         ndim = len(parent.batch_size)
         self._chunk_event_shapes = self._event_shapes(spec, ndim)
+        self._shapes_owner = self._owner_id()
 
     def _keys(self, action_spec) -> list[tuple]:
         action_keys = self.in_keys_inv or list(action_spec.keys(True, True))
@@ -89,6 +99,7 @@ class ChunkedAction(MultiAction):
         fixed = {}
         if base is not None:
             self._chunk_event_shapes = self._event_shapes(base, ndim)
+            self._shapes_owner = self._owner_id()
             for action_key, chunk_key in self._keys(base):
                 # MultiAction makes the chunk dim dynamic (-1); the same spec at the fixed length,
                 # whatever its kind (Bounded, Categorical, OneHot, ...): one action's spec repeated H times

@@ -438,7 +438,8 @@ class OnlineESLoss(LossModule):
             traj_ids = self._per_chunk(traj_ids, batch_shape, keys.traj_ids)
             uniq, inverse = torch.unique(traj_ids[valid_or_all], return_inverse=True)
             trajectories = (uniq.numel(), inverse)
-            if weight is not None:  # one weight per trajectory, as J: checked the same way
+            per_trajectory = self.baseline == "mean" or (self.reduction == "mean" and self.average == "trajectories")
+            if weight is not None and per_trajectory:  # one weight per trajectory, as J: checked the same way
                 w_valid = weight[valid_or_all]
                 first = torch.full((uniq.numel(),), w_valid.numel(), dtype=torch.long, device=w_valid.device)
                 first = first.scatter_reduce(
