@@ -76,9 +76,11 @@ class SuccessRatioSampler(Sampler):
     chunk (ties within one ``extend`` broken by storage position).
 
     **On-policy.** Returned trajectories are consumed (never returned again). Each chunk carries a
-    policy version: read from ``version_key`` when given (e.g. ``"policy_version"`` written by
-    TorchRL's :class:`~torchrl.envs.transforms.PolicyVersion` / ``Collector(track_policy_version=True)``),
-    else stamped at ``extend`` time with :attr:`policy_version`, which the training loop bumps with
+    policy version: read from ``version_key`` when given (e.g. ``("next", "policy_version")``, written
+    by ``Collector(track_policy_version=True)`` / TorchRL's :class:`~torchrl.envs.transforms.PolicyVersion`:
+    the ``"next"`` entry is the version that ran the step, while the root one is the previous
+    step's and lags by one step after each update; keep :attr:`policy_version` in step with the
+    collector's, e.g. ``sampler.update_policy_version(collector.policy_version)``), else stamped at ``extend`` time with :attr:`policy_version`, which the training loop bumps with
     :meth:`update_policy_version` after every optimizer step. A complete trajectory whose oldest
     chunk is more than ``max_staleness`` versions old is dropped. The default ``1`` keeps
     episodes that were in flight across one update (their first chunks come from the previous
@@ -129,7 +131,8 @@ class SuccessRatioSampler(Sampler):
         traj_key (NestedKey, optional): defaults to ``("collector", "traj_ids")``.
         done_key (NestedKey, optional): defaults to ``("next", "done")``.
         success_key (NestedKey, optional): defaults to ``("next", "success")``.
-        version_key (NestedKey, optional): per-chunk policy version in the data; ``None``
+        version_key (NestedKey, optional): per-chunk policy version in the data (with TorchRL's
+            ``Collector(track_policy_version=True)``: ``("next", "policy_version")``); ``None``
             (default) stamps versions at ``extend`` time.
         pair_key (NestedKey, optional): mirrored-pair id. Defaults to ``"mirror_pair_id"``.
         feedback_key (NestedKey, optional): output key of ``J``. Defaults to ``"feedback"``.
