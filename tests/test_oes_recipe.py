@@ -1388,3 +1388,31 @@ def test_the_chunk_budgets_last_update_is_the_final_evaluations_point(tmp_path, 
     assert [p["update"] for p in later["curve"]] == [0, later["updates"]]
     assert later["curve"][-1]["adapted"]["num_episodes"] == 2
     assert later["curve"][-1]["adapted"]["success_once"] == later["final"]["adapted"]["success_once"]
+
+
+def test_a_resume_of_a_run_whose_chunk_budget_is_spent_collects_nothing_more(tmp_path, sft_cache):
+    args = (*QUIET_RUN, "oes.num_updates=50", "oes.max_chunks=56", "eval.final_episodes=1", "logger.backend=csv")
+    first = run_online_es(_cfg(tmp_path, *args, cache=sft_cache), run_dir=tmp_path / "run")
+    again = run_online_es(_cfg(tmp_path, *args, "oes.resume=true", cache=sft_cache), run_dir=tmp_path / "run")
+    assert (again["chunks"], again["episodes"], again["updates"]) == (first["chunks"], first["episodes"], first["updates"])
+    # the final evaluation is the logger's last point of the curve (eval.every=0: its only one)
+    logged = (tmp_path / "run" / "oes_maniskill" / "scalars" / "eval" / "success_once.csv").read_text().split()
+    assert logged[0].split(",")[0] == str(first["updates"])
+
+
+def test_adapted_checkpoints_carry_the_run_s_horizon_and_sim(tmp_path, sft_cache):
+    from torchrl_oes.modules import FlowMatchingActor
+
+    run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=1", "env.max_episode_steps=80", cache=sft_cache),
+                  run_dir=tmp_path / "run")
+    extra = FlowMatchingActor.load_checkpoint(tmp_path / "run" / "oes_actor.pt").checkpoint_extra
+    assert (extra["max_episode_steps"], extra["sim_backend"]) == (80, "cpu")  # not the SFT's 90
+
+
+def test_keep_best_turned_off_at_a_resume_reports_no_kept_policy(tmp_path, sft_cache):
+    args = (*QUIET_RUN, "eval.final_episodes=1")
+    run_online_es(_cfg(tmp_path, *args, "oes.num_updates=1", "oes.keep_best=true", cache=sft_cache),
+                  run_dir=tmp_path / "run")
+    later = run_online_es(_cfg(tmp_path, *args, "oes.num_updates=2", "oes.keep_best=false", "oes.resume=true",
+                               cache=sft_cache), run_dir=tmp_path / "run")
+    assert later["updates"] == 2 and later.get("best") is None and "kept" not in later["final"]

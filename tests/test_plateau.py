@@ -114,3 +114,18 @@ def test_bad_settings(kwargs, match):
         PlateauRestart([], torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=1.0))
     with pytest.raises(ValueError, match="11 successes of 10 episodes"):
         _setup()[2].observe(11, 10)
+
+
+def test_a_restored_best_measured_higher_keeps_its_own_label():
+    """The re-measurement after a restore is of the best policy's own weights: a higher rate updates
+    the best rate, not which update's weights they are (nor the weights kept)."""
+    param, optim, plateau = _setup(patience=1, gamma=0.5)
+    plateau.observe(5, 10, update=0)
+    best = param.detach().clone()
+    _move(param, 1.0)
+    assert plateau.observe(4, 10, update=1)  # a stall: back to update 0's weights
+    assert not plateau.observe(6, 10, update=1)  # a caller still counting 1 update
+    assert plateau.best == (6, 10) and plateau.best_update == 0
+    _move(param, 1.0)
+    assert plateau.observe(5, 10, update=2)  # the next restart goes back to update 0's weights
+    torch.testing.assert_close(param.detach(), best)

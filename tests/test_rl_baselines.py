@@ -385,6 +385,8 @@ def test_grpo_recipe_runs(caches, tmp_path):
     # the checkpoint names the pool it was trained on (the evaluation CLI's default pool)
     extra = FlowMatchingActor.load_checkpoint(summary["checkpoint"]).checkpoint_extra
     assert extra["train_scenes"] == dict(summary["scenes"]) and extra["train_scenes"]["num_scenes"] == 3
+    # and the horizon / sim it was trained with (the evaluation CLI's defaults), not the SFT's
+    assert (extra["max_episode_steps"], extra["sim_backend"]) == (int(cfg.env.max_episode_steps), "cpu")
     stats = summary["train_stats"]
     assert [len(s["scene_seeds"]) for s in stats] == [1, 1]  # one scene per group
     assert stats[0]["scene_seeds"] != stats[1]["scene_seeds"]  # the next group, the next scene

@@ -413,8 +413,8 @@ class SuccessStepCheck:
     online (perturbed) success rate ``p`` with the rate ``p0`` of the episodes the step was
     computed from, and rejects the step when ``p < p0 - z · se`` (``se`` the standard error of
     the difference of the two rates). A rejected step is retried at ``shrink`` times its length
-    along the same direction, ``θ = θ0 + shrink^k · Δ``; after ``max_retries`` rejections in a
-    row the parameters go back to ``θ0`` and the next measurement is accepted as it is (a fresh
+    along the same direction, ``θ = θ0 + shrink^k · Δ``; when the last of ``max_retries`` such
+    retries is rejected too (``max_retries + 1`` rejections in a row) the parameters go back to ``θ0`` and the next measurement is accepted as it is (a fresh
     rate for ``θ0``, and a new step from fresh data). The episodes of a rejected policy must not
     reach the loss: the loop discards them (:meth:`SuccessRatioSampler.discard_stored`).
 
@@ -560,7 +560,8 @@ class PlateauRestart:
     it, the lr is multiplied by ``gamma`` and, with ``restore`` (default), the parameters are put
     back at the best policy's weights: the run goes on from its best point with shorter steps
     instead of drifting further from it. That is :class:`torch.optim.lr_scheduler.ReduceLROnPlateau`
-    (mode ``max``) plus the restore; the metric is the online success rate, and a step the
+    (mode ``max``) plus the restore, but one stall earlier (torch lowers the lr after ``patience + 1``
+    non-improving values); the metric is the online success rate, and a step the
     :class:`SuccessStepCheck` rejected counts as a judged policy too.
 
     The step from a stalled run's best is the one a decaying schedule would take only later:
@@ -625,8 +626,10 @@ class PlateauRestart:
             raise ValueError(f"PlateauRestart.observe: {successes} successes of {episodes} episodes.")
         remeasure, self._remeasure = self._remeasure, False
         if self.best is None or successes / episodes > self.best[0] / self.best[1]:
-            self.best, self.best_update, self.wait = (successes, episodes), update, 0
-            self._best_params = [p.detach().clone() for p in self.params]
+            if not remeasure:  # a re-measurement is of the restored best's own weights: its label stays
+                self.best_update = update
+                self._best_params = [p.detach().clone() for p in self.params]
+            self.best, self.wait = (successes, episodes), 0
             return False
         if remeasure:
             return False
@@ -1146,6 +1149,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             return point
 
         updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
+        weights_of = 0  # the update count whose weights the actor holds (a plateau restore, a revert: an earlier one)
         # the finished episodes that measure the current policy (oes.judge_window)
         window = JudgeWindow(oes.get("judge_window", "finished"), done_key=("next", "done"),
                              success_key=sampler.success_key, traj_key=sampler.traj_key)
@@ -1159,11 +1163,14 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         best = None  # oes.keep_best: the judged point with the highest online success so far
         if state is not None:
             best = state.get("best")
+            if best is not None and not bool(oes.get("keep_best", False)):
+                best = None  # keep_best turned off at this resume: no kept policy is reported
             if best is not None:
                 # measured against the last policy of the saved run: this run's last is another
                 best = {k: v for k, v in best.items() if k != "same_as_last"}
             c = state["counters"]
             updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
+            weights_of = int(state.get("weights_of", updates))  # older states: the update count
             env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
             if state.get("judge_window") is not None:
                 window.load_state_dict(state["judge_window"])
@@ -1204,6 +1211,9 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             try:
                 model.save_checkpoint(path, extra={
                     **inherited_extra(actor),
+                    # the horizon and sim it was adapted with (the evaluation CLI's defaults; the SFT
+                    # checkpoint's may differ: env.max_episode_steps, env.sim_backend)
+                    "max_episode_steps": int(env_cfg.max_episode_steps), "sim_backend": str(env_cfg.sim_backend),
                     # the scenes it was adapted on (the evaluation CLI's default --scene-seed)
                     "train_scenes": dict(scenes),
                     **({"eval_fixed_scene_seed": int(scenes["seed"])} if scenes["mode"] == "fixed" else {}),
@@ -1238,7 +1248,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             _atomic_torch_save({
                 "format": STATE_FORMAT, "config": saved_config,
                 "sft_cache_key": saved_key, "sft_fingerprint": sft_fingerprint,
-                "updates": updates, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
+                "updates": updates, "weights_of": weights_of, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
                 "scheduler": None if scheduler is None else scheduler.state_dict(),
                 "failure_reference": failure_reference,
                 "perturbation": perturbation.state_dict(),
@@ -1305,8 +1315,11 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
     t_train = t_postfix = time.perf_counter()
     try:
         # a resumed run that already has its updates (and, with oes.step_check.final, whose last
-        # step was judged) goes straight to the final evaluation
-        for batch in (collector if collecting() else ()):
+        # step was judged), or whose chunk budget is spent, goes straight to the final evaluation
+        if collecting() and budget_reached():
+            print(f"Online-ES: chunk budget oes.max_chunks={max_chunks} already reached ({env_chunks} chunks, "
+                  f"{updates} updates): no more collection.")
+        for batch in (collector if collecting() and not budget_reached() else ()):
             flat = batch.reshape(-1)
             env_chunks += flat.numel()
             done = flat["next", "done"].reshape(-1)
@@ -1331,7 +1344,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 n_new, s_new = window.take()
                 if keep_best and n_new > 0 and (best is None or s_new / n_new > best["online_success"]):
                     # the policy that filled this Omega (before any step or backtrack) is the best so far
-                    best = {"update": updates, "online_success": s_new / n_new, "judged_episodes": n_new,
+                    best = {"update": weights_of, "online_success": s_new / n_new, "judged_episodes": n_new,
                             "judged_successes": s_new, "step_scale": None if step_check is None else step_check.scale}
                     if every_save:  # held until the state that records it is saved
                         best_pending["weights"] = {k: v.detach().clone() for k, v in actor.state_dict().items()}
@@ -1339,7 +1352,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                         save_actor(run_dir / BEST_ACTOR_FILE, best=best)
                 if plateau is not None and n_new > 0:
                     restarts_before = len(plateau.restarts)
-                    moved = plateau.observe(s_new, n_new, update=updates)
+                    moved = plateau.observe(s_new, n_new, update=weights_of)
                     if len(plateau.restarts) > restarts_before:
                         restart = plateau.restarts[-1]
                         log({"train/lr_restarts": len(plateau.restarts), "train/lr_now": restart["lr_to"]}, updates)
@@ -1350,6 +1363,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                         # theirs. The step check takes the best point as its accepted one.
                         if step_check is not None:
                             step_check.restart_at(*plateau.best)
+                        weights_of = plateau.best_update  # the best policy's weights, not the last update's
                         sampler.discard_stored()
                         window.policy_changed()
                         collector.update_policy_weights_()
@@ -1360,6 +1374,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                     judged_scale = step_check.scale  # where the judged parameters sit on the step
                     verdict = step_check.judge(s_new, max(n_new, 1))
                     if verdict != "accept":
+                        if verdict == "revert":
+                            weights_of = max(0, updates - 1)  # back to before the rejected step
                         # the policy that filled this Omega is rejected: its episodes, and those
                         # still running, never reach the loss; the next Omega judges the new point
                         sampler.discard_stored()
@@ -1408,6 +1424,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 window.policy_changed()
                 collector.update_policy_weights_()
                 updates += 1
+                weights_of = updates
                 row = {k: float(v.detach()) for k, v in out.items()}
                 made_of = sampler.last_omega  # its staleness: trajectories in flight / left over
                 row.update(update=updates, sigma=sigma, sigma_next=float(sigma_next), episodes=episodes_run, chunks=env_chunks, lr=lr_used,
@@ -1482,6 +1499,10 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
     eval_outside += time.perf_counter() - t_final
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
+    if final:  # the TorchRL logger's last point of the curve (the last update's curve point is this one)
+        log({**final["adapted"].metrics("eval/"),
+             **(final["baseline"].metrics("eval_baseline/") if "baseline" in final else {}),
+             **(final["kept"].metrics("eval_kept/") if "kept" in final else {})}, updates)
     if scheduled and final:
         add_final_point(curve, finals, {"update": updates, "chunks": env_chunks, "episodes": episodes_run,
                                         "train_s": train_time, "clip_actions": eval_clip,

@@ -494,6 +494,8 @@ class RunRecorder:
             "sde_config": OmegaConf.to_container(self.cfg.sde, resolve=True),
             "sigma": sde_policy.sigma.detach().tolist(), f"{key}_iterations": len(self.stats),
             "sft_checkpoint": str(sft_path),
+            # the horizon and sim it was trained with (the evaluation CLI's defaults)
+            "max_episode_steps": int(self.cfg.env.max_episode_steps), "sim_backend": str(self.cfg.env.sim_backend),
             # the scenes it was trained on (the evaluation CLI's defaults for --scenes fixed / pool)
             "train_scenes": dict(self.scenes),
             **({"eval_fixed_scene_seed": int(self.scenes["seed"])} if self.scenes["mode"] == "fixed" else {}),
