@@ -89,3 +89,14 @@ def test_mirrored_pairs_share_z_and_flip_eps_on_the_batched_env_path(device):
     torch.testing.assert_close(z[0::2], z[1::2])  # rows 2i and 2i + 1: one latent sequence
     torch.testing.assert_close(eps[0::2], -eps[1::2])  # and +eps / -eps
     assert eps.abs().sum() > 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_grpo_group_advantages_on_the_returns_device(device):
+    """GRPO's returns come from the rollout's device (cuda on the GPU sim), its group ids from the CPU."""
+    from torchrl_oes.rl import group_normalized_advantages
+
+    returns = torch.tensor([1.0, 0.0, 3.0, 1.0], device=device)
+    out = group_normalized_advantages(returns, torch.tensor([0, 0, 1, 1]))
+    assert out.device == returns.device
+    torch.testing.assert_close(out.cpu(), torch.tensor([1.0, -1.0, 1.0, -1.0]), atol=1e-4, rtol=0)

@@ -319,6 +319,11 @@ def test_default_configs_compose():
         ("ppo_maniskill", "eval.every=-1", "eval.every must be an int >= 0"),
         ("ppo_maniskill", "ppo.max_chunks=0", "max_chunks"),
         ("grpo_maniskill", "grpo.adv_eps=-1", "adv_eps"),
+        ("ppo_maniskill", "ppo.target_kl=-0.01", "ppo.target_kl must be null or > 0"),
+        ("grpo_maniskill", "grpo.target_kl=0", "grpo.target_kl must be null or > 0"),
+        ("ppo_maniskill", "ppo.entropy_coeff=-0.1", "ppo.entropy_coeff must be >= 0"),
+        ("ppo_maniskill", "ppo.critic_coeff=-1", "ppo.critic_coeff must be >= 0"),
+        ("ppo_maniskill", "eval.num_envs=0", "eval.num_envs must be >= 1"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, name, override, match):
@@ -513,3 +518,15 @@ def test_compare_reports_the_training_seeds_spread_and_refuses_no_final_episodes
         compare.main(["--final-episodes", "0", "--out", str(tmp_path)])
     assert "--final-episodes must be >= 1" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())  # nothing ran
+
+
+def test_the_critic_reads_several_observation_entries_as_the_actor_does():
+    from tensordict import TensorDict
+
+    from torchrl_oes.modules import make_flow_actor
+
+    actor = make_flow_actor(obs_dim=5, action_dim=2, chunk_size=4, hidden=8, num_steps=2,
+                            in_keys=["observation", "extra"])
+    critic = make_critic(actor, hidden=8, depth=1)
+    td = TensorDict({"observation": torch.randn(3, 3), "extra": torch.randn(3, 2)}, batch_size=[3])
+    assert critic(td)["state_value"].shape == (3, 1)

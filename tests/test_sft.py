@@ -94,6 +94,9 @@ def test_cache_key_tracks_training_sections_only(dirs):
         ({"eval": {"fixed_scene_seed": -1}}, "eval scenes 'fixed'"),
         ({"eval": {"final_scenes": ["pool"], "num_scenes": 0}}, "eval scenes 'pool'"),
         ({"env": {"sim_backend": "physx_cuda"}}, "the SFT step trains its policy on the CPU"),
+        ({"policy": {"mlp": {"depth": 0}}}, "policy.mlp.depth must be an integer >= 1"),
+        ({"policy": {"mlp": {"time_embed_dim": 63}}}, "policy.mlp.time_embed_dim must be even"),
+        ({"policy": {"net": "dit", "dit": {"time_embed_dim": 9}}}, "policy.dit.time_embed_dim must be even"),
     ],
 )
 def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):

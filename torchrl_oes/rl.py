@@ -112,7 +112,21 @@ def make_critic(
     nn.init.zeros_(last.weight)
     nn.init.zeros_(last.bias)
     net = nn.Sequential(_Normalize(actor.obs_loc, actor.obs_scale), mlp)
-    return ValueOperator(net, in_keys=list(in_keys or actor.in_keys))
+    keys = list(in_keys or actor.in_keys)
+    if len(keys) > 1:  # several observation entries, concatenated as the actor reads them
+        net = _Concat(net)
+    return ValueOperator(net, in_keys=keys)
+
+
+class _Concat(nn.Module):
+    """``net(cat(inputs, -1))``: the critic on several observation entries, as the actor reads them."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat(inputs, dim=-1))
 
 
 def make_train_env(actor, sft_env_cfg: DictConfig, env_cfg: DictConfig, *, scenes, seed: int):
@@ -218,17 +232,17 @@ def group_normalized_advantages(
         tensor([ 1.0000, -1.0000,  0.0000,  0.0000])
     """
     returns = returns.reshape(-1).to(torch.get_default_dtype())
-    group_ids = group_ids.reshape(-1)
+    group_ids = group_ids.reshape(-1).to(returns.device)  # the returns' device (cuda on the GPU sim)
     if returns.shape != group_ids.shape:
         raise ValueError(
             f"returns {tuple(returns.shape)} and group_ids {tuple(group_ids.shape)} must match."
         )
     _, inverse, counts = torch.unique(group_ids, return_inverse=True, return_counts=True)
     num = counts.numel()
-    sums = torch.zeros(num, dtype=returns.dtype).index_add_(0, inverse, returns)
+    sums = torch.zeros(num, dtype=returns.dtype, device=returns.device).index_add_(0, inverse, returns)
     mean = sums / counts
     centred = returns - mean[inverse]
-    var = torch.zeros(num, dtype=returns.dtype).index_add_(0, inverse, centred**2) / counts
+    var = torch.zeros(num, dtype=returns.dtype, device=returns.device).index_add_(0, inverse, centred**2) / counts
     std = var.sqrt()[inverse]
     return torch.where(std > eps, centred / (std + eps), torch.zeros_like(centred))
 
@@ -265,6 +279,8 @@ def validate_rl_common(cfg: DictConfig) -> None:
         raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
+    if "num_envs" in cfg.eval and int(cfg.eval.num_envs) < 1:
+        raise ValueError(f"eval.num_envs must be >= 1, got {cfg.eval.num_envs!r}.")
     check_eval_schedule(cfg.eval)
     name = "ppo" if "ppo" in cfg else "grpo"
     section = cfg.get(name, None)
@@ -276,6 +292,13 @@ def validate_rl_common(cfg: DictConfig) -> None:
         budget = section.get("max_chunks", None)
         if budget is not None and int(budget) < 1:
             raise ValueError(f"{name}.max_chunks must be null or >= 1, got {budget!r}.")
+        target_kl = section.get("target_kl", None)
+        if target_kl is not None and not float(target_kl) > 0:
+            raise ValueError(f"{name}.target_kl must be null or > 0, got {target_kl!r} (<= 0 would stop every "
+                             "iteration before its first step).")
+        for key in ("entropy_coeff", "critic_coeff"):
+            if key in section and float(section[key]) < 0:
+                raise ValueError(f"{name}.{key} must be >= 0, got {section[key]!r}.")
         if "adv_eps" in section and not float(section.adv_eps) > 0:
             raise ValueError(f"{name}.adv_eps must be > 0, got {section.adv_eps!r}.")
         if "loss_critic_type" in section and section.loss_critic_type not in ("l1", "l2", "smooth_l1"):

@@ -159,6 +159,15 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             f"policy.dit.width={pol.dit.width} must be divisible by policy.dit.num_heads="
             f"{pol.dit.num_heads}."
         )
+    net = pol.get(pol.net, None) or {}
+    for key in ("hidden", "depth", "width", "num_heads", "time_embed_dim"):
+        if key in net:
+            _positive_int(net[key], f"policy.{pol.net}.{key}")
+    if "mlp_ratio" in net and not float(net["mlp_ratio"]) > 0:
+        raise ValueError(f"policy.{pol.net}.mlp_ratio must be > 0, got {net['mlp_ratio']!r}.")
+    if "time_embed_dim" in net and int(net["time_embed_dim"]) % 2:
+        raise ValueError(f"policy.{pol.net}.time_embed_dim must be even (sine and cosine halves), got "
+                         f"{net['time_embed_dim']!r}.")
     tr = cfg.train
     _positive_int(tr.steps, "train.steps", minimum=0)
     _positive_int(tr.batch_size, "train.batch_size")
