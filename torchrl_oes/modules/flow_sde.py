@@ -15,9 +15,12 @@ so that the whole chain ``A_0 .. A_K`` (stored in the tensordict) has the densit
 
     log π_θ(A_{1:K} | A_0, o) = Σ_k log N(A_{k+1}; μ_θ(A_k, t_k, o), σ_k² I)
 
-and the executed chunk is ``A_K``. ``σ_k`` is a fixed noise level per step (Flow-SDE) or, with
+and the executed chunk is ``A_K``. ``σ_k`` is a fixed noise level per step or, with
 ``learn_sigma=True``, a learned per-step parameter (a state-independent Flow-Noise variant;
-π_RL's Flow-Noise uses a small network of ``(A_k, t_k, o)``).
+π_RL's Flow-Noise uses a small network of ``(A_k, t_k, o)``). The noise is added around the ODE
+step as it is, as ReinFlow and Flow-Noise do: π_RL's Flow-SDE also corrects the drift so that
+the SDE keeps the ODE's marginals, which this chain does not, so its chunks spread wider than
+the deterministic policy's.
 
 **Log-prob definition.** ``A_0 = z ~ N(0, I)`` does not depend on θ, so its density cancels in
 every PPO / GRPO ratio and has no gradient: by default the log-prob is the density of the
