@@ -3,7 +3,8 @@
 # .whl/ (ignored by git), for the machine's Python 3.12 beside its own CUDA torch. The device tool
 # carries .whl/ (`carry: [".whl"]`) and scripts/gpu_check.sh installs it with --no-index there.
 #   bash scripts/gpu_bundle.sh          # then: device run `bash scripts/gpu_check.sh`, carry [".whl"]
-# Only what the simulator-free CUDA checks import (torchrl_oes on a stand-in batched env): the GPU
+# Only what the simulator-free CUDA checks import (torchrl_oes on a stand-in batched env, omegaconf
+# included): the GPU
 # sim itself also needs mani-skill (a 97 MiB wheel), sapien and SAPIEN's PhysX GPU library, which
 # comes from GitHub releases only and cannot be had on a machine without the internet (see
 # scripts/gpu_check.sh, step 2). Versions: this checkout's pins (scripts/constraints.txt). Their
@@ -20,11 +21,16 @@ pin() {  # NAME==VERSION from scripts/constraints.txt
 grep -qx '/.whl/' .git/info/exclude 2>/dev/null || echo '/.whl/' >> .git/info/exclude
 rm -rf .whl && mkdir -p .whl
 PY=${PY:-python3}
-for name in tensordict torchrl pyvers hoptorch gymnasium farama-notifications; do
+# omegaconf: torchrl_oes.sft / .rl import it (the CUDA checks reach them through the GRPO advantages);
+# PyYAML, its other need, is in the device image
+for name in tensordict torchrl pyvers hoptorch gymnasium farama-notifications omegaconf; do
     $PY -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
         --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
         --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform any -d .whl "$(pin "$name")"
 done
+# omegaconf's antlr4-python3-runtime 4.9.3 is published as a source archive only: built here into a
+# pure-Python wheel (py3-none-any), which installs on the device without a build
+$PY -m pip wheel -q --no-deps -w .whl "$(pin antlr4-python3-runtime)"
 ls -la .whl
 size=$(du -sb .whl | cut -f1)
 tree=$(git ls-files -z | xargs -0 du -cb | tail -1 | cut -f1)
