@@ -836,7 +836,7 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m torchrl_oes.evaluation",
         description="Evaluate a FlowMatchingActor checkpoint (saved by the SFT recipe) on its "
-        "ManiSkill task: success_once / success_at_end with 95%% Wilson intervals.",
+        "ManiSkill task: success_once / success_at_end with 95% Wilson intervals.",
     )
     p.add_argument("--checkpoint", required=True, help="path to an actor checkpoint (.pt)")
     p.add_argument("--episodes", type=int, default=200, help="episodes to evaluate (default 200)")
