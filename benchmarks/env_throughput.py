@@ -88,7 +88,7 @@ def breakdown(env, counter: SimStepCounter, policy, steps: int) -> dict:
     :class:`ManiSkillWrapper` (action checks, output tensordict), and TorchRL's machinery around it
     (``EnvBase.step``, ``MultiAction``'s inner steps and ``step_mdp``, the rollout loop, and the
     table policy's own lookup). One separate rollout with timers on the instance (about 1 us per
-    call), not one of the timed rounds. On CUDA each timer synchronizes first, so the sim's
+    call), not one of the timed rounds (``main`` runs ``--repeats`` of them and reports medians). On CUDA each timer synchronizes first, so the sim's
     asynchronous work is charged to the sim."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
     sim, clock = base._env, {"sim": 0.0, "wrapper": 0.0}
@@ -164,6 +164,11 @@ def main() -> None:
     parser.add_argument("--breakdown", action="store_true",
                         help="also split (b)'s time per step into the simulator, ManiSkillWrapper and TorchRL")
     args = parser.parse_args()
+    for name in ("num_envs", "repeats", "max_episode_steps") + (("chunk_size",) if args.chunk_size is not None else ()):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.num_envs > 1 and args.sim_backend == "cpu":
+        parser.error("--num-envs > 1 needs the GPU sim (--sim-backend physx_cuda): the CPU sim runs one env per process")
     if args.steps < 4 * (args.chunk_size or 1):
         # (c) collects 4 batches of steps // (4 H) chunks: at least one chunk each
         parser.error(f"--steps ({args.steps}) must be >= 4 x --chunk-size ({args.chunk_size or 1}): (c) "

@@ -349,6 +349,9 @@ def main(argv: list[str] | None = None) -> dict:
     from torchrl_oes.sft import load_or_train_sft, validate_config
 
     args = parser().parse_args(argv)
+    for name in ("omega", "reps"):
+        if getattr(args, name) < 1:
+            parser().error(f"--{name} must be >= 1, got {getattr(args, name)}")
     out = args.out or ROOT / "outputs" / "es_signal" / time.strftime("%Y%m%d-%H%M%S")
     if args.from_results:
         return replot(args.from_results, out, args.omega)

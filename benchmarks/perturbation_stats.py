@@ -25,7 +25,8 @@ def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--episodes", type=int, default=8)
     p.add_argument("--sigma", type=float, default=None, help="default: 0.05, the small-Omega runs' sigma")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0,
+                   help="seeds the scenes, the latents and the noise (the perturbation's seed, oes.seed)")
     p.add_argument("overrides", nargs="*", help="Hydra overrides of oes_maniskill (e.g. sft.train.steps=500)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -37,7 +38,10 @@ def main(argv: list[str] | None = None) -> dict:
     from torchrl_oes.sft import load_or_train_sft
 
     # the measured setting (sigma = 0.05 of the small-Omega runs) unless --sigma / overrides say otherwise
-    overrides = ["logger.progress=false", *SMALL_OMEGA_OVERRIDES, *args.overrides]
+    # oes.seed seeds the perturbation's noise (TrajectoryPerturbation(seed=oes.seed); env.set_seed does
+    # not reach transforms); its default 0 is --seed's. The env is the recipe's with one serial env:
+    # env.num_envs / env.parallel / oes.mirrored / oes.success are not used here
+    overrides = ["logger.progress=false", *SMALL_OMEGA_OVERRIDES, f"oes.seed={args.seed}", *args.overrides]
     if args.sigma is not None:
         overrides.append(f"oes.sigma={args.sigma}")
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):

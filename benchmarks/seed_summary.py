@@ -133,19 +133,25 @@ def main(argv=None) -> None:
         fresh.setdefault(name, {})[u] = got
     updates = sorted({u for p in points.values() for u in p})
     fresh_updates = sorted({u for name, d in fresh.items() for u in d if u is not None})
-    fresh_n = sorted({n for d in fresh.values() for _, n in d.values()})
-
-    def n_range(u):
-        ns = sorted({p[u][1] for p in points.values() if u in p})
+    def span(ns):
+        ns = sorted(set(ns))
         return str(ns[0]) if len(ns) == 1 else f"{ns[0]}–{ns[-1]}"
+
+    def n_range(u):  # the runs' episodes in one column (the SFT row says its own)
+        return span(p[u][1] for p in points.values() if u in p)
+
+    def fresh_n(u):
+        return span(d[u][1] for name, d in fresh.items() if name != "SFT baseline" and u in d)
 
     kind = "online after" if args.online else "after"
     head = ["run"] + [f"{kind} {u} (n = {n_range(u)})" for u in updates]
-    head += [f"fresh eval after {u} (n = {'/'.join(map(str, fresh_n))})" for u in fresh_updates]
+    head += [f"fresh eval after {u} (n = {fresh_n(u)})" for u in fresh_updates]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     if baseline is not None or "SFT baseline" in fresh:  # the frozen SFT policy (same eval seed at every point)
-        row = ["SFT baseline (no updates)"] + [_cell(*baseline) if baseline else "–" for _ in updates]
         sft = fresh.get("SFT baseline", {}).get(None)
+        # one evaluation of the frozen policy, repeated in every column: its own n
+        ns = ([f"n = {baseline[1]}"] if baseline else []) + ([f"fresh n = {sft[1]}"] if sft else [])
+        row = [f"SFT baseline (no updates; {', '.join(ns)})"] + [_cell(*baseline) if baseline else "–" for _ in updates]
         row += [_cell(*sft) if sft else "–" for _ in fresh_updates]
         lines.append("| " + " | ".join(row) + " |")
     for name in runs:

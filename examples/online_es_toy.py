@@ -5,7 +5,9 @@ The three drop-ins of ``torchrl_oes`` with TorchRL's own ``Collector`` and ``Rep
 * :class:`~torchrl_oes.transforms.TrajectoryPerturbation` executes ``τ̂ = τ + ε`` and records
   ``τ``, ``ε`` and ``τ̂`` in the collected data;
 * :class:`~torchrl_oes.data.SuccessRatioSampler` hands out Ω, ``|Ω|`` whole finished
-  trajectories with ``|S| > 2|F|``, on-policy (older episodes are dropped after each update);
+  trajectories with ``|S| > 2|F|``, nearly on-policy (its default ``max_staleness=1`` drops
+  episodes more than one update old; the previous policy's left-overs may still fill Ω:
+  ``max_staleness=0`` or ``in_flight_only=True`` keep them out);
 * :class:`~torchrl_oes.objectives.OnlineESLoss` regresses the chunk regenerated from the stored
   latent ``z`` onto ``τ̂``, weighted by ``J`` (+1 success / -1 failure).
 
@@ -106,7 +108,7 @@ def main(argv=None) -> dict:
                 optim.zero_grad()
                 out["loss_oes"].backward()
                 optim.step()
-                sampler.update_policy_version()  # on-policy: what is stored now belongs to the old policy
+                sampler.update_policy_version()  # what is stored now belongs to the old policy (kept one update)
                 perturbation.step_schedule()
                 collector.update_policy_weights_()
                 updates += 1

@@ -112,4 +112,14 @@ def test_a_run_evaluated_on_too_few_episodes_is_named_and_the_fresh_baseline_sho
     last.write_text(json.dumps(_res(900, 1000)))
     mod.main([f"a={tmp_path / 'nb.json'}", "--fresh-baseline", str(fresh), "--fresh", f"a={last}"])
     out = capsys.readouterr().out
-    assert "| SFT baseline (no updates) | – | 0.640 [" in out
+    assert "| SFT baseline (no updates; fresh n = 1000) | – | 0.640 [" in out
+    # the columns' n are the runs' own, one column at a time; the SFT row names its own n
+    (tmp_path / "b.json").write_text(json.dumps({"curve": [{"update": 4, "adapted": _res(150, 200)}],
+                                                "final": {"baseline": _res(250, 400)}}))
+    f4, f8 = tmp_path / "f4.json", tmp_path / "f8.json"
+    f4.write_text(json.dumps(_res(150, 200)))
+    f8.write_text(json.dumps(_res(900, 1000)))
+    mod.main([f"b={tmp_path / 'b.json'}", "--fresh", f"b@4={f4}", f"b@8={f8}"])
+    out = capsys.readouterr().out
+    assert "fresh eval after 4 (n = 200) | fresh eval after 8 (n = 1000)" in out
+    assert "| SFT baseline (no updates; n = 400) |" in out
