@@ -317,6 +317,20 @@ def test_cli_runs_on_checkpoint(tmp_path, capsys):
     assert data["provenance"]["packages"]["mani_skill"] == version("mani_skill")
 
 
+def test_cli_evaluates_a_gpu_sim_checkpoint_on_the_cpu_sim_when_told(tmp_path, capsys):
+    ckpt = tmp_path / "gpu_actor.pt"
+    _actor().save_checkpoint(ckpt, extra={"env_id": ENV_ID, "control_mode": CM, "chunk_size": H,
+                                          "max_episode_steps": HORIZON, "sim_backend": "physx_cuda"})
+    if not torch.cuda.is_available():  # as trained: the GPU sim, which this machine lacks
+        with pytest.raises(SystemExit):
+            main(["--checkpoint", str(ckpt), "--episodes", "1", "--scenes", "fixed", "--no-progress"])
+        assert "physx_cuda" in capsys.readouterr().err
+    out = tmp_path / "res.json"
+    assert main(["--checkpoint", str(ckpt), "--episodes", "1", "--scenes", "fixed", "--no-progress",
+                 "--sim-backend", "cpu", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["num_episodes"] == 1
+
+
 def test_provenance_differences_name_what_changed():
     from torchrl_oes.provenance import provenance, provenance_differences
 

@@ -97,6 +97,7 @@ def test_cache_key_tracks_training_sections_only(dirs):
         ({"policy": {"mlp": {"depth": 0}}}, "policy.mlp.depth must be an integer >= 1"),
         ({"policy": {"mlp": {"time_embed_dim": 63}}}, "policy.mlp.time_embed_dim must be even"),
         ({"policy": {"net": "dit", "dit": {"time_embed_dim": 9}}}, "policy.dit.time_embed_dim must be even"),
+        ({"policy": {"net": "dit", "dit": {"num_heads": 0}}}, "policy.dit.num_heads must be an integer >= 1"),
     ],
 )
 def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):

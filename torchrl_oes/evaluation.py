@@ -858,6 +858,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="ExplorationType.DETERMINISTIC (z = 0) instead of RANDOM")
     p.add_argument("--env-id", default=None, help="override the checkpoint's env id")
     p.add_argument("--control-mode", default=None, help="override the checkpoint's control mode")
+    p.add_argument("--sim-backend", default=None,
+                   help="override the checkpoint's sim (e.g. cpu for a policy trained on the GPU sim, on a "
+                        "machine without one)")
     p.add_argument("--max-episode-steps", type=int, default=None,
                    help="override the checkpoint's horizon")
     p.add_argument("--clip-actions", action=argparse.BooleanOptionalAction, default=True,
@@ -901,8 +904,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     extra = dict(getattr(actor, "checkpoint_extra", {}) or {})
     from torchrl_oes.envs.maniskill import _sim_device
 
+    sim_backend = args.sim_backend or extra.get("sim_backend", "cpu")
     try:  # the policy runs on the device of the sim it was trained on (cuda for the GPU sim)
-        actor = actor.to(_sim_device(extra.get("sim_backend", "cpu")))
+        actor = actor.to(_sim_device(sim_backend))
     except (ValueError, RuntimeError) as err:  # e.g. a GPU-sim checkpoint without CUDA / PhysX GPU library
         parser.error(f"{path}: {err}")
     if args.frames and extra.get("obs_mode", "state") != "state":
@@ -945,7 +949,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         control_mode=control_mode,
         max_episode_steps=horizon,
         obs_mode=extra.get("obs_mode", "state"),
-        sim_backend=extra.get("sim_backend", "cpu"),
+        sim_backend=sim_backend,
         parallel=args.parallel,
         clip_actions=(-1.0, 1.0) if args.clip_actions else None,
     )
@@ -965,7 +969,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         record = record_episode_frames(
             actor, env_id, args.frames, scenes=scenes, seed=args.seed, num_frames=args.num_frames,
             exploration_type="deterministic" if args.deterministic else "random",
-            control_mode=control_mode, max_episode_steps=horizon, sim_backend=extra.get("sim_backend", "cpu"),
+            control_mode=control_mode, max_episode_steps=horizon, sim_backend=sim_backend,
             clip_actions=(-1.0, 1.0) if args.clip_actions else None,
             title=f"{path.name}, {env_id}, first episode",
         )

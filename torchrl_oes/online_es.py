@@ -881,7 +881,7 @@ def method_label(oes: DictConfig) -> str:
     return "Online-ES" if oes.get("control", None) is None else "outcome-blind control"
 
 
-def add_final_point(curve: list, finals: dict, point: dict) -> None:
+def add_final_point(curve: list, finals: dict, point: dict) -> bool:
     """Puts the final evaluation (``finals``: ``{"adapted": ..., "baseline": ...}``) on the curve.
 
     ``point`` says where: ``update``, ``chunks``, ``episodes``, ``train_s`` and ``weights_version``
@@ -891,14 +891,16 @@ def add_final_point(curve: list, finals: dict, point: dict) -> None:
     if it ran more episodes. Otherwise it is a new point, also when only the version differs (the
     last step was rejected after its point: two points at that update, the later one the final
     evaluation's weights). A last point saved without a version (older states) counts as the same
-    weights."""
+    weights. Returns whether the curve took the final evaluation (a new or a replaced point)."""
     last = curve[-1] if curve else None
     if last is not None and last["update"] == point["update"] and \
             last.get("weights_version", point["weights_version"]) == point["weights_version"]:
         if last["adapted"]["num_episodes"] < finals["adapted"]["num_episodes"]:
             last.update(finals)
-        return
+            return True
+        return False
     curve.append({**point, **finals})
+    return True
 
 
 def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -> dict:
@@ -1150,6 +1152,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
 
         updates, episodes_run, successes_run, env_chunks = 0, 0, 0, 0
         weights_of = 0  # the update count whose weights the actor holds (a plateau restore, a revert: an earlier one)
+        step_origin = 0  # where the last step started (a revert goes back there)
         # the finished episodes that measure the current policy (oes.judge_window)
         window = JudgeWindow(oes.get("judge_window", "finished"), done_key=("next", "done"),
                              success_key=sampler.success_key, traj_key=sampler.traj_key)
@@ -1171,6 +1174,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             c = state["counters"]
             updates, episodes_run, successes_run = int(state["updates"]), c["episodes"], c["online_successes"]
             weights_of = int(state.get("weights_of", updates))  # older states: the update count
+            step_origin = int(state.get("step_origin", max(0, updates - 1)))
             env_chunks, pairs_run, discordant_run = c["chunks"], c["pairs"], c["discordant_pairs"]
             if state.get("judge_window") is not None:
                 window.load_state_dict(state["judge_window"])
@@ -1248,7 +1252,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             _atomic_torch_save({
                 "format": STATE_FORMAT, "config": saved_config,
                 "sft_cache_key": saved_key, "sft_fingerprint": sft_fingerprint,
-                "updates": updates, "weights_of": weights_of, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
+                "updates": updates, "weights_of": weights_of, "step_origin": step_origin, "actor": actor.state_dict(), "optimizer": optim.state_dict(),
                 "scheduler": None if scheduler is None else scheduler.state_dict(),
                 "failure_reference": failure_reference,
                 "perturbation": perturbation.state_dict(),
@@ -1375,7 +1379,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                     verdict = step_check.judge(s_new, max(n_new, 1))
                     if verdict != "accept":
                         if verdict == "revert":
-                            weights_of = max(0, updates - 1)  # back to before the rejected step
+                            weights_of = step_origin  # back to where the rejected step started
                         # the policy that filled this Omega is rejected: its episodes, and those
                         # still running, never reach the loss; the next Omega judges the new point
                         sampler.discard_stored()
@@ -1401,6 +1405,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                             save_state()
                         break
                     step_check.before_step()
+                    step_origin = weights_of  # the weights a revert of this step goes back to
                 if failure_scaled:
                     if failure_reference is None:
                         failure_reference = 1.0 - s_new / max(n_new, 1)
@@ -1499,14 +1504,17 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                 final["kept"] = evaluate(kept, int(ev.final_episodes), f"kept best (after {best['update']} updates)")
     eval_outside += time.perf_counter() - t_final
     finals = {k: v.to_dict(episodes=False) for k, v in final.items()}  # json-able, used below
-    if final:  # the TorchRL logger's last point of the curve (the last update's curve point is this one)
+    on_curve = True  # no curve: the final evaluation is the logger's only point
+    if scheduled and final:
+        on_curve = add_final_point(curve, finals, {"update": updates, "chunks": env_chunks, "episodes": episodes_run,
+                                                   "train_s": train_time, "clip_actions": eval_clip,
+                                                   "weights_version": window.num_changes})
+    if final and on_curve:
+        # the TorchRL logger's last point of the curve (the last update's point is this one); not again
+        # when the curve already had it (a resumed finished run evaluates the same weights again)
         log({**final["adapted"].metrics("eval/"),
              **(final["baseline"].metrics("eval_baseline/") if "baseline" in final else {}),
              **(final["kept"].metrics("eval_kept/") if "kept" in final else {})}, updates)
-    if scheduled and final:
-        add_final_point(curve, finals, {"update": updates, "chunks": env_chunks, "episodes": episodes_run,
-                                        "train_s": train_time, "clip_actions": eval_clip,
-                                        "weights_version": window.num_changes})
     if every_save and updates:
         # again with the final evaluation: a later resume (more updates) keeps this point of the
         # curve and reuses the baseline's result

@@ -154,15 +154,15 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
     _positive_int(pol.num_steps, "policy.num_steps")
     if pol.integrator not in ("euler", "midpoint"):
         raise ValueError(f"policy.integrator must be 'euler' or 'midpoint', got {pol.integrator!r}.")
+    net = pol.get(pol.net, None) or {}
+    for key in ("hidden", "depth", "width", "num_heads", "time_embed_dim"):
+        if key in net:
+            _positive_int(net[key], f"policy.{pol.net}.{key}")
     if pol.net == "dit" and pol.dit.width % pol.dit.num_heads:
         raise ValueError(
             f"policy.dit.width={pol.dit.width} must be divisible by policy.dit.num_heads="
             f"{pol.dit.num_heads}."
         )
-    net = pol.get(pol.net, None) or {}
-    for key in ("hidden", "depth", "width", "num_heads", "time_embed_dim"):
-        if key in net:
-            _positive_int(net[key], f"policy.{pol.net}.{key}")
     if "mlp_ratio" in net and not float(net["mlp_ratio"]) > 0:
         raise ValueError(f"policy.{pol.net}.mlp_ratio must be > 0, got {net['mlp_ratio']!r}.")
     if "time_embed_dim" in net and int(net["time_embed_dim"]) % 2:
