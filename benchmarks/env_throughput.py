@@ -167,7 +167,7 @@ def main() -> None:
     for name in ("num_envs", "repeats", "max_episode_steps") + (("chunk_size",) if args.chunk_size is not None else ()):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if args.num_envs > 1 and args.sim_backend == "cpu":
+    if args.num_envs > 1 and args.sim_backend in ("cpu", "physx_cpu"):
         parser.error("--num-envs > 1 needs the GPU sim (--sim-backend physx_cuda): the CPU sim runs one env per process")
     if args.steps < 4 * (args.chunk_size or 1):
         # (c) collects 4 batches of steps // (4 H) chunks: at least one chunk each
