@@ -48,6 +48,15 @@ def chunks(trajs, pair=None, version=None):
     return td
 
 
+def step_rows(rows):
+    """Collector rows, one per env step: (traj_id, step, done, success, mirrored pair id)."""
+    return TensorDict({"collector": {"traj_ids": torch.tensor([x[0] for x in rows])},
+                       "step": torch.tensor([x[1] for x in rows]),
+                       "mirror_pair_id": torch.tensor([x[4] for x in rows])[:, None],
+                       "next": {"done": torch.tensor([x[2] for x in rows])[:, None],
+                                "success": torch.tensor([x[3] for x in rows])[:, None]}}, [len(rows)])
+
+
 def make_rb(sampler, size=1000, cls=ReplayBuffer):
     return cls(storage=LazyTensorStorage(size), sampler=sampler, batch_size=sampler.num_trajectories)
 
@@ -387,25 +396,18 @@ def test_in_flight_only_keeps_a_mirrored_pair_together_across_an_update(version_
 def test_a_pair_whose_finished_member_is_overwritten_is_not_returned_split(quick_check_first):
     """Pair 0 = trajectories 0 (ε) and 1 (−ε). Trajectory 0 finishes first, then the storage
     overwrites it whole while 1 still runs: 1 alone must not fill Ω as if it were a single."""
-    def rows(r):  # (tid, step, done, success, pair)
-        return TensorDict({"collector": {"traj_ids": torch.tensor([x[0] for x in r])},
-                           "step": torch.tensor([x[1] for x in r]),
-                           "mirror_pair_id": torch.tensor([x[4] for x in r])[:, None],
-                           "next": {"done": torch.tensor([x[2] for x in r])[:, None],
-                                    "success": torch.tensor([x[3] for x in r])[:, None]}}, [len(r)])
-
     sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0, mirrored=True)
     rb = ReplayBuffer(storage=LazyTensorStorage(5), sampler=sampler, batch_size=2)
-    rb.extend(rows([(0, 0, True, True, 0), (1, 0, False, False, 0)]))
+    rb.extend(step_rows([(0, 0, True, True, 0), (1, 0, False, False, 0)]))
     if quick_check_first:  # only the quick check sees the pair whole (too few successes for a scan)
         assert not rb.can_sample()
     else:
         sampler.omega_status(rb.storage)
-    rb.extend(rows([(2, 0, False, False, 1), (1, 1, False, False, 0)]))  # row 0 reset alone: pair 1
-    rb.extend(rows([(2, 1, True, True, 1), (1, 2, True, True, 0)]))  # overwrites trajectory 0 whole
+    rb.extend(step_rows([(2, 0, False, False, 1), (1, 1, False, False, 0)]))  # row 0 reset alone: pair 1
+    rb.extend(step_rows([(2, 1, True, True, 1), (1, 2, True, True, 0)]))  # overwrites trajectory 0 whole
     assert not rb.can_sample()  # 2 (a single) and 1 (half of pair 0): not a whole Ω
     assert sampler.omega_status(rb.storage)["num_successes"] == 1
-    rb.extend(rows([(3, 0, True, True, 2), (4, 0, True, True, 2)]))  # a whole pair
+    rb.extend(step_rows([(3, 0, True, True, 2), (4, 0, True, True, 2)]))  # a whole pair
     assert sorted(traj_summary(rb.sample())) == [3, 4]
 
 
@@ -413,13 +415,6 @@ def test_mirrored_streams_give_whole_trajectories_and_whole_pairs():
     """Random mirrored collector streams (4 env rows in 2 pairs, a row that ends alone starts its
     own pair id), small circular storages that overwrite: the quick check answers as the full scan,
     and every Ω holds whole trajectories and whole pairs, none returned twice."""
-    def rows(r):  # (tid, step, done, success, pair)
-        return TensorDict({"collector": {"traj_ids": torch.tensor([x[0] for x in r])},
-                           "step": torch.tensor([x[1] for x in r]),
-                           "mirror_pair_id": torch.tensor([x[4] for x in r])[:, None],
-                           "next": {"done": torch.tensor([x[2] for x in r])[:, None],
-                                    "success": torch.tensor([x[3] for x in r])[:, None]}}, [len(r)])
-
     omegas = 0
     for seed in range(24):
         rng = random.Random(seed)
@@ -462,8 +457,8 @@ def test_mirrored_streams_give_whole_trajectories_and_whole_pairs():
                 start(e)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # unscanned overwrites of the small storages
-                rb_q.extend(rows(batch))
-                rb_f.extend(rows(batch))
+                rb_q.extend(step_rows(batch))
+                rb_f.extend(step_rows(batch))
             answer = rb_q.can_sample()
             assert answer == rb_f.can_sample()
             if not answer:

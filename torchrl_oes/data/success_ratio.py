@@ -49,6 +49,12 @@ class OmegaFillTimeout(RuntimeError):
     """Too many episodes completed without Ω ever filling (successes never came)."""
 
 
+def _add_pair_members(members: dict[int, set[int]], pairs, tids) -> None:
+    """Records that trajectory ``tids[i]`` ran under mirrored pair id ``pairs[i]``."""
+    for pid, tid in zip(pairs, tids):
+        members.setdefault(pid, set()).add(tid)
+
+
 class SuccessRatioSampler(Sampler):
     r"""Samples the Online-ES buffer Ω: whole, complete, fresh trajectories with ``|S| > 2|F|``.
 
@@ -508,10 +514,9 @@ class SuccessRatioSampler(Sampler):
             # the members each stored pair has had: a finished member that the storage overwrote
             # whole leaves its partner alone, and a pair is never split (pairs no longer stored
             # are forgotten)
-            now: dict[int, set[int]] = {}
-            for j, tid in enumerate(tids):
-                now.setdefault(pair[j], set()).add(tid)
-            self._pair_members = {k: self._pair_members.get(k, set()) | v for k, v in now.items()}
+            members = {k: self._pair_members.get(k, set()) for k in set(pair)}
+            _add_pair_members(members, pair, tids)
+            self._pair_members = members
         for tid in list(self._first_stamp):
             if tid not in present and tid not in self._seen_complete and tid not in self._broken_ids:
                 # a running trajectory whose every stored chunk was overwritten: what it goes on
@@ -749,13 +754,7 @@ class SuccessRatioSampler(Sampler):
             pair_of = cols[self.pair_key][idx]
             span = int(uniq.max()) + 1 if uniq.numel() else 1
             combos = torch.unique(pair_of * span + traj[idx])  # 1-D: far cheaper than unique(dim=1)
-            members = self._pair_members
-            for pid, tid in zip((combos // span).tolist(), (combos % span).tolist()):
-                known = members.get(pid)
-                if known is None:
-                    members[pid] = {tid}
-                elif tid not in known:
-                    known.add(tid)
+            _add_pair_members(self._pair_members, (combos // span).tolist(), (combos % span).tolist())
         for tid, f in first_of.items():
             if tid not in self._broken_ids:
                 self._first_stamp.setdefault(tid, f)
@@ -914,8 +913,7 @@ class SuccessRatioSampler(Sampler):
         iteration protocol): ``for omega in rb`` yields Ω's while they can be filled, then stops.
         ``False`` before any ``can_sample`` / ``sample`` has seen the storage (the first ``sample``
         then says why it cannot fill, if it cannot)."""
-        ref = getattr(self, "_storage_ref", None)
-        storage = None if ref is None else ref()
+        storage = self._last_storage()
         if storage is None:
             return False
         return not self.can_sample(storage)
@@ -923,6 +921,11 @@ class SuccessRatioSampler(Sampler):
     @ran_out.setter
     def ran_out(self, value) -> None:
         return
+
+    def _last_storage(self) -> Storage | None:
+        """The storage the last scan read (held weakly; ``None`` before any scan or once it is gone)."""
+        ref = getattr(self, "_storage_ref", None)
+        return None if ref is None else ref()
 
     def _running_at_empty(self) -> set[int]:
         """The trajectories still running when the buffer is emptied (``ReplayBuffer.empty`` calls
@@ -932,8 +935,7 @@ class SuccessRatioSampler(Sampler):
         (TorchRL's ``Collector`` numbers its trajectories from 0): its episode under such an id
         would be dropped too."""
         running = set(getattr(self, "_broken_ids", set()))
-        ref = getattr(self, "_storage_ref", None)
-        storage = None if ref is None else ref()
+        storage = self._last_storage()
         n = 0 if storage is None else len(storage)
         if n == 0:
             if storage is None and getattr(self, "_write_count", 0) > 0:

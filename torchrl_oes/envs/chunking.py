@@ -78,9 +78,11 @@ class ChunkedAction(MultiAction):
 
     def _event_shapes_from_parent(self) -> None:
         parent = self.parent
-        spec = parent.full_action_spec
-        ndim = len(parent.batch_size)
-        self._chunk_event_shapes = self._event_shapes(spec, ndim)
+        self._remember_shapes(parent.full_action_spec, len(parent.batch_size))
+
+    def _remember_shapes(self, action_spec, ndim: int) -> None:
+        """The chunk shapes ``_inv_call`` checks, and the env they were read from."""
+        self._chunk_event_shapes = self._event_shapes(action_spec, ndim)
         self._shapes_owner = self._owner_id()
 
     def _keys(self, action_spec) -> list[tuple]:
@@ -98,8 +100,7 @@ class ChunkedAction(MultiAction):
         base = input_spec["full_action_spec"] if "full_action_spec" in input_spec.keys() else None
         fixed = {}
         if base is not None:
-            self._chunk_event_shapes = self._event_shapes(base, ndim)
-            self._shapes_owner = self._owner_id()
+            self._remember_shapes(base, ndim)
             for action_key, chunk_key in self._keys(base):
                 # MultiAction makes the chunk dim dynamic (-1); the same spec at the fixed length,
                 # whatever its kind (Bounded, Categorical, OneHot, ...): one action's spec repeated H times

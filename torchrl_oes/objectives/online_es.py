@@ -440,12 +440,7 @@ class OnlineESLoss(LossModule):
             trajectories = (uniq.numel(), inverse)
             per_trajectory = self.baseline == "mean" or (self.reduction == "mean" and self.average == "trajectories")
             if weight is not None and per_trajectory:  # one weight per trajectory, as J: checked the same way
-                w_valid = weight[valid_or_all]
-                first = torch.full((uniq.numel(),), w_valid.numel(), dtype=torch.long, device=w_valid.device)
-                first = first.scatter_reduce(
-                    0, inverse, torch.arange(w_valid.numel(), device=w_valid.device), reduce="amin"
-                )
-                if not torch.equal(w_valid[first][inverse], w_valid):
+                if self._per_trajectory_value(weight[valid_or_all], trajectories) is None:
                     raise ValueError(
                         f"OnlineESLoss: the weights {keys.weight!r} differ between chunks of the same "
                         f"trajectory ({keys.traj_ids!r}); they are one value per trajectory."
@@ -476,6 +471,16 @@ class OnlineESLoss(LossModule):
         )
         metrics["feedback_baseline"] = b.detach()
         return TensorDict({"loss_oes": loss, **metrics}, batch_size=[])
+
+    @staticmethod
+    def _per_trajectory_value(values: torch.Tensor, trajectories: tuple[int, torch.Tensor]) -> torch.Tensor | None:
+        """Each trajectory's value (``values``: one per valid chunk), or ``None`` when the chunks of
+        one trajectory disagree (J and the weights are one value per trajectory)."""
+        num, inverse = trajectories
+        first = torch.full((num,), values.numel(), dtype=torch.long, device=values.device)
+        first = first.scatter_reduce(0, inverse, torch.arange(values.numel(), device=values.device), reduce="amin")
+        per_trajectory = values[first]
+        return per_trajectory if torch.equal(per_trajectory[inverse], values) else None
 
     @staticmethod
     def _per_trajectory_mean(values: torch.Tensor, trajectories: tuple[int, torch.Tensor]) -> torch.Tensor:
@@ -520,13 +525,8 @@ class OnlineESLoss(LossModule):
         with torch.no_grad():
             J = feedback[valid]
             if trajectories is not None:
-                num, inverse = trajectories
-                first = torch.full((num,), J.numel(), dtype=torch.long, device=J.device)
-                first = first.scatter_reduce(
-                    0, inverse, torch.arange(J.numel(), device=J.device), reduce="amin"
-                )
-                J_traj = J[first]
-                if not torch.equal(J_traj[inverse], J):
+                J_traj = self._per_trajectory_value(J, trajectories)
+                if J_traj is None:
                     raise ValueError(
                         f"OnlineESLoss: the feedback {keys.feedback!r} differs between chunks of "
                         f"the same trajectory ({keys.traj_ids!r}); J is one value per trajectory."
