@@ -5,7 +5,7 @@ import gymnasium as gym
 import pytest
 import torch
 from torchrl.collectors import Collector, MultiSyncCollector
-from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
 from torchrl.envs.utils import RandomPolicy, check_env_specs
 
 from torchrl_oes.envs import ChunkedAction, ManiSkillEnv, ManiSkillWrapper, SceneConfig, make_maniskill_env
@@ -165,6 +165,40 @@ def test_parallel_workers_spread_a_cycled_pool():
     assert env.reset()["scene_id"].view(-1).tolist() == [0, 1]
     assert env.reset()["scene_id"].view(-1).tolist() == [2, 3]
     env.close()
+
+
+def test_num_workers_returns_a_parallel_env_as_gymenv_does():
+    env = ManiSkillEnv(
+        env_name="PushCube-v1", num_workers=2, scenes=dict(mode="pool", num_scenes=4), **CPU
+    )
+    assert isinstance(env, ParallelEnv) and env.batch_size == (2,)
+    assert env.reset()["scene_id"].view(-1).tolist() == [0, 1]  # the pool spread over workers
+    assert env.reset()["scene_id"].view(-1).tolist() == [2, 3]
+    td = env.rollout(3, break_when_any_done=False)  # resets first: back to scenes 0 / 1
+    assert td["next", "scene_id"].shape == (2, 3, 1) and td["action"].shape[:2] == (2, 3)
+    assert td["next", "scene_id"][:, -1].view(-1).tolist() == [0, 1]
+    env.close()
+    single = ManiSkillEnv(env_name="PushCube-v1", num_workers=1, **CPU)
+    assert not isinstance(single, ParallelEnv) and single.env_name == single.env_id == "PushCube-v1"
+    single.close()
+
+
+@pytest.mark.parametrize(
+    "args, kwargs, error, match",
+    [
+        ((), {}, TypeError, "needs a task id"),
+        (("PushCube-v1",), {"env_name": "PushCube-v1"}, TypeError, "task id more than once"),
+        ((), {"env_id": "PushCube-v1", "env_name": "PickCube-v1", "num_workers": 2}, TypeError, "more than once"),
+        ((3,), {}, TypeError, "must be a str"),
+        (("PushCub-v1",), {"num_workers": 2}, ValueError, "Unknown ManiSkill env id"),
+        (("PushCube-v1",), {"num_workers": 2, "num_envs": 2}, ValueError, "num_envs=2 on ManiSkill's CPU sim"),
+        (("PushCube-v1",), {"num_workers": 2, "obs_mode": "bogus"}, ValueError, "obs_mode"),
+    ],
+)
+def test_task_id_and_num_workers_bad_input_before_any_worker_starts(args, kwargs, error, match):
+    kwargs = {"sim_backend": "cpu", **kwargs}
+    with pytest.raises(error, match=match):
+        ManiSkillEnv(*args, **kwargs)
 
 
 def test_partial_reset_serial_env():

@@ -28,7 +28,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data.tensor_specs import Bounded, Categorical, Composite, TensorSpec, Unbounded
 from torchrl.data.utils import DEVICE_TYPING
-from torchrl.envs.common import _EnvWrapper
+from torchrl.envs.common import _EnvPostInit, _EnvWrapper
 from torchrl.envs.utils import _classproperty
 
 from torchrl_oes.envs.scenes import SceneConfig, SceneScheduler
@@ -136,6 +136,19 @@ def _check_num_envs(num_envs: Any) -> int:
     return num_envs
 
 
+def _check_obs_mode(obs_mode: Any) -> None:
+    """ManiSkill's own parse of ``obs_mode`` (an ``AssertionError`` deep in the task's constructor,
+    after the scene is built), here as one ``ValueError`` before anything is built."""
+    from mani_skill.envs.utils.observations import parse_obs_mode_to_struct
+
+    if not isinstance(obs_mode, str):
+        raise TypeError(f"obs_mode must be a str such as 'state' or 'rgb', got {obs_mode!r}.")
+    try:
+        parse_obs_mode_to_struct(obs_mode)
+    except AssertionError as err:
+        raise ValueError(f"obs_mode={obs_mode!r}: {err}") from None
+
+
 def _gym_make_kwargs(
     gym_kwargs: Mapping | None,
     *,
@@ -156,6 +169,7 @@ def _gym_make_kwargs(
         obs_mode = "state"
         if from_pixels:
             obs_mode = "rgb" if pixels_only else "state+rgb"
+    _check_obs_mode(obs_mode)
     own: dict[str, Any] = dict(num_envs=num_envs, obs_mode=obs_mode, sim_backend=sim_backend)
     for key, value in (
         ("control_mode", control_mode),
@@ -754,16 +768,57 @@ def _masked_merge(new: TensorDictBase, old: TensorDictBase, active: torch.Tensor
     return new.apply(pick, old)
 
 
-class ManiSkillEnv(ManiSkillWrapper):
+class _ManiSkillEnvMeta(_EnvPostInit):
+    """TorchRL's ``num_workers`` convention (as :class:`~torchrl.envs.GymEnv`'s metaclass):
+    ``ManiSkillEnv(env_id, num_workers=N)`` without a ``worker_index`` returns a
+    :class:`~torchrl.envs.ParallelEnv` of ``N`` workers, worker ``i`` built as
+    ``ManiSkillEnv(env_id, worker_index=i, num_workers=N, ...)``."""
+
+    def __call__(cls, *args, **kwargs):
+        num_workers = kwargs.get("num_workers", 1)
+        if "worker_index" in kwargs or isinstance(num_workers, bool) or not isinstance(num_workers, int):
+            return super().__call__(*args, **kwargs)  # a worker, or the wrapper's own error
+        if num_workers <= 1:
+            return super().__call__(*args, **kwargs)
+        kwargs = dict(kwargs)
+        kwargs.pop("num_workers")
+        env_id = _env_id_arg(args, kwargs)
+        return _worker_env(cls, env_id, num_workers, kwargs, parallel=True)
+
+
+def _env_id_arg(args: tuple, kwargs: dict) -> str:
+    """The task id from ``ManiSkillEnv``'s arguments: positional, ``env_id=`` or TorchRL's
+    ``env_name=`` (popped from ``kwargs``); one clear error when it is missing or given twice."""
+    named = {k: kwargs.pop(k) for k in ("env_id", "env_name") if k in kwargs}
+    if len(args) > 1:
+        raise TypeError(f"ManiSkillEnv takes the task id as its only positional argument, got {len(args)}.")
+    given = list(args) + list(named.values())
+    if not given:
+        raise TypeError("ManiSkillEnv needs a task id: ManiSkillEnv('PickCube-v1') (or env_name=...).")
+    if len(given) > 1:
+        raise TypeError(f"ManiSkillEnv got the task id more than once: {given}; give one.")
+    env_id = given[0]
+    if not isinstance(env_id, str):
+        raise TypeError(f"The ManiSkill task id must be a str, got {env_id!r}.")
+    return env_id
+
+
+class ManiSkillEnv(ManiSkillWrapper, metaclass=_ManiSkillEnvMeta):
     """Build a ManiSkill3 env from its id and wrap it for TorchRL.
 
     Args:
-        env_id: a registered ManiSkill id, e.g. ``"PickCube-v1"``.
+        env_id: a registered ManiSkill id, e.g. ``"PickCube-v1"``; TorchRL's ``env_name=`` keyword
+            is accepted too.
 
     Keyword Args:
         num_envs: parallel envs in the simulator. The CPU sim runs one env per process: use
-            ``num_envs=1`` and vectorise with :func:`make_maniskill_env` (its ``num_envs``) or
-            :class:`~torchrl.envs.ParallelEnv`. Defaults to 1.
+            ``num_envs=1`` and vectorise with ``num_workers``, :func:`make_maniskill_env` (its
+            ``num_envs``) or :class:`~torchrl.envs.ParallelEnv`. Defaults to 1.
+        num_workers: as in :class:`~torchrl.envs.GymEnv`: with ``num_workers=N > 1`` (and no
+            ``worker_index``) the call returns a :class:`~torchrl.envs.ParallelEnv` of ``N``
+            workers, each a ``ManiSkillEnv`` built with the other arguments, batch size
+            ``[N]`` (``[N, num_envs]`` when ``num_envs > 1``). Cycled scene pools are spread
+            over the workers, and unseeded workers draw different scenes. Defaults to 1.
         obs_mode: ManiSkill observation mode (``"state"`` default, ``"state_dict"``, ``"rgb"``,
             ``"depth"``, ``"rgbd"``, ``"state+rgb"``, ...). With ``from_pixels=True`` it defaults to
             ``"state+rgb"`` (``"rgb"`` with ``pixels_only=True``).
@@ -786,12 +841,16 @@ class ManiSkillEnv(ManiSkillWrapper):
         >>> env = ManiSkillEnv("PushCube-v1", sim_backend="cpu", scenes={"mode": "pool", "num_scenes": 5})
         >>> env.reset()["scene_id"]
         tensor([[0]])
+        >>> env = ManiSkillEnv("PushCube-v1", sim_backend="cpu", num_workers=2)  # a ParallelEnv
+        >>> env.batch_size
+        torch.Size([2])
     """
 
     def __init__(
         self,
-        env_id: str,
+        env_id: str | None = None,
         *,
+        env_name: str | None = None,
         num_envs: int = 1,
         obs_mode: str | None = None,
         control_mode: str | None = None,
@@ -806,17 +865,17 @@ class ManiSkillEnv(ManiSkillWrapper):
             raise ImportError("mani_skill is not installed: pip install mani-skill")
         import gymnasium as gym
 
+        named = {} if env_name is None else {"env_name": env_name}
+        env_id = _env_id_arg(() if env_id is None else (env_id,), named)
         _check_env_id(env_id)
-        num_envs = int(num_envs)
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
+        num_envs = _check_num_envs(num_envs)
         sim_backend = _resolve_backend(sim_backend)
         if sim_backend == "physx_cpu" and num_envs != 1:
             raise ValueError(
                 f"num_envs={num_envs} on ManiSkill's CPU sim: the CPU sim runs one env per "
-                "process. Use make_maniskill_env(..., num_envs=N), which runs N single-env "
-                "workers (TorchRL ParallelEnv / SerialEnv), or use sim_backend='physx_cuda' "
-                "on a GPU."
+                "process. Use ManiSkillEnv(..., num_workers=N) (a TorchRL ParallelEnv of N "
+                "single-env workers) or make_maniskill_env(..., num_envs=N) (ParallelEnv / "
+                "SerialEnv), or use sim_backend='physx_cuda' on a GPU."
             )
         make_kwargs = _gym_make_kwargs(
             gym_kwargs,
@@ -836,6 +895,11 @@ class ManiSkillEnv(ManiSkillWrapper):
 
     @property
     def env_id(self) -> str:
+        return self._env_id
+
+    @property
+    def env_name(self) -> str:
+        """The task id under TorchRL's name for it (as :class:`~torchrl.envs.GymEnv`'s)."""
         return self._env_id
 
 
@@ -916,11 +980,56 @@ def _sim_device(sim_backend: str) -> torch.device:
     return torch.device("cuda" if _resolve_backend(sim_backend) == "physx_cuda" else "cpu")
 
 
-def _make_worker(env_id: str, worker_index: int, num_workers: int, kwargs: dict) -> ManiSkillEnv:
-    # unbatched workers: the batched env stacks them into [num_workers]
-    return ManiSkillEnv(
-        env_id, worker_index=worker_index, num_workers=num_workers, batch_size=[], **kwargs
+def _make_worker(
+    cls: type, env_id: str, worker_index: int, num_workers: int, kwargs: dict
+) -> ManiSkillEnv:
+    # single-env workers are unbatched: the batched env stacks them into [num_workers]
+    batch = {"batch_size": []} if kwargs.get("num_envs", 1) == 1 else {}
+    return cls(env_id, worker_index=worker_index, num_workers=num_workers, **batch, **kwargs)
+
+
+def _worker_env(
+    cls: type,
+    env_id: str,
+    num_workers: int,
+    kwargs: dict,
+    *,
+    parallel: bool = True,
+    mp_start_method: str | None = None,
+):
+    """``num_workers`` ``cls`` envs in a :class:`~torchrl.envs.ParallelEnv` (or ``SerialEnv``),
+    worker ``i`` told its place; what each worker would refuse is checked here once first (the
+    workers start lazily, where an error surfaces late and from a subprocess)."""
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    if not _has_maniskill:
+        raise ImportError("mani_skill is not installed: pip install mani-skill")
+    _check_env_id(env_id)
+    num_envs = _check_num_envs(kwargs.get("num_envs", 1))
+    backend = _resolve_backend(kwargs.get("sim_backend", "auto"))
+    if backend == "physx_cpu" and num_envs != 1:
+        raise ValueError(
+            f"num_envs={num_envs} on ManiSkill's CPU sim: the CPU sim runs one env per process; "
+            "give num_workers=N (or make_maniskill_env's num_envs=N) alone."
+        )
+    _gym_make_kwargs(
+        kwargs.get("gym_kwargs"),
+        num_envs=num_envs,
+        sim_backend=backend,
+        **{k: kwargs.get(k) for k in ("obs_mode", "control_mode", "reward_mode",
+                                      "max_episode_steps", "render_mode")},
+        from_pixels=kwargs.get("from_pixels", False),
+        pixels_only=kwargs.get("pixels_only", False),
     )
+    kwargs = dict(kwargs, sim_backend=backend)
+    fns = [
+        functools.partial(_make_worker, cls, env_id, i, num_workers, kwargs)
+        for i in range(num_workers)
+    ]
+    if not parallel:
+        return SerialEnv(num_workers, fns)
+    penv_kwargs = {} if mp_start_method is None else {"mp_start_method": mp_start_method}
+    return ParallelEnv(num_workers, fns, **penv_kwargs)
 
 
 def make_maniskill_env(
@@ -953,7 +1062,7 @@ def make_maniskill_env(
         seed: seeds the env (scene draws) when given.
         **kwargs: forwarded to :class:`ManiSkillEnv`.
     """
-    from torchrl.envs import ParallelEnv, SerialEnv, TransformedEnv
+    from torchrl.envs import TransformedEnv
 
     from torchrl_oes.envs.chunking import ChunkedAction
 
@@ -969,26 +1078,14 @@ def make_maniskill_env(
     if backend == "physx_cuda" or num_envs == 1:
         env = ManiSkillEnv(env_id, num_envs=num_envs, sim_backend=backend, **kwargs)
     else:
-        _check_env_id(env_id)
-        # what each worker's ManiSkillEnv checks, here once (the workers start lazily)
-        _gym_make_kwargs(
-            kwargs.get("gym_kwargs"),
-            num_envs=1,
-            sim_backend=backend,
-            **{k: kwargs.get(k) for k in ("obs_mode", "control_mode", "reward_mode",
-                                          "max_episode_steps", "render_mode")},
-            from_pixels=kwargs.get("from_pixels", False),
-            pixels_only=kwargs.get("pixels_only", False),
+        env = _worker_env(
+            ManiSkillEnv,
+            env_id,
+            num_envs,
+            dict(kwargs, sim_backend=backend),
+            parallel=parallel,
+            mp_start_method=mp_start_method,
         )
-        fns = [
-            functools.partial(_make_worker, env_id, i, num_envs, dict(kwargs, sim_backend=backend))
-            for i in range(num_envs)
-        ]
-        if parallel:
-            penv_kwargs = {} if mp_start_method is None else {"mp_start_method": mp_start_method}
-            env = ParallelEnv(num_envs, fns, **penv_kwargs)
-        else:
-            env = SerialEnv(num_envs, fns)
     if chunk_size is not None:
         env = TransformedEnv(env, ChunkedAction(chunk_size))
     if seed is not None:
