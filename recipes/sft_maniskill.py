@@ -11,7 +11,7 @@ script is the Hydra entry point. Every field of the config is commented in
 
 Outputs (Hydra run dir, ``outputs/<date>/<time>/``): ``actor.pt`` (weights, normalization, and
 in ``extra`` env id / control mode / chunk size / horizon / config / final evaluation) and the
-CSV logs (``train/loss_flow``, ``eval/success_once``, ``time/...``). The checkpoint is also
+CSV logs (``loss/flow``, ``eval/success_once``, ``time/...``). The checkpoint is also
 copied to the SFT cache (``torchrl_oes.sft.cache_path(cfg)``) for ``load_or_train_sft``.
 Evaluate it again with ``python -m torchrl_oes.evaluation --checkpoint <run dir>/actor.pt``.
 """

@@ -190,6 +190,22 @@ def test_dit_velocity_net_in_actor():
     assert all(p.grad is not None for p in actor.action_expert.parameters())
 
 
+def test_dit_takes_a_float_mlp_ratio_and_saves_it(tmp_path):
+    # DiT's own convention (mlp_ratio=4.0); an int ratio builds the same layers as before
+    net = DiTVelocityNet(8, ACT, H, width=32, num_heads=2, mlp_ratio=2.5)
+    assert net.blocks[0].mlp[0].out_features == 80 and net.config["mlp_ratio"] == 2.5
+    assert DiTVelocityNet(8, ACT, H, width=32, num_heads=2, mlp_ratio=4.0).config["mlp_ratio"] == 4
+    actor = FlowMatchingActor(net, obs_dim=8, action_dim=ACT, chunk_size=H)
+    path = tmp_path / "dit.pt"
+    actor.save_checkpoint(path)
+    loaded = FlowMatchingActor.load_checkpoint(path)
+    assert loaded.action_expert.blocks[0].mlp[0].out_features == 80
+    with pytest.raises(ValueError, match="mlp_ratio=0.01 gives a hidden MLP width"):
+        DiTVelocityNet(8, ACT, H, width=32, num_heads=2, mlp_ratio=0.01)
+    with pytest.raises(TypeError):  # the sizes after chunk_size are keyword-only
+        DiTVelocityNet(8, ACT, H, 32)
+
+
 # ----------------------------------------------------------------------------- exploration
 
 

@@ -98,6 +98,7 @@ def test_cache_key_tracks_training_sections_only(dirs):
         ({"policy": {"mlp": {"time_embed_dim": 63}}}, "policy.mlp.time_embed_dim must be even"),
         ({"policy": {"net": "dit", "dit": {"time_embed_dim": 9}}}, "policy.dit.time_embed_dim must be even"),
         ({"policy": {"net": "dit", "dit": {"num_heads": 0}}}, "policy.dit.num_heads must be an integer >= 1"),
+        ({"policy": {"net": "dit", "dit": {"mlp_ratio": 0.001}}}, "policy.dit.mlp_ratio must be > 0"),
     ],
 )
 def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):
@@ -160,7 +161,7 @@ def test_train_sft_end_to_end(dirs, trained):
     # cached copy, and the CSV logs with the fixed metric names
     assert sft.cache_path(cfg).is_file()
     scalars = dirs["runs"] / "first" / "sft_maniskill" / "scalars"
-    for name in ("train/loss_flow", "eval/success_once", "eval/fixed/success_once",
+    for name in ("loss/flow", "eval/success_once", "eval/fixed/success_once",
                  "time/train_s", "time/total_s"):
         assert (scalars / f"{name}.csv").is_file(), name
 

@@ -12,7 +12,7 @@ trained policy:
 3. model: :func:`~torchrl_oes.modules.make_flow_actor` with
    :func:`~torchrl_oes.modules.fit_normalization` on the demos (actions min/max → [-1, 1]);
 4. training: :class:`~torchrl_oes.objectives.FlowMatchingBCLoss` + Adam on minibatches from a
-   TorchRL replay buffer; periodic small evaluations; a TorchRL logger (``train/loss_flow``,
+   TorchRL replay buffer; periodic small evaluations; a TorchRL logger (``loss/flow``,
    ``eval/success_once``, ``time/...``);
 5. final evaluation(s) with :func:`~torchrl_oes.evaluation.evaluate_policy`;
 6. checkpoint (weights, normalization, and in ``extra`` the env id, control mode, chunk size,
@@ -163,8 +163,11 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             f"policy.dit.width={pol.dit.width} must be divisible by policy.dit.num_heads="
             f"{pol.dit.num_heads}."
         )
-    if "mlp_ratio" in net and not float(net["mlp_ratio"]) > 0:
-        raise ValueError(f"policy.{pol.net}.mlp_ratio must be > 0, got {net['mlp_ratio']!r}.")
+    if "mlp_ratio" in net and not int(int(net.get("width", 1)) * float(net["mlp_ratio"])) >= 1:
+        raise ValueError(
+            f"policy.{pol.net}.mlp_ratio must be > 0 with int(width * mlp_ratio) >= 1, got "
+            f"{net['mlp_ratio']!r}."
+        )
     if "time_embed_dim" in net and int(net["time_embed_dim"]) % 2:
         raise ValueError(f"policy.{pol.net}.time_embed_dim must be even (sine and cosine halves), got "
                          f"{net['time_embed_dim']!r}.")
@@ -543,7 +546,7 @@ def train_sft(
             count += 1
             if step % int(cfg.train.log_every) == 0 or step == steps:
                 last_loss = running / count
-                log({"train/loss_flow": last_loss, "time/train_s": train_time,
+                log({"loss/flow": last_loss, "time/train_s": train_time,
                      "time/train_steps_per_s": step / max(train_time, 1e-9)}, step)
                 bar.set_postfix(loss_flow=f"{last_loss:.4f}", refresh=False)
                 running, count = 0.0, 0

@@ -111,6 +111,7 @@ class MLPVelocityNet(nn.Module):
         obs_dim: int,
         action_dim: int,
         chunk_size: int,
+        *,
         hidden: int = 256,
         depth: int = 3,
         time_embed_dim: int = 64,
@@ -167,7 +168,7 @@ def _modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torc
 class _DiTBlock(nn.Module):
     """Self-attention + MLP block with adaLN-Zero conditioning (Peebles & Xie, DiT)."""
 
-    def __init__(self, width: int, num_heads: int, mlp_ratio: int) -> None:
+    def __init__(self, width: int, num_heads: int, mlp_ratio: float) -> None:
         super().__init__()
         if width % num_heads:
             raise ValueError(f"width ({width}) must be divisible by num_heads ({num_heads}).")
@@ -177,9 +178,9 @@ class _DiTBlock(nn.Module):
         self.proj = nn.Linear(width, width)
         self.norm2 = nn.LayerNorm(width, elementwise_affine=False, eps=1e-6)
         self.mlp = nn.Sequential(
-            nn.Linear(width, mlp_ratio * width),
+            nn.Linear(width, int(width * mlp_ratio)),
             nn.GELU(approximate="tanh"),
-            nn.Linear(mlp_ratio * width, width),
+            nn.Linear(int(width * mlp_ratio), width),
         )
         self.ada = nn.Sequential(nn.SiLU(), nn.Linear(width, 6 * width))
         nn.init.zeros_(self.ada[-1].weight)
@@ -245,13 +246,19 @@ class DiTVelocityNet(nn.Module):
         obs_dim: int,
         action_dim: int,
         chunk_size: int,
+        *,
         width: int = 64,
         depth: int = 2,
         num_heads: int = 4,
         time_embed_dim: int = 64,
-        mlp_ratio: int = 4,
+        mlp_ratio: float = 4,
     ) -> None:
         super().__init__()
+        mlp_ratio = float(mlp_ratio)
+        if not int(width * mlp_ratio) >= 1:
+            raise ValueError(
+                f"mlp_ratio={mlp_ratio} gives a hidden MLP width int(width * mlp_ratio) < 1 (width={width})."
+            )
         self.config = {
             "kind": self.kind,
             "obs_dim": int(obs_dim),
@@ -261,7 +268,7 @@ class DiTVelocityNet(nn.Module):
             "depth": int(depth),
             "num_heads": int(num_heads),
             "time_embed_dim": int(time_embed_dim),
-            "mlp_ratio": int(mlp_ratio),
+            "mlp_ratio": int(mlp_ratio) if mlp_ratio.is_integer() else mlp_ratio,
         }
         self.obs_dim = obs_dim
         self.action_dim = action_dim
