@@ -125,7 +125,7 @@ def trajectory_gradients(loss_fn, trajs: list[dict]) -> tuple[torch.Tensor, list
         if grads is None:
             grads = h.new_empty(len(trajs), h.numel())
         grads[i] = h
-        drifts.append(float(out["drift"]) if "drift" in out.keys() else float("nan"))
+        drifts.append(float(out["drift"]))  # NaN when the batch has no tau
     return grads, drifts
 
 

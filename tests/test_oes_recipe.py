@@ -197,6 +197,9 @@ def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):
     assert first["noise_norm"] > 0
     assert first["feedback_baseline"] == 0.0  # J as given by default (oes.feedback_baseline=null)
     assert (run / "oes_maniskill" / "scalars" / "train" / "feedback_baseline.csv").is_file()
+    # the training clock at each curve point, under the time/ prefix the other recipes use
+    train_s = (run / "oes_maniskill" / "scalars" / "time" / "train_s.csv").read_text().split()
+    assert len(train_s) == len(summary["curve"])
     # cosine schedule: the first update uses oes.lr, the second half of it (T_max = 2)
     assert first["lr"] == pytest.approx(cfg.oes.lr)
     assert summary["train_stats"][1]["lr"] == pytest.approx(0.5 * cfg.oes.lr)

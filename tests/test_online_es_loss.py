@@ -85,7 +85,9 @@ def test_metrics_on_fresh_data():
     out = OnlineESLoss(policy)(td.exclude(("collector", "traj_ids")))
     assert int(out["num_success"]) == 9 and int(out["num_failure"]) == 3
     # without τ there is no drift / noise_norm
-    assert "drift" not in OnlineESLoss(policy)(td.exclude("action")).keys()
+    loss = OnlineESLoss(policy)
+    out = loss(td.exclude("action"))  # no tau: the two metrics are NaN, every out_key is there
+    assert set(loss.out_keys) <= set(out.keys()) and out["drift"].isnan() and out["noise_norm"].isnan()
 
 
 def test_reductions_mask_and_weights():

@@ -204,6 +204,16 @@ def test_the_handle_steers_the_env_after_torchrl_clones_it():
     assert (env.rollout(2, policy, break_when_any_done=False)["next", "action_noise"] != 0).any()
 
 
+def test_in_a_replay_buffer_it_is_refused_not_applied_to_stored_chunks():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    rb = ReplayBuffer(storage=LazyTensorStorage(8), transform=TrajectoryPerturbation(sigma=0.1, seed=0))
+    chunk = torch.zeros(2, 4, 2)
+    with pytest.raises(RuntimeError, match="not in an env.*ReplayBuffer's extend"):
+        rb.extend(TensorDict(action=chunk, batch_size=[2]))
+    assert len(rb) == 0  # nothing was written with fresh noise on it
+
+
 def test_mirrored_odd_batch_errors():
     env = make_env(TrajectoryPerturbation(sigma=0.3, mirrored=True), (3,))
     with pytest.raises(ValueError, match="even"):
@@ -347,6 +357,24 @@ def test_schedule_values_and_state_dict():
     # constant sigma: only update_idx moves
     t4 = TrajectoryPerturbation(sigma=0.03)
     assert t4.step_schedule() == pytest.approx(0.03) and int(t4.update_idx) == 1
+
+
+def test_a_transformed_env_state_dict_resumes_the_noise_stream():
+    t = TrajectoryPerturbation(sigma=0.2, seed=3)
+    env = make_env(t, (2,))
+    rollout(env, steps=2)
+    state = env.state_dict()  # what a TorchRL checkpoint of the env holds
+    after = rollout(env, steps=2)["next", "action_noise"]
+    t2 = TrajectoryPerturbation(sigma=0.2, seed=99).set_enabled(False)
+    env2 = make_env(t2, (2,))
+    env2.load_state_dict(state)
+    assert t2.enabled and t2._seed == 3
+    torch.testing.assert_close(rollout(env2, steps=2)["next", "action_noise"], after)
+    # a state saved before the extra state (the buffers only) still loads, leaving the stream alone
+    old = {k: v for k, v in t.state_dict().items() if not k.endswith("_extra_state")}
+    t3 = TrajectoryPerturbation(sigma=0.1, seed=5)
+    t3.load_state_dict(old)
+    assert float(t3.sigma) == pytest.approx(0.2) and t3._seed == 5
 
 
 def test_seeded_reproducible():

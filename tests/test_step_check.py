@@ -82,6 +82,11 @@ def test_state_dict_round_trip_continues_the_same_way():
 
     assert run(None) == run(2) == run(3)
     assert run(None)[0] == ["accept", "backtrack", "revert", "accept", "backtrack"]
+    # a state means its own reference mode: loaded into a check of the other mode it is refused
+    best = SuccessStepCheck([torch.nn.Parameter(torch.zeros(1))], reference="best")
+    best.judge(80, 100)
+    with pytest.raises(ValueError, match="saved with reference='best'.*reference='last'"):
+        SuccessStepCheck([torch.nn.Parameter(torch.zeros(1))]).load_state_dict(best.state_dict())
 
 
 @pytest.mark.parametrize("kwargs, match", [

@@ -546,6 +546,13 @@ class SuccessStepCheck:
                 "reference_mode": self.reference}
 
     def load_state_dict(self, state: dict) -> None:
+        saved = state.get("reference_mode", "last")  # states before the key compared with the last point
+        if saved != self.reference:
+            raise ValueError(
+                f"SuccessStepCheck: the state was saved with reference={saved!r}, this check has "
+                f"reference={self.reference!r} (its saved rate means the {saved} accepted one); build "
+                f"the check with reference={saved!r}."
+            )
         self._origin, self._delta = state["origin"], state["delta"]
         self._reference = None if state["reference"] is None else tuple(int(v) for v in state["reference"])
         self.scale, self.retries = float(state["scale"]), int(state["retries"])
@@ -1141,7 +1148,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             else:
                 adapted = evaluate(actor, episodes, f"adapted@{update}")
             point["adapted"] = adapted.to_dict(episodes=False)
-            metrics = adapted.metrics("eval/")
+            metrics = {**adapted.metrics("eval/"), "time/train_s": point["train_s"]}
             if with_baseline:
                 base = evaluate_baseline(episodes, f"baseline@{update}")
                 point["baseline"] = base.to_dict(episodes=False)
@@ -1514,7 +1521,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         # when the curve already had it (a resumed finished run evaluates the same weights again)
         log({**final["adapted"].metrics("eval/"),
              **(final["baseline"].metrics("eval_baseline/") if "baseline" in final else {}),
-             **(final["kept"].metrics("eval_kept/") if "kept" in final else {})}, updates)
+             **(final["kept"].metrics("eval_kept/") if "kept" in final else {}),
+             "time/train_s": train_time}, updates)
     if every_save and updates:
         # again with the final evaluation: a later resume (more updates) keeps this point of the
         # curve and reuses the baseline's result

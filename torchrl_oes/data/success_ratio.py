@@ -980,7 +980,7 @@ class SuccessRatioSampler(Sampler):
         self._num_dropped_broken = len(carried)
 
     def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
+        state = super().__getstate__()  # TorchRL's: the generator (_rng) is not pickled
         state.pop("_storage_ref", None)  # a weak reference (not picklable); the next scan sets it
         return state
 

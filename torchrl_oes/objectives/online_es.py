@@ -45,8 +45,10 @@ class OnlineESLoss(LossModule):
     (same direction, a batch-dependent scale). Without a ``traj_ids`` entry every chunk counts
     as its own trajectory (both choices agree). ``reduction="sum"`` returns the plain sum and
     ``reduction="none"`` the per-chunk terms ``J ‖·‖²`` (masked ones zeroed). Reductions go through
-    :meth:`~torchrl.objectives.LossModule._reduce_loss`, so padding masks
-    (``("collector", "mask")``, see :attr:`loss_mask_key`) and weights behave as in TorchRL.
+    :meth:`~torchrl.objectives.LossModule._reduce_loss`, so padding masks (TorchRL's
+    :attr:`loss_mask_key`: ``"auto"`` by default, which reads ``("collector", "mask")`` and the value
+    estimators' ``"shifted_valid"`` when present; ``set_keys(mask=key)`` names one entry) and weights
+    behave as in TorchRL.
     With per-trajectory ``weight`` ``w_i``, ``"mean"`` divides by ``Σ_i w_i`` instead of ``|Ω|``.
 
     Args:
@@ -86,8 +88,9 @@ class OnlineESLoss(LossModule):
           ``action_key`` (``"action"``).
         * ``traj_ids`` (optional): trajectory ids. Defaults to ``("collector", "traj_ids")``.
         * ``weight`` (optional): per-trajectory weights. Defaults to ``"trajectory_weight"``.
-        * ``mask`` (optional): padding mask. Defaults to ``("collector", "mask")``, read through
-          :attr:`loss_mask_key` (``set_keys(mask=...)`` sets it).
+        * ``mask`` (optional): padding mask. ``set_keys(mask=key)`` makes ``key`` the
+          :attr:`loss_mask_key`; until then TorchRL's ``"auto"`` reads ``("collector", "mask")``
+          and ``"shifted_valid"`` (each when present; chunks masked by either are left out).
 
     :attr:`in_keys` lists the required entries only (so that ``td.select(*loss.in_keys)`` works
     on any batch); the optional ones are read when present. Keep them when you subset a batch:
@@ -98,7 +101,8 @@ class OnlineESLoss(LossModule):
     ``J <= 0``, counted per trajectory when ``traj_ids`` are present, else per chunk),
     ``"feedback_mean"`` (mean ``J``, same counting), ``"num_trajectories"``, ``"num_chunks"``,
     ``"drift"`` (mean ``‖π_θ(o, z) - τ‖`` at the current parameters: ``~0`` on fresh data) and
-    ``"noise_norm"`` (mean ``‖τ̂ - τ‖``) -- the last two only when ``action`` is present -- and
+    ``"noise_norm"`` (mean ``‖τ̂ - τ‖``) -- the last two NaN when ``action`` is absent or shaped
+    otherwise than ``τ̂``, so that every :attr:`out_keys` entry is always there -- and
     ``"feedback_baseline"`` (the ``b`` subtracted from ``J``; ``0`` without a baseline).
 
     Examples:
@@ -537,10 +541,12 @@ class OnlineESLoss(LossModule):
             out = {
                 "num_success": (J_traj > 0).sum(),
                 "num_failure": (J_traj <= 0).sum(),
-                "num_trajectories": torch.as_tensor(J_traj.numel()),
+                "num_trajectories": torch.as_tensor(J_traj.numel(), device=J_traj.device),
                 "num_chunks": num_chunks,
                 "feedback_mean": J_traj.mean() if J_traj.numel() else J_traj.new_zeros(()),
             }
+            nan = executed.new_full((), float("nan"))
+            out["drift"] = out["noise_norm"] = nan  # not measured: no tau of the chunk's shape
             action = tensordict.get(keys.action, None)
             if action is not None and action.shape == executed.shape:
                 action = action.detach().to(executed.dtype)

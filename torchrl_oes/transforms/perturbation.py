@@ -406,6 +406,45 @@ class TrajectoryPerturbation(Transform):
         self._seed = int(seed)
         self.generator = None
 
+    # ------------------------------------------------------------------ state
+    # The buffers (sigma, the schedule's position, the pair counter, the bounds) are the module's
+    # state_dict; on / off, the seed and where the noise stream is are its extra state, so that a
+    # TransformedEnv's state_dict (a TorchRL checkpoint) resumes the same epsilon stream.
+    def get_extra_state(self) -> dict:
+        gen = self.generator
+        return {
+            "enabled": self._enabled,
+            "seed": self._seed,
+            "generator_state": None if gen is None else gen.get_state(),
+            "generator_device": None if gen is None else str(gen.device),
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        self._enabled = bool(state["enabled"])
+        self._seed = None if state["seed"] is None else int(state["seed"])
+        gen_state, device = state.get("generator_state"), state.get("generator_device")
+        if gen_state is None:
+            self.generator = None  # torch's global RNG, or created from the seed at the next step
+            return
+        try:
+            gen = torch.Generator(device=device)
+            gen.set_state(gen_state)
+        except RuntimeError as err:
+            raise RuntimeError(
+                f"{type(self).__name__}: the saved noise generator lives on {device}, which this "
+                f"machine cannot restore ({err}); call set_seed() after loading to start a new stream."
+            ) from None
+        self.generator = gen
+
+    def _load_from_state_dict(self, state_dict, prefix, local_metadata, strict, missing_keys,
+                              unexpected_keys, error_msgs) -> None:
+        key = prefix + "_extra_state"
+        saved = key in state_dict
+        super()._load_from_state_dict(state_dict, prefix, local_metadata, strict, missing_keys,
+                                      unexpected_keys, error_msgs)
+        if not saved and key in missing_keys:
+            missing_keys.remove(key)  # a state saved before 2026-12-24: the buffers only
+
     def _get_generator(self, device: torch.device) -> torch.Generator | None:
         if self.generator is None and self._seed is not None:
             self.generator = torch.Generator(device=device)
@@ -543,6 +582,14 @@ class TrajectoryPerturbation(Transform):
         return self._reset_key
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.parent is None:
+            raise RuntimeError(
+                f"{type(self).__name__} is not in an env: it perturbs the chunks an env executes "
+                "(TransformedEnv(env, ...)). A ReplayBuffer's extend calls its transforms' inverse, "
+                "so here it would add fresh noise to stored chunks and overwrite their records; keep "
+                "it in the env's transforms (or call .perturb(chunk, batch_dims) to perturb a batch "
+                "by hand)."
+            )
         action = tensordict.get(self.action_key, None)
         if action is None:
             raise KeyError(
