@@ -324,6 +324,7 @@ def test_default_configs_compose():
         ("ppo_maniskill", "ppo.entropy_coeff=-0.1", "ppo.entropy_coeff must be >= 0"),
         ("ppo_maniskill", "ppo.critic_coeff=-1", "ppo.critic_coeff must be >= 0"),
         ("ppo_maniskill", "eval.num_envs=0", "eval.num_envs must be >= 1"),
+        ("grpo_maniskill", "eval.clip_actions=1", "eval.clip_actions must be true or false"),
     ],
 )
 def test_bad_config_fails_before_work(tmp_path, name, override, match):
@@ -342,6 +343,11 @@ def _check_summary(summary, run, method):
     assert [p["update"] for p in summary["curve"]] == [0, 1, 2]
     # the last point is the final evaluation (2 episodes), not a 1-episode one run just before it
     assert [p["adapted"]["num_episodes"] for p in summary["curve"]] == [1, 1, 2]
+    # the TorchRL logger has every point of the curve, the final one included, and the clocks
+    scalars = run / f"{method.lower()}_maniskill" / "scalars"  # the configs' logger.exp_name
+    for name in ("eval/success_once", "eval_baseline/success_once", "time/train_s", "time/eval_s"):
+        steps = [line.split(",")[0] for line in (scalars / f"{name}.csv").read_text().split()]
+        assert steps == [str(p["update"]) for p in summary["curve"]], name
     # training wall time along the curve: evaluations are not training, so it only grows
     train_s = [p["train_s"] for p in summary["curve"]]
     assert train_s == sorted(train_s) and train_s[-1] == pytest.approx(summary["time"]["train_s"])
@@ -371,6 +377,7 @@ def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
                "ppo.minibatch_size=5", "ppo.actor_lr=1e-4", "ppo.target_kl=null")
     summary = _recipe("ppo_maniskill").run_ppo(cfg, run_dir=tmp_path / "run")
     _check_summary(summary, tmp_path / "run", "PPO")
+    assert summary["eval_clip_actions"] is False  # the default: evaluated as trained, unclipped
     first = summary["train_stats"][0]
     assert abs(first["first_mean_ratio"] - 1.0) < 1e-3  # fresh data, first minibatch
     assert summary["chunks"] == 20 and summary["gradient_steps"] == 8
@@ -380,13 +387,24 @@ def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
     assert any(not torch.equal(sft[k], tuned[k]) for k in sft if "action_expert" in k)
 
 
-def test_grpo_recipe_runs(caches, tmp_path):
+def test_grpo_recipe_runs(caches, tmp_path, monkeypatch):
     cfg = _cfg("grpo_maniskill", caches, "env.num_envs=1", "env.reward_mode=normalized_dense",
                "env.scenes.mode=pool", "env.scenes.num_scenes=3", "grpo.iterations=2",
                "grpo.group_size=2", "grpo.groups_per_iteration=1", "grpo.minibatch_size=8",
-               "eval.every=0", "eval.every_chunks=1")  # the curve by chunks alone, from update 0
+               "eval.every=0", "eval.every_chunks=1",  # the curve by chunks alone, from update 0
+               "eval.clip_actions=true")  # evaluated as Online-ES evaluates (clipped to [-1, 1])
+    from torchrl_oes import evaluation
+
+    clips, make = [], evaluation.make_policy_env
+
+    def recording_make(*args, **kwargs):
+        clips.append(kwargs.get("clip_actions"))
+        return make(*args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "make_policy_env", recording_make)
     summary = _recipe("grpo_maniskill").run_grpo(cfg, run_dir=tmp_path / "run")
     _check_summary(summary, tmp_path / "run", "GRPO")
+    assert summary["eval_clip_actions"] is True and clips and set(clips) == {(-1.0, 1.0)}
     # the checkpoint names the pool it was trained on (the evaluation CLI's default pool)
     extra = FlowMatchingActor.load_checkpoint(summary["checkpoint"]).checkpoint_extra
     assert extra["train_scenes"] == dict(summary["scenes"]) and extra["train_scenes"]["num_scenes"] == 3

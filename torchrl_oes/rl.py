@@ -1,9 +1,12 @@
 """Shared pieces of the RL baselines (``recipes/ppo_maniskill.py``, ``recipes/grpo_maniskill.py``).
 
 The baselines fine-tune the *same* flow policy as Online-ES, from the same SFT checkpoint, on
-the same chunked ManiSkill env stack, and are evaluated the same way (the deterministic-ODE
-policy ``FlowMatchingActor`` with the fine-tuned weights, against the frozen SFT baseline, with
-:func:`~torchrl_oes.evaluation.evaluate_policy` at the same seeds). What differs is the update:
+the same chunked ManiSkill env stack, and are evaluated with the same function and seeds (the
+deterministic-ODE policy ``FlowMatchingActor`` with the fine-tuned weights, against the frozen SFT
+baseline, with :func:`~torchrl_oes.evaluation.evaluate_policy`). One difference in execution:
+Online-ES evaluates its chunks clipped to ``[-1, 1]`` (normalized), as its rollout env executes
+``clip(τ + ε)``; the baselines evaluate them as they are trained, within the simulator's bounds
+only, unless ``eval.clip_actions=true``. What differs otherwise is the update:
 a likelihood for the flow policy (:class:`~torchrl_oes.modules.FlowSDEActor`) and TorchRL's
 ``ClipPPOLoss`` with GAE advantages (PPO) or group-normalized episode returns (GRPO).
 
@@ -277,6 +280,8 @@ def validate_rl_common(cfg: DictConfig) -> None:
                          f"[{sde.sigma_min}, {sde.sigma_max}] (it would be clamped).")
     if cfg.eval.policy not in ("ode", "sde"):
         raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
+    if not isinstance(cfg.eval.get("clip_actions", False), bool):
+        raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
     if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
         raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
     if "num_envs" in cfg.eval and int(cfg.eval.num_envs) < 1:
@@ -419,11 +424,14 @@ class RunRecorder:
         ev, env_cfg, sft_env = cfg.eval, cfg.env, cfg.sft.env
         self.scenes = scenes_from_cfg(env_cfg)
 
+        self.clip_actions = bool(ev.get("clip_actions", False))
+
         def make_eval_env():
             return make_policy_env(
                 policy, sft_env.env_id, num_envs=int(ev.num_envs), scenes=self.scenes,
                 control_mode=sft_env.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
                 sim_backend=env_cfg.sim_backend, parallel=bool(env_cfg.parallel),
+                clip_actions=(-1.0, 1.0) if self.clip_actions else None,
             )
 
         self.make_eval_env = make_eval_env
@@ -483,7 +491,8 @@ class RunRecorder:
             self._eval_in_training += elapsed
         point = {"update": update, "chunks": chunks, "episodes": episodes_run, "train_s": train_s,
                  "adapted": adapted.to_dict(episodes=False), "baseline": base.to_dict(episodes=False)}
-        self.log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/")}, update)
+        self.log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/"), "time/train_s": train_s,
+                  "time/eval_s": self.eval_time}, update)
         self.curve.append(point)
         return point
 
@@ -545,6 +554,9 @@ class RunRecorder:
             self.curve.append({"update": updates, "chunks": chunks, "episodes": episodes_run,
                                "train_s": train_s,
                                **{k: v.to_dict(episodes=False) for k, v in self.final.items()}})
+            # the logger's last point of the curve, as Online-ES logs its final evaluation
+            self.log({**self.final["adapted"].metrics("eval/"), **self.final["baseline"].metrics("eval_baseline/"),
+                      "time/train_s": train_s, "time/eval_s": self.eval_time}, updates)
         sft_env = self.cfg.sft.env
         lines = [f"{self.method} on {sft_env.env_id} ({sft_env.control_mode}), scenes={self.scenes}, "
                  f"{updates} updates, {episodes_run} training episodes, {chunks} chunks",
@@ -566,6 +578,7 @@ class RunRecorder:
             "curve": self.curve, "train_stats": self.stats, "table": table, "plot": plot,
             "time": {"train_s": train_s, "eval_s": self.eval_time,
                      "total_s": time.perf_counter() - self.t_start},
+            "eval_clip_actions": self.clip_actions,
             "checkpoint": str(checkpoint), "sft_checkpoint": str(sft_path), **dict(extra or {}),
         }
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))

@@ -62,6 +62,7 @@ eval:
   num_envs: 2                  # evaluation envs
   seed: 123                    # evaluation seed (same for adapted and baseline, and as Online-ES)
   policy: ode                  # evaluate the deterministic flow (ode, as Online-ES) or the SDE sampler (sde)
+  clip_actions: false          # true: run the chunks clipped to [-1, 1] (normalized), as Online-ES evaluates; false: as trained
 
 logger:
   backend: csv                 # TorchRL logger: csv, tensorboard, wandb, mlflow or none
