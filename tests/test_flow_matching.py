@@ -160,6 +160,19 @@ def test_several_in_keys_are_concatenated():
     td = TensorDict(a=torch.randn(4, OBS), b=torch.randn(4, 2), batch_size=[4])
     actor(td)
     assert torch.equal(actor.regenerate(td), td["action"])
+    # the BC loss maps a list of renamed keys onto them in order (the same loss as unrenamed)
+    data = TensorDict(a=td["a"], b=td["b"], action=td["action"], batch_size=[4])
+    renamed = TensorDict(x=td["a"], y=td["b"], action=td["action"], batch_size=[4])
+    loss = FlowMatchingBCLoss(actor)
+    torch.manual_seed(0)
+    expected = loss(data)["loss_flow"]
+    loss.set_keys(observation=["x", "y"])
+    assert loss.in_keys == ["x", "y", "action"]
+    torch.manual_seed(0)
+    torch.testing.assert_close(loss(renamed)["loss_flow"], expected)
+    loss.set_keys(observation=["x"])
+    with pytest.raises(ValueError, match=r"observation keys \['x'\] do not match the actor's in_keys"):
+        loss(renamed)
 
 
 def test_image_shaped_observation_with_encoder():

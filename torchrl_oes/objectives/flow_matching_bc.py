@@ -2,10 +2,11 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.utils import NestedKey, expand_as_right
+from tensordict.utils import NestedKey, expand_as_right, unravel_key
 from torchrl.objectives.common import LossModule
 
 from torchrl_oes.modules.flow_matching import FlowMatchingActor
@@ -76,8 +77,9 @@ class FlowMatchingBCLoss(LossModule):
         """Configurable tensordict keys.
 
         Attributes:
-            observation (NestedKey or None): the observation entry; ``None`` reads the actor's
-                ``in_keys``. Defaults to ``None``.
+            observation (NestedKey, list of NestedKey or None): the observation entry, or a list
+                mapped in order onto the actor's ``in_keys`` (an actor with several); ``None``
+                reads the actor's ``in_keys``. Defaults to ``None``.
             action (NestedKey): the demo action chunk (target), ``[*B, H, action_dim]``.
                 Defaults to ``"action"``.
             action_is_pad (NestedKey): bool padding mask ``[*B, H]``, ``True`` where the chunk
@@ -85,7 +87,7 @@ class FlowMatchingBCLoss(LossModule):
                 ``"action_is_pad"``.
         """
 
-        observation: NestedKey | None = None
+        observation: NestedKey | list | None = None
         action: NestedKey = "action"
         action_is_pad: NestedKey = "action_is_pad"
 
@@ -104,7 +106,7 @@ class FlowMatchingBCLoss(LossModule):
         actor_network: FlowMatchingActor,
         *,
         normalize_targets: bool = True,
-        reduction: str = "mean",
+        reduction: Literal["mean", "sum", "none"] = "mean",
     ) -> None:
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
@@ -130,9 +132,19 @@ class FlowMatchingBCLoss(LossModule):
         ]
 
     def _observation_keys(self) -> list[NestedKey]:
-        if self.tensor_keys.observation is None:
+        keys = self.tensor_keys.observation
+        if keys is None:
             return list(self.actor_network.in_keys)
-        return [self.tensor_keys.observation]
+        if isinstance(keys, (str, tuple)):  # one (nested) key
+            keys = [keys]
+        keys = [unravel_key(k) for k in keys]
+        actor_keys = list(self.actor_network.in_keys)
+        if len(keys) != len(actor_keys):
+            raise ValueError(
+                f"FlowMatchingBCLoss: observation keys {keys} do not match the actor's in_keys "
+                f"{actor_keys} one to one."
+            )
+        return keys
 
     @property
     def in_keys(self) -> list[NestedKey]:
