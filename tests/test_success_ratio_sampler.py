@@ -749,6 +749,26 @@ def test_an_episode_running_at_an_empty_is_not_returned_without_its_start():
     assert sorted(traj_summary(rb.sample())) == [5, 6]
 
 
+
+def test_forget_running_lets_a_fresh_collector_reuse_the_ids_running_at_an_empty():
+    sampler = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    rb = make_rb(sampler)
+    rb.extend(chunks([(0, 2, True), (1, 3, None)]))  # trajectory 1 is running at the empty
+    assert not rb.can_sample()
+    rb.empty()
+    assert sampler.forget_running() == 1
+    # a new collector numbers from 0 again: its trajectory 1 is a whole new episode
+    rb.extend(chunks([(0, 2, True), (1, 2, True)]))
+    assert sorted(traj_summary(rb.sample())) == [0, 1]
+    assert sampler.omega_status(rb.storage)["num_dropped_broken"] == 0
+    # only right after the empty: once something is written it may be the tails themselves
+    rb.extend(chunks([(2, 2, None)]))
+    rb.empty()
+    rb.extend(chunks([(2, 1, True)]))
+    with pytest.raises(RuntimeError, match="1 chunks were written since the buffer was emptied"):
+        sampler.forget_running()
+
+
 def test_one_extend_larger_than_the_storage_warns():
     sampler = SuccessRatioSampler(num_trajectories=1, success_fraction=1.0)
     rb = make_rb(sampler, size=4)

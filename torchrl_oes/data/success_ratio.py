@@ -310,6 +310,31 @@ class SuccessRatioSampler(Sampler):
             )
         return self.update_policy_version(self._policy_version + int(self.max_staleness) + 1)
 
+    def forget_running(self) -> int:
+        """Forgets the trajectories that were running at the last ``rb.empty()``.
+
+        ``rb.empty()`` keeps them as broken: what the same collector adds under their ids
+        afterwards lacks their first chunks and is dropped until their done chunk. A collector
+        started afresh after the empty (TorchRL's ``Collector`` numbers its trajectories from 0)
+        reuses those ids for new, whole episodes: call this right after ``rb.empty()``, before
+        the new collector writes, so that they are not dropped. Returns how many ids it forgot.
+
+        Raises:
+            RuntimeError: when something was written since the empty (those chunks may already be
+                tails of the broken trajectories).
+        """
+        if self._write_count:
+            raise RuntimeError(
+                f"SuccessRatioSampler.forget_running: {self._write_count} chunks were written since "
+                "the buffer was emptied; call it right after rb.empty(), before the new collector "
+                "writes."
+            )
+        forgotten = len(self._broken_ids)
+        self._broken_ids.clear()
+        self._broken_pairs.clear()
+        self._num_dropped_broken = 0
+        return forgotten
+
     # ------------------------------------------------------------------ write hooks
     def _grow(self, size: int) -> None:
         cur = self._stamp.numel()
