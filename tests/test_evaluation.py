@@ -582,6 +582,74 @@ def test_cli_refuses_an_output_folder_that_does_not_exist_before_evaluating(tmp_
         assert "does not exist" in capsys.readouterr().err
 
 
+def _cli_error(argv, capsys) -> str:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    return capsys.readouterr().err
+
+
+@pytest.fixture
+def cli_checkpoint(tmp_path, monkeypatch):
+    """A checkpoint the CLI accepts; building the evaluation env would fail the test."""
+    from torchrl_oes import evaluation
+
+    ckpt = tmp_path / "actor.pt"
+    _actor().save_checkpoint(ckpt, extra={"env_id": ENV_ID, "control_mode": CM, "chunk_size": H,
+                                          "max_episode_steps": HORIZON})
+
+    def no_evaluation(*args, **kwargs):
+        raise AssertionError("the CLI got as far as the evaluation")
+
+    monkeypatch.setattr(evaluation, "evaluate_policy", no_evaluation)
+    return ckpt
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--seed", "-1"], "--seed must be >= 0"),
+    (["--seed", str(2**64)], "--seed must be >= 0 and <= 2**64 - 1"),
+    (["--scene-seed", "-5", "--scenes", "fixed"], "--scene-seed must be >= 0"),
+    (["--scene-seed", str(2**31), "--scenes", "pool"], "--scene-seed must be >= 0 and <= 2**31 - 1"),
+    (["--scene-seed", str(2**31 - 10), "--scenes", "pool", "--num-scenes", "20"], "--scene-seed 2147483638 with"),
+    (["--env-id", "NoSuchTask-v1"], "--env-id: Unknown ManiSkill env id 'NoSuchTask-v1'"),
+    (["--sim-backend", "warp"], "--sim-backend: sim_backend must be"),
+])
+def test_cli_refuses_bad_seeds_env_ids_and_sims_before_building_an_env(cli_checkpoint, capsys, args, message):
+    err = _cli_error(["--checkpoint", str(cli_checkpoint), "--episodes", "1", "--no-progress", *args], capsys)
+    assert message in err and "Traceback" not in err
+
+
+def test_cli_refuses_a_folder_as_checkpoint(tmp_path, capsys):
+    assert f"--checkpoint: {tmp_path} is a folder" in _cli_error(["--checkpoint", str(tmp_path)], capsys)
+
+
+@pytest.mark.parametrize("content", ["text", "plain_dict", "other_format", "no_config", "a_tensor"])
+def test_cli_names_a_file_that_is_not_a_checkpoint(tmp_path, capsys, content):
+    path = tmp_path / f"{content}.pt"
+    if content == "text":
+        path.write_text("hello\n")  # torch.load's own error is "101", a pickle detail
+    else:
+        torch.save({"plain_dict": {"hello": 1}, "other_format": {"format": "somebody.else/v3"},
+                    "no_config": {"format": "torchrl_oes.FlowMatchingActor/v1"},
+                    "a_tensor": torch.zeros(3)}[content], path)
+    err = _cli_error(["--checkpoint", str(path)], capsys)
+    assert f"--checkpoint: cannot load {path}: not a FlowMatchingActor checkpoint saved by " \
+           "FlowMatchingActor.save_checkpoint (" in err
+    assert "101" not in err and "KeyError" not in err
+
+
+def test_cli_names_the_control_mode_flag_and_the_supported_modes(tmp_path, capsys):
+    ckpt = tmp_path / "actor.pt"
+    _actor().save_checkpoint(ckpt, extra={"env_id": ENV_ID, "control_mode": "bogus", "chunk_size": H,
+                                          "max_episode_steps": HORIZON})
+    argv = ["--checkpoint", str(ckpt), "--episodes", "1", "--scenes", "fixed", "--no-progress"]
+    err = _cli_error([*argv, "--control-mode", "pd_nonsense"], capsys)  # ManiSkill asserts it in gym.make
+    assert "--control-mode: 'pd_nonsense' is not a control mode of PushCube-v1's robot" in err
+    assert f"'{CM}'" in err.split("supported modes:")[1]
+    err = _cli_error(argv, capsys)  # the checkpoint's own control mode
+    assert f"{ckpt} (its control_mode): 'bogus' is not a control mode" in err
+
+
 def test_make_policy_env_closes_what_it_built_when_scaling_fails(monkeypatch):
     import torchrl_oes.envs as envs
 

@@ -876,18 +876,62 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = _parser()
-    args = parser.parse_args(argv)
+_MAX_EVAL_SEED = 2**64 - 1  # torch.manual_seed's range for a non-negative seed (numpy's SeedSequence takes any)
+
+
+def _load_cli_checkpoint(path: Path) -> Any:
+    """``FlowMatchingActor.load_checkpoint(path)``; a ``ValueError`` naming ``path`` and why it is not one."""
     from torchrl_oes.modules import FlowMatchingActor
+    from torchrl_oes.modules.flow_matching import _CHECKPOINT_FORMAT
+
+    try:
+        return FlowMatchingActor.load_checkpoint(path)
+    except Exception as err:  # noqa: BLE001  (unreadable / foreign file: diagnosed below, one clear message)
+        load_error = err
+    not_one = (f"cannot load {path}: not a FlowMatchingActor checkpoint saved by "
+               "FlowMatchingActor.save_checkpoint")
+    try:  # why: read it as load_checkpoint does (weights_only: nothing in the file is executed)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # noqa: BLE001
+        text = str(err)
+        if "Weights only load failed" in text:
+            detail = next((ln.strip() for ln in text.splitlines() if "WeightsUnpickler error" in ln), "")
+            reason = f"torch.load(weights_only=True) refuses an object it holds{': ' + detail if detail else ''}"
+        else:
+            reason = "torch.load cannot read it: not a file written by torch.save"
+        raise ValueError(f"{not_one} ({reason}).") from load_error
+    if not isinstance(ckpt, dict):
+        reason = f"it holds a {type(ckpt).__name__}, not the dict save_checkpoint writes"
+    elif "format" not in ckpt:
+        keys = sorted(map(str, ckpt))
+        shown = ", ".join(map(repr, keys[:8])) + (", ..." if len(keys) > 8 else "")
+        reason = f"a dict without format={_CHECKPOINT_FORMAT!r}; its keys: {shown or 'none'}"
+    elif ckpt["format"] != _CHECKPOINT_FORMAT:
+        reason = f"its format is {ckpt['format']!r}, not {_CHECKPOINT_FORMAT!r}"
+    elif missing := [k for k in ("config", "state_dict") if not isinstance(ckpt.get(k), dict)]:
+        reason = f"no {' / '.join(map(repr, missing))} dict in it"
+    else:  # one of ours that still does not load (a custom velocity net, an encoder, mismatched weights)
+        raise ValueError(f"cannot load the FlowMatchingActor checkpoint {path}: {load_error}") from load_error
+    raise ValueError(f"{not_one} ({reason}).") from load_error
+
+
+def _check_cli_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Path:
+    """The flag checks that need no checkpoint and no env: ``parser.error`` naming the flag."""
+    from torchrl_oes.envs.scenes import _MAX_SEED
 
     path = Path(args.checkpoint).expanduser()
+    if path.is_dir():
+        parser.error(f"--checkpoint: {path} is a folder, not a checkpoint file")
     if not path.is_file():
         parser.error(f"--checkpoint: no such file: {path}")
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
     if args.num_envs < 1:
         parser.error(f"--num-envs must be >= 1, got {args.num_envs}")
+    if not 0 <= args.seed <= _MAX_EVAL_SEED:
+        parser.error(f"--seed must be >= 0 and <= 2**64 - 1 (what torch.manual_seed takes), got {args.seed}")
+    if args.scene_seed is not None and not 0 <= args.scene_seed <= _MAX_SEED:
+        parser.error(f"--scene-seed must be >= 0 and <= 2**31 - 1 (a ManiSkill scene seed), got {args.scene_seed}")
     if args.num_frames < 1:
         parser.error(f"--num-frames must be >= 1, got {args.num_frames}")
     if args.num_scenes is not None and args.num_scenes < 1:
@@ -897,23 +941,43 @@ def main(argv: Sequence[str] | None = None) -> int:
     for flag, out in (("--json", args.json), ("--frames", args.frames)):
         if out and not Path(out).expanduser().resolve().parent.is_dir():
             parser.error(f"{flag}: the folder of {out} does not exist (checked before the evaluation runs)")
+    return path
+
+
+def _control_mode_error(err: AssertionError, control_mode: str | None, env_id: str, source: str) -> str:
+    """ManiSkill's ``"<mode> not in supported modes: [...]"``, said with the flag (or file) it came from."""
+    import re
+
+    found = re.search(r"not in supported modes: (\[.*\])", str(err), flags=re.S)
+    supported = found.group(1) if found else str(err)
+    return f"{source}: {control_mode!r} is not a control mode of {env_id}'s robot; supported modes: {supported}"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    path = _check_cli_args(parser, args)
     try:
-        actor = FlowMatchingActor.load_checkpoint(path)
-    except Exception as err:  # noqa: BLE001  (unreadable / foreign file: one clear message)
-        parser.error(f"--checkpoint: cannot load {path} as a FlowMatchingActor checkpoint: {err}")
+        actor = _load_cli_checkpoint(path)
+    except ValueError as err:
+        parser.error(f"--checkpoint: {err}")
     extra = dict(getattr(actor, "checkpoint_extra", {}) or {})
-    from torchrl_oes.envs.maniskill import _sim_device
+    from torchrl_oes.envs.maniskill import _check_env_id, _sim_device
 
     sim_backend = args.sim_backend or extra.get("sim_backend", "cpu")
     try:  # the policy runs on the device of the sim it was trained on (cuda for the GPU sim)
         actor = actor.to(_sim_device(sim_backend))
     except (ValueError, RuntimeError) as err:  # e.g. a GPU-sim checkpoint without CUDA / PhysX GPU library
-        parser.error(f"{path}: {err}")
+        parser.error(f"{'--sim-backend' if args.sim_backend else path}: {err}")
     if args.frames and extra.get("obs_mode", "state") != "state":
         parser.error(f"--frames records beside the flat state; {path} reads obs_mode={extra['obs_mode']!r}")
     env_id = args.env_id or extra.get("env_id")
     if env_id is None:
         parser.error(f"{path} has no env_id in its extra metadata: pass --env-id")
+    try:  # before any env is built
+        _check_env_id(env_id)
+    except ValueError as err:
+        parser.error(f"{'--env-id' if args.env_id else f'{path} (its env_id)'}: {err}")
     control_mode = args.control_mode or extra.get("control_mode")
     horizon = args.max_episode_steps or extra.get("max_episode_steps")
     chunk = extra.get("chunk_size", actor.chunk_size)
@@ -934,25 +998,35 @@ def main(argv: Sequence[str] | None = None) -> int:
         scenes = SceneConfig.from_any({**pool, "order": order})
     else:
         num_scenes = int(pool.get("num_scenes", 50)) if num_scenes is None else num_scenes
-        scenes = scene_config(args.scenes, scene_seed=scene_seed, num_scenes=num_scenes, order=order)
+        try:
+            scenes = scene_config(args.scenes, scene_seed=scene_seed, num_scenes=num_scenes, order=order)
+        except ValueError as err:  # a pool running past the largest scene seed
+            parser.error(f"--scene-seed {scene_seed} with --num-scenes {num_scenes}: {err}")
     torch.set_num_threads(1)
-    result = evaluate_policy(
-        actor,
-        env_id,
-        num_episodes=args.episodes,
-        scenes=scenes,
-        seed=args.seed,
-        exploration_type="deterministic" if args.deterministic else "random",
-        num_envs=args.num_envs,
-        progress=not args.no_progress,
-        label=args.scenes,
-        control_mode=control_mode,
-        max_episode_steps=horizon,
-        obs_mode=extra.get("obs_mode", "state"),
-        sim_backend=sim_backend,
-        parallel=args.parallel,
-        clip_actions=(-1.0, 1.0) if args.clip_actions else None,
-    )
+    try:
+        result = evaluate_policy(
+            actor,
+            env_id,
+            num_episodes=args.episodes,
+            scenes=scenes,
+            seed=args.seed,
+            exploration_type="deterministic" if args.deterministic else "random",
+            num_envs=args.num_envs,
+            progress=not args.no_progress,
+            label=args.scenes,
+            control_mode=control_mode,
+            max_episode_steps=horizon,
+            obs_mode=extra.get("obs_mode", "state"),
+            sim_backend=sim_backend,
+            parallel=args.parallel,
+            clip_actions=(-1.0, 1.0) if args.clip_actions else None,
+        )
+    except AssertionError as err:
+        # ManiSkill asserts the control mode while it builds the env's robot (gym.make), before any step
+        if "not in supported modes" not in str(err):
+            raise
+        parser.error(_control_mode_error(err, control_mode, env_id,
+                                         "--control-mode" if args.control_mode else f"{path} (its control_mode)"))
     print(f"checkpoint: {path}\nenv: {env_id} ({control_mode}), chunk {actor.chunk_size}, "
           f"horizon {horizon}, scenes {scenes}, clip_actions {args.clip_actions}")
     print(result.table())
