@@ -115,8 +115,8 @@ def run_one(method: str, cfg, run_dir: Path) -> dict:
 
         return run_online_es(cfg, run_dir=run_dir, overwrite=True)  # a rerun with the same --out replaces it
     if method == "ppo":
-        return _recipe("ppo_maniskill").run_ppo(cfg, run_dir=run_dir)
-    return _recipe("grpo_maniskill").run_grpo(cfg, run_dir=run_dir)
+        return _recipe("ppo_maniskill").run_ppo(cfg, run_dir=run_dir, overwrite=True)
+    return _recipe("grpo_maniskill").run_grpo(cfg, run_dir=run_dir, overwrite=True)
 
 
 def curve_xy(summary: dict) -> tuple[list[dict], bool]:

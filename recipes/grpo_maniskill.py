@@ -30,6 +30,7 @@ from torchrl_oes.rl import validate_rl_common
 
 def validate_grpo_config(cfg: DictConfig) -> None:
     """Checks the `grpo` / `sde` / `env` / `eval` sections; one clear error before any work starts."""
+    validate_rl_common(cfg)  # env / eval / logger first: the checks below read env.num_envs
     grpo, env = cfg.grpo, cfg.env
     for name in ("iterations", "group_size", "groups_per_iteration", "epochs", "minibatch_size"):
         value = grpo[name]
@@ -47,10 +48,9 @@ def validate_grpo_config(cfg: DictConfig) -> None:
         )
     if not float(grpo.clip_epsilon) > 0 or not float(grpo.actor_lr) > 0:
         raise ValueError("grpo.clip_epsilon and grpo.actor_lr must be > 0.")
-    validate_rl_common(cfg)
 
 
-def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
+def run_grpo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -> dict:
     """Runs the GRPO job described by ``cfg``; returns the summary (also in ``run_dir/summary.json``)."""
     from tensordict import TensorDict
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -58,7 +58,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.objectives import ClipPPOLoss
     from torchrl_oes.rl import (
-        RunRecorder, budget_bar, clipped_policy_epochs, reseed_after_sft, episode_returns, group_ids_for_rollout,
+        RunRecorder, claim_run_dir, budget_bar, clipped_policy_epochs, reseed_after_sft, episode_returns, group_ids_for_rollout,
         group_normalized_advantages,
         group_scene_config, make_optimizer, make_sde_actor, make_train_env, scenes_from_cfg,
         valid_steps,
@@ -68,6 +68,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     validate_grpo_config(cfg)
     validate_config(cfg.sft)
     run_dir = Path(run_dir)
+    claim_run_dir(run_dir, "GRPO", overwrite=overwrite)  # before any work: a finished run stays
     run_dir.mkdir(parents=True, exist_ok=True)
     grpo, env_cfg = cfg.grpo, cfg.env
     torch.manual_seed(int(grpo.seed))
@@ -84,66 +85,70 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         scenes, G, num_groups=int(grpo.iterations) * int(grpo.groups_per_iteration),
         seed=int(grpo.seed),
     )
-    env = make_train_env(actor, cfg.sft.env, env_cfg, scenes=group_scenes, seed=int(grpo.seed))
+    # before the env: a bad logger setting fails with nothing to close
     recorder = RunRecorder(cfg, run_dir, actor, method="GRPO",
                            eval_policy=actor if cfg.eval.policy == "ode" else policy)
+    env = make_train_env(actor, cfg.sft.env, env_cfg, scenes=group_scenes, seed=int(grpo.seed))
+    try:  # the setup below may fail (a bad setting, the first evaluation): the env's workers must go too
+        # ---- 3. loss (ClipPPOLoss, no critic: the advantage is precomputed), buffer, optimizer
+        entropy_bonus = bool(cfg.sde.learn_sigma) and float(grpo.entropy_coeff) > 0
+        loss_fn = ClipPPOLoss(policy, None, clip_epsilon=float(grpo.clip_epsilon),
+                              entropy_bonus=entropy_bonus, entropy_coeff=float(grpo.entropy_coeff),
+                              normalize_advantage=False)
+        optim = make_optimizer(policy.parameters(), [], grpo)
+        params = [p for group in optim.param_groups for p in group["params"]]
+        max_chunks = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
+        rounds = G * int(grpo.groups_per_iteration) // num_envs  # one episode per env row per round
 
-    # ---- 3. loss (ClipPPOLoss, no critic: the advantage is precomputed), buffer, optimizer
-    entropy_bonus = bool(cfg.sde.learn_sigma) and float(grpo.entropy_coeff) > 0
-    loss_fn = ClipPPOLoss(policy, None, clip_epsilon=float(grpo.clip_epsilon),
-                          entropy_bonus=entropy_bonus, entropy_coeff=float(grpo.entropy_coeff),
-                          normalize_advantage=False)
-    optim = make_optimizer(policy.parameters(), [], grpo)
-    params = [p for group in optim.param_groups for p in group["params"]]
-    max_chunks = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
-    rounds = G * int(grpo.groups_per_iteration) // num_envs  # one episode per env row per round
+        def collect_groups(reset_index: int) -> tuple[TensorDict, dict]:
+            """``rounds`` synchronous rounds (every row runs one episode); chunks with advantages."""
+            chunks, returns, groups, seeds, successes = [], [], [], [], []
+            for r in range(rounds):
+                # RANDOM as a TorchRL collector would: a caller's DETERMINISTIC context would give
+                # every episode of a group the same chunks (all advantages 0)
+                with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+                    data = env.rollout(max_chunks + 1, policy, break_when_any_done=False,
+                                       break_when_all_done=True, auto_reset=True)
+                valid = valid_steps(data)
+                if not data["next", "done"][:, -1].all():
+                    raise RuntimeError("a GRPO rollout ended before every episode was done.")
+                returns.append(episode_returns(data, valid))
+                groups.append(group_ids_for_rollout(num_envs, reset_index + r, G))
+                seeds.append(data["scene_seed"][:, 0].reshape(-1))
+                successes.append((data["next", "success"].reshape(*data.shape[:2], -1).any(-1)
+                                  & valid).any(1))
+                chunks.append((data, valid))
+            returns_t, groups_t, seeds_t = torch.cat(returns), torch.cat(groups), torch.cat(seeds)
+            no_signal = 0  # groups whose returns are all equal: advantage 0, no gradient
+            for g in torch.unique(groups_t):
+                members = groups_t == g
+                if torch.unique(seeds_t[members]).numel() != 1:
+                    raise RuntimeError(f"GRPO group {int(g)} spans several scenes: {seeds_t[members]}.")
+                no_signal += int(torch.unique(returns_t[members]).numel() == 1)
+            adv = group_normalized_advantages(returns_t, groups_t, eps=float(grpo.adv_eps))
+            flat, offset = [], 0
+            for data, valid in chunks:
+                rows = data.shape[0]
+                data.set("advantage", adv[offset:offset + rows].view(rows, 1, 1).expand(*data.shape, 1)
+                         .to(data["next", "reward"].dtype).clone())
+                flat.append(data[valid])
+                offset += rows
+            batch = torch.cat(flat)
+            info = {"episodes": int(returns_t.numel()), "successes": int(torch.cat(successes).sum()),
+                    "return_mean": float(returns_t.mean()),
+                    "groups": int(torch.unique(groups_t).numel()), "groups_without_signal": no_signal,
+                    "scene_seeds": sorted({int(s) for s in seeds_t})}
+            return batch, info
 
-    def collect_groups(reset_index: int) -> tuple[TensorDict, dict]:
-        """``rounds`` synchronous rounds (every row runs one episode); chunks with advantages."""
-        chunks, returns, groups, seeds, successes = [], [], [], [], []
-        for r in range(rounds):
-            # RANDOM as a TorchRL collector would: a caller's DETERMINISTIC context would give
-            # every episode of a group the same chunks (all advantages 0)
-            with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-                data = env.rollout(max_chunks + 1, policy, break_when_any_done=False,
-                                   break_when_all_done=True, auto_reset=True)
-            valid = valid_steps(data)
-            if not data["next", "done"][:, -1].all():
-                raise RuntimeError("a GRPO rollout ended before every episode was done.")
-            returns.append(episode_returns(data, valid))
-            groups.append(group_ids_for_rollout(num_envs, reset_index + r, G))
-            seeds.append(data["scene_seed"][:, 0].reshape(-1))
-            successes.append((data["next", "success"].reshape(*data.shape[:2], -1).any(-1)
-                              & valid).any(1))
-            chunks.append((data, valid))
-        returns_t, groups_t, seeds_t = torch.cat(returns), torch.cat(groups), torch.cat(seeds)
-        no_signal = 0  # groups whose returns are all equal: advantage 0, no gradient
-        for g in torch.unique(groups_t):
-            members = groups_t == g
-            if torch.unique(seeds_t[members]).numel() != 1:
-                raise RuntimeError(f"GRPO group {int(g)} spans several scenes: {seeds_t[members]}.")
-            no_signal += int(torch.unique(returns_t[members]).numel() == 1)
-        adv = group_normalized_advantages(returns_t, groups_t, eps=float(grpo.adv_eps))
-        flat, offset = [], 0
-        for data, valid in chunks:
-            rows = data.shape[0]
-            data.set("advantage", adv[offset:offset + rows].view(rows, 1, 1).expand(*data.shape, 1)
-                     .to(data["next", "reward"].dtype).clone())
-            flat.append(data[valid])
-            offset += rows
-        batch = torch.cat(flat)
-        info = {"episodes": int(returns_t.numel()), "successes": int(torch.cat(successes).sum()),
-                "return_mean": float(returns_t.mean()),
-                "groups": int(torch.unique(groups_t).numel()), "groups_without_signal": no_signal,
-                "scene_seeds": sorted({int(s) for s in seeds_t})}
-        return batch, info
-
-    # ---- 4. loop: G rollouts per scene, group-normalized advantages, epochs of ClipPPOLoss steps
-    if recorder.curve_scheduled:  # eval.every or eval.every_chunks
-        recorder.eval_point(0, chunks=0, episodes_run=0)
-    updates, episodes_run, successes_run, chunks_run, resets = 0, 0, 0, 0, 0
-    bar, advance = budget_bar("GRPO", int(grpo.iterations), grpo.max_chunks, disable=not cfg.logger.progress)
-    recorder.start_training()
+        # ---- 4. loop: G rollouts per scene, group-normalized advantages, epochs of ClipPPOLoss steps
+        if recorder.curve_scheduled:  # eval.every or eval.every_chunks
+            recorder.eval_point(0, chunks=0, episodes_run=0)
+        updates, episodes_run, successes_run, chunks_run, resets = 0, 0, 0, 0, 0
+        bar, advance = budget_bar("GRPO", int(grpo.iterations), grpo.max_chunks, disable=not cfg.logger.progress)
+        recorder.start_training()
+    except BaseException:
+        env.close()
+        raise
     try:
         for iteration in range(1, int(grpo.iterations) + 1):
             t0 = time.perf_counter()

@@ -26,6 +26,7 @@ from torchrl_oes.rl import validate_rl_common
 
 def validate_ppo_config(cfg: DictConfig) -> None:
     """Checks the `ppo` / `sde` / `env` / `eval` sections; one clear error before any work starts."""
+    validate_rl_common(cfg)  # env / eval / logger first: the checks below read env.num_envs
     ppo, env = cfg.ppo, cfg.env
     for name in ("iterations", "chunks_per_iteration", "epochs", "minibatch_size"):
         value = ppo[name]
@@ -41,10 +42,9 @@ def validate_ppo_config(cfg: DictConfig) -> None:
                          f"{ppo.gamma!r}, {ppo.lmbda!r}.")
     if not float(ppo.clip_epsilon) > 0 or not float(ppo.actor_lr) > 0 or not float(ppo.critic_lr) > 0:
         raise ValueError("ppo.clip_epsilon, ppo.actor_lr and ppo.critic_lr must be > 0.")
-    validate_rl_common(cfg)
 
 
-def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
+def run_ppo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -> dict:
     """Runs the PPO job described by ``cfg``; returns the summary (also in ``run_dir/summary.json``)."""
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -52,7 +52,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     from torchrl.objectives import ClipPPOLoss
     from torchrl.objectives.value import GAE
     from torchrl_oes.rl import (
-        RunRecorder, budget_bar, clipped_policy_epochs, reseed_after_sft, make_critic, make_optimizer, make_sde_actor,
+        RunRecorder, claim_run_dir, budget_bar, clipped_policy_epochs, reseed_after_sft, make_critic, make_optimizer, make_sde_actor,
         make_train_env, scenes_from_cfg,
     )
     from torchrl_oes.sft import load_sft_baseline, validate_config
@@ -60,6 +60,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
     validate_ppo_config(cfg)
     validate_config(cfg.sft)
     run_dir = Path(run_dir)
+    claim_run_dir(run_dir, "PPO", overwrite=overwrite)  # before any work: a finished run stays
     run_dir.mkdir(parents=True, exist_ok=True)
     ppo, env_cfg = cfg.ppo, cfg.env
     torch.manual_seed(int(ppo.seed))
@@ -72,35 +73,39 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path) -> dict:
 
     # ---- 2. envs: training env (episodes end at first success) and the evaluation bookkeeping
     scenes = scenes_from_cfg(env_cfg)
-    env = make_train_env(actor, cfg.sft.env, env_cfg, scenes=scenes, seed=int(ppo.seed))
+    # before the env: a bad logger setting fails with nothing to close
     recorder = RunRecorder(cfg, run_dir, actor, method="PPO",
                            eval_policy=actor if cfg.eval.policy == "ode" else policy)
+    env = make_train_env(actor, cfg.sft.env, env_cfg, scenes=scenes, seed=int(ppo.seed))
+    try:  # the setup below may fail (a bad setting, the first evaluation): the env's workers must go too
+        # ---- 3. collector, on-policy buffer, advantages, loss, optimizer
+        frames = int(ppo.chunks_per_iteration)
+        collector = Collector(env, policy, frames_per_batch=frames, total_frames=-1,
+                              auto_register_policy_transforms=False)
+        rb = ReplayBuffer(storage=LazyTensorStorage(frames, device=device), sampler=SamplerWithoutReplacement(),
+                          batch_size=int(ppo.minibatch_size))
+        advantage = GAE(gamma=float(ppo.gamma), lmbda=float(ppo.lmbda), value_network=critic,
+                        average_gae=False)
+        entropy_bonus = bool(cfg.sde.learn_sigma) and float(ppo.entropy_coeff) > 0
+        loss_fn = ClipPPOLoss(
+            policy, critic, clip_epsilon=float(ppo.clip_epsilon), entropy_bonus=entropy_bonus,
+            entropy_coeff=float(ppo.entropy_coeff), critic_coeff=float(ppo.critic_coeff),
+            loss_critic_type=str(ppo.loss_critic_type), normalize_advantage=bool(ppo.normalize_advantage),
+        )
+        optim = make_optimizer(policy.parameters(), critic.parameters(), ppo)
+        params = [p for group in optim.param_groups for p in group["params"]]
+        minibatches = -(-frames // int(ppo.minibatch_size))
 
-    # ---- 3. collector, on-policy buffer, advantages, loss, optimizer
-    frames = int(ppo.chunks_per_iteration)
-    collector = Collector(env, policy, frames_per_batch=frames, total_frames=-1,
-                          auto_register_policy_transforms=False)
-    rb = ReplayBuffer(storage=LazyTensorStorage(frames, device=device), sampler=SamplerWithoutReplacement(),
-                      batch_size=int(ppo.minibatch_size))
-    advantage = GAE(gamma=float(ppo.gamma), lmbda=float(ppo.lmbda), value_network=critic,
-                    average_gae=False)
-    entropy_bonus = bool(cfg.sde.learn_sigma) and float(ppo.entropy_coeff) > 0
-    loss_fn = ClipPPOLoss(
-        policy, critic, clip_epsilon=float(ppo.clip_epsilon), entropy_bonus=entropy_bonus,
-        entropy_coeff=float(ppo.entropy_coeff), critic_coeff=float(ppo.critic_coeff),
-        loss_critic_type=str(ppo.loss_critic_type), normalize_advantage=bool(ppo.normalize_advantage),
-    )
-    optim = make_optimizer(policy.parameters(), critic.parameters(), ppo)
-    params = [p for group in optim.param_groups for p in group["params"]]
-    minibatches = -(-frames // int(ppo.minibatch_size))
-
-    # ---- 4. loop: collect a batch of chunks, GAE, epochs of ClipPPOLoss steps, evaluate
-    if recorder.curve_scheduled:  # eval.every or eval.every_chunks
-        recorder.eval_point(0, chunks=0, episodes_run=0)
-    updates, episodes_run, successes_run, chunks = 0, 0, 0, 0
-    bar, advance = budget_bar("PPO", int(ppo.iterations), ppo.max_chunks, chunks_per_iteration=frames,
-                              disable=not cfg.logger.progress)
-    recorder.start_training()
+        # ---- 4. loop: collect a batch of chunks, GAE, epochs of ClipPPOLoss steps, evaluate
+        if recorder.curve_scheduled:  # eval.every or eval.every_chunks
+            recorder.eval_point(0, chunks=0, episodes_run=0)
+        updates, episodes_run, successes_run, chunks = 0, 0, 0, 0
+        bar, advance = budget_bar("PPO", int(ppo.iterations), ppo.max_chunks, chunks_per_iteration=frames,
+                                  disable=not cfg.logger.progress)
+        recorder.start_training()
+    except BaseException:
+        env.close()
+        raise
     try:
         for iteration, data in enumerate(collector, start=1):
             t0 = time.perf_counter()

@@ -94,7 +94,16 @@ def test_the_long_centered_experiment_is_the_measured_command():
 @pytest.mark.parametrize(
     "override, match",
     [
-        ("oes.sigma=0", "oes.sigma must be > 0"),
+        ("oes.sigma=0", "oes.sigma must be a finite number > 0"),
+        ("oes.lr=inf", "oes.lr must be a finite number > 0, got inf"),
+        ("oes.lr=abc", "oes.lr must be a finite number > 0, got 'abc'"),
+        ("logger.backend=bogus", "logger.backend must be one of"),
+        ("eval.seed=-1", "eval.seed must be an int >= 0"),
+        ("env.num_envs=2.5", "env.num_envs must be an int >= 1, got 2.5"),
+        ("env.parallel=maybe", "env.parallel must be true or false"),
+        ("env.max_episode_steps=0", "env.max_episode_steps must be an int >= 1"),
+        ("env.scenes.mode=pool env.scenes.order=bogus", "env.scenes: .*order"),
+        ("env.scenes.mode=pool env.scenes.num_scenes=0", "env.scenes.num_scenes must be an int >= 1"),
         ("oes.feedback=binary", "oes.feedback must be"),
         ("oes.feedback_baseline=median", "oes.feedback_baseline must be null, none or mean"),
         ("oes.optimizer=lbfgs", "oes.optimizer must be"),
@@ -153,6 +162,31 @@ def test_bad_config_fails_before_work(tmp_path, override, match):
     with pytest.raises(ValueError, match=match):
         run_online_es(cfg, run_dir=tmp_path / "run")
     assert not (tmp_path / "demos").exists()  # nothing was generated
+
+
+def test_non_finite_weights_stop_the_run_before_anything_saves_them(tmp_path, sft_cache, monkeypatch):
+    from torchrl_oes.online_es import STATE_FILE
+    from torchrl_oes.sft import load_or_train_sft
+
+    step = torch.optim.Adam.step
+
+    def poisoned_step(self, *args, **kwargs):  # an update that blows up (a huge lr, a bad batch)
+        out = step(self, *args, **kwargs)
+        with torch.no_grad():
+            self.param_groups[0]["params"][0].fill_(float("nan"))
+        return out
+
+    cfg = _cfg(tmp_path, "oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0",
+               "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=0", "eval.final_episodes=0",
+               "oes.step_check.z=null", "logger.backend=none", cache=sft_cache)
+    load_or_train_sft(cfg.sft)  # the SFT baseline first (the poisoned step would stop its training instead)
+    monkeypatch.setattr(torch.optim.Adam, "step", poisoned_step)
+    with pytest.raises(FloatingPointError, match="update 1 .*made the policy's weights non-finite"):
+        run_online_es(cfg, run_dir=tmp_path / "run")
+    state = tmp_path / "run" / STATE_FILE
+    if state.exists():  # what was saved before the update holds finite weights
+        weights = torch.load(state, weights_only=False)["actor"]
+        assert all(torch.isfinite(v).all() for v in weights.values() if v.is_floating_point())
 
 
 def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):

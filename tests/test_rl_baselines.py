@@ -323,7 +323,15 @@ def test_default_configs_compose():
         ("grpo_maniskill", "grpo.target_kl=0", "grpo.target_kl must be null or > 0"),
         ("ppo_maniskill", "ppo.entropy_coeff=-0.1", "ppo.entropy_coeff must be >= 0"),
         ("ppo_maniskill", "ppo.critic_coeff=-1", "ppo.critic_coeff must be >= 0"),
-        ("ppo_maniskill", "eval.num_envs=0", "eval.num_envs must be >= 1"),
+        ("ppo_maniskill", "eval.num_envs=0", "eval.num_envs must be an int >= 1"),
+        ("ppo_maniskill", "logger.backend=bogus", "logger.backend must be one of"),
+        ("grpo_maniskill", "logger.backend=bogus", "logger.backend must be one of"),
+        ("ppo_maniskill", "ppo.seed=-1", "ppo.seed must be an int >= 0"),
+        ("grpo_maniskill", "eval.seed=-1", "eval.seed must be an int >= 0"),
+        ("ppo_maniskill", "ppo.actor_lr=inf", "ppo.actor_lr must be a finite number > 0"),
+        ("grpo_maniskill", "grpo.actor_lr=abc", "grpo.actor_lr must be a finite number > 0"),
+        ("ppo_maniskill", "env.num_envs=2.5", "env.num_envs must be an int >= 1"),
+        ("grpo_maniskill", "env.scenes.mode=pool env.scenes.order=bogus", "env.scenes: .*order"),
         ("grpo_maniskill", "eval.clip_actions=1", "eval.clip_actions must be true or false"),
     ],
 )
@@ -385,6 +393,34 @@ def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
     sft = torch.load(summary["sft_checkpoint"], weights_only=True)["state_dict"]
     tuned = torch.load(summary["checkpoint"], weights_only=True)["state_dict"]
     assert any(not torch.equal(sft[k], tuned[k]) for k in sft if "action_expert" in k)
+    # a second run into the same run_dir is refused before any work: the finished run stays
+    before = (tmp_path / "run" / "summary.json").read_text()
+    with pytest.raises(FileExistsError, match="already holds a PPO run"):
+        _recipe("ppo_maniskill").run_ppo(cfg, run_dir=tmp_path / "run")
+    assert (tmp_path / "run" / "summary.json").read_text() == before
+
+
+@pytest.mark.parametrize("name", ["ppo_maniskill", "grpo_maniskill"])
+def test_a_failure_after_the_train_env_is_built_closes_it(caches, tmp_path, monkeypatch, name):
+    from torchrl_oes import rl
+
+    made, make = [], rl.make_train_env
+
+    def recording(*args, **kwargs):
+        made.append(make(*args, **kwargs))
+        return made[-1]
+
+    def broken(self, *args, **kwargs):
+        raise RuntimeError("the first evaluation broke")
+
+    monkeypatch.setattr(rl, "make_train_env", recording)
+    monkeypatch.setattr(rl.RunRecorder, "eval_point", broken)
+    extra = ["ppo.iterations=1", "ppo.chunks_per_iteration=10"] if name.startswith("ppo") else ["grpo.iterations=1"]
+    cfg = _cfg(name, caches, "env.num_envs=2", *extra)
+    run = getattr(_recipe(name), "run_ppo" if name.startswith("ppo") else "run_grpo")
+    with pytest.raises(RuntimeError, match="the first evaluation broke"):
+        run(cfg, run_dir=tmp_path / "run")
+    assert made and made[0].is_closed  # its workers do not outlive the error (they hung the process)
 
 
 def test_grpo_recipe_runs(caches, tmp_path, monkeypatch):

@@ -99,6 +99,9 @@ def test_cache_key_tracks_training_sections_only(dirs):
         ({"policy": {"net": "dit", "dit": {"time_embed_dim": 9}}}, "policy.dit.time_embed_dim must be even"),
         ({"policy": {"net": "dit", "dit": {"num_heads": 0}}}, "policy.dit.num_heads must be an integer >= 1"),
         ({"policy": {"net": "dit", "dit": {"mlp_ratio": 0.001}}}, "policy.dit.mlp_ratio must be > 0"),
+        ({"train": {"lr": float("inf")}}, "train.lr must be a finite number > 0"),
+        ({"env": {"obs_mode": "rgb"}}, "env.obs_mode='rgb'"),
+        ({"env": {"control_mode": "pd_bogus"}}, "env.control_mode must be one of Panda's controllers"),
     ],
 )
 def test_bad_config_fails_before_work(dirs, monkeypatch, override, match):
@@ -126,6 +129,32 @@ def test_a_failing_final_evaluation_keeps_the_trained_policy(dirs, monkeypatch):
     saved = FlowMatchingActor.load_checkpoint(dirs["runs"] / "evalfails" / "actor.pt")
     assert saved.checkpoint_extra["train_steps"] == 5 and saved.checkpoint_extra["eval"] == {}
     assert sft.cache_path(sft.make_config(cfg)).is_file()  # the next call loads it instead of training
+
+
+def test_non_finite_training_saves_nothing(dirs, monkeypatch):
+    step = torch.optim.Adam.step
+
+    def poisoned_step(self, *args, **kwargs):  # a step that blows the weights up
+        out = step(self, *args, **kwargs)
+        with torch.no_grad():
+            self.param_groups[0]["params"][0].fill_(float("nan"))
+        return out
+
+    monkeypatch.setattr(torch.optim.Adam, "step", poisoned_step)
+    cfg = _tiny(dirs, "nan", train={"steps": 5, "lr_schedule": "constant"}, eval={"every": 0})
+    with pytest.raises(FloatingPointError, match="flow-matching loss is nan at step 2"):
+        sft.train_sft(cfg)
+    assert not (dirs["runs"] / "nan" / "actor.pt").exists()
+    assert not sft.cache_path(sft.make_config(cfg)).exists()  # no NaN cache entry for later runs
+    # and the last guard, at the save itself
+    from torchrl_oes.modules import make_flow_actor
+
+    actor = make_flow_actor(4, 2, 4, hidden=8, depth=1)
+    with torch.no_grad():
+        next(actor.parameters()).fill_(float("inf"))
+    with pytest.raises(FloatingPointError, match="weights are not finite"):
+        sft._atomic_save(actor, dirs["runs"] / "nan" / "x.pt", {})
+    assert not (dirs["runs"] / "nan" / "x.pt").exists()
 
 
 # ----------------------------------------------------------------------------- end to end

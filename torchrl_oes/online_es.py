@@ -90,6 +90,9 @@ def validate_oes_config(cfg: DictConfig) -> None:
     if cfg.get("tasks"):
         raise ValueError(f"tasks={list(cfg.tasks)} is a multi-task config: run it with "
                          "run_online_es_tasks (the recipe does), not run_online_es.")
+    from torchrl_oes.config_checks import check_run_settings
+
+    check_run_settings(cfg, seeds=("oes.seed",), positives=("oes.lr", "oes.sigma"))
     base = cfg.get("base_checkpoint", None)
     if base is not None and not Path(str(base)).expanduser().is_file():
         raise FileNotFoundError(f"base_checkpoint: no such file: {base}")
@@ -1426,6 +1429,13 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
                     torch.nn.utils.clip_grad_norm_(params, float(oes.grad_clip))
                 lr_used = optim.param_groups[0]["lr"]
                 optim.step()
+                if not all(bool(torch.isfinite(p).all()) for p in params):
+                    # before anything saves them: a resume (or the best-policy file) would load NaN weights
+                    raise FloatingPointError(
+                        f"Online-ES: update {updates + 1} (oes.lr={lr_used}, loss_oes={float(out['loss_oes'])}) "
+                        "made the policy's weights non-finite; the run stops here and the state saved "
+                        f"after update {updates} is kept. Lower oes.lr or set oes.grad_clip."
+                    )
                 if step_check is not None:
                     step_check.after_step()
                 if scheduler is not None:

@@ -70,6 +70,21 @@ def scenes_from_cfg(env_cfg: DictConfig) -> dict:
     raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {s.mode!r}.")
 
 
+def claim_run_dir(run_dir: Path, method: str, *, overwrite: bool = False) -> None:
+    """Refuses a ``run_dir`` that holds a finished ``method`` run (``summary.json`` or its actor):
+    a new run would overwrite its checkpoints and summary and append to its logs. ``overwrite``
+    (a benchmark rerunning a variant into its own folder) removes the old summary instead."""
+    earlier = [f for f in ("summary.json", f"{method.lower()}_actor.pt") if (Path(run_dir) / f).is_file()]
+    if not earlier:
+        return
+    if not overwrite:
+        raise FileExistsError(
+            f"run_dir {run_dir} already holds a {method} run ({', '.join(earlier)}); a new run would "
+            "overwrite its checkpoint and summary and append to its logs. Choose another run_dir."
+        )
+    (Path(run_dir) / "summary.json").unlink(missing_ok=True)
+
+
 def make_sde_actor(actor, sde_cfg: DictConfig):
     """:class:`~torchrl_oes.modules.FlowSDEActor` around ``actor`` from the ``sde`` config section."""
     from torchrl_oes.modules import FlowSDEActor
@@ -147,8 +162,12 @@ def make_train_env(actor, sft_env_cfg: DictConfig, env_cfg: DictConfig, *, scene
         control_mode=sft_env_cfg.control_mode, max_episode_steps=int(env_cfg.max_episode_steps),
         reward_mode=str(env_cfg.reward_mode),
     )
-    env = add_action_scaling(env, actor)
-    env.set_seed(int(seed))
+    try:
+        env = add_action_scaling(env, actor)
+        env.set_seed(int(seed))
+    except BaseException:  # a bad seed: the CPU workers must not outlive the error
+        env.close()
+        raise
     return env
 
 
@@ -257,7 +276,13 @@ REWARD_MODES = ("sparse", "dense", "normalized_dense")
 
 
 def validate_rl_common(cfg: DictConfig) -> None:
-    """The checks the PPO and GRPO configs share: env reward / scenes, SDE noise, evaluation."""
+    """The checks the PPO and GRPO configs share: env reward / scenes, SDE noise, evaluation (the
+    recipes call it first, before their own checks read ``env.num_envs``)."""
+    from torchrl_oes.config_checks import check_run_settings
+
+    name = "ppo" if "ppo" in cfg else "grpo"
+    lrs = (f"{name}.actor_lr", f"{name}.critic_lr") if name == "ppo" else (f"{name}.actor_lr",)
+    check_run_settings(cfg, seeds=(f"{name}.seed",), positives=lrs)
     env = cfg.env
     if env.reward_mode not in REWARD_MODES:
         raise ValueError(f"env.reward_mode must be one of {REWARD_MODES}, got {env.reward_mode!r}.")

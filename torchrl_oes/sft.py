@@ -35,6 +35,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
+from torchrl_oes.config_checks import LOGGERS, check_positive
+
 __all__ = [
     "CACHE_FORMAT",
     "cache_key",
@@ -56,7 +58,7 @@ _CONFIG_FILE = Path(__file__).resolve().parents[1] / "recipes" / "config" / "sft
 _KEYED_SECTIONS = ("env", "demos", "policy", "train")
 _NETS = ("mlp", "dit")
 _SCENES = ("fixed", "pool", "random")
-_LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "trackio", "none", "")
+_LOGGERS = LOGGERS  # the recipes' shared list
 
 
 # --------------------------------------------------------------------------------------------- #
@@ -115,6 +117,19 @@ def _positive_int(value: Any, name: str, *, minimum: int = 1) -> None:
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
 
 
+def _check_control_mode(control_mode: Any) -> None:
+    """The demos' tasks all run ManiSkill's Panda: its controllers, listed from the robot class
+    (ManiSkill's own check asserts inside ``gym.make``, after demo planning has started)."""
+    from mani_skill.agents.robots.panda import Panda
+
+    try:
+        modes = sorted(Panda._controller_configs.fget(Panda))
+    except Exception:  # another ManiSkill layout: leave the check to gym.make
+        return
+    if control_mode not in modes:
+        raise ValueError(f"env.control_mode must be one of Panda's controllers {modes}, got {control_mode!r}.")
+
+
 def _picks_gpu_sim(backend: str) -> bool:
     """Whether ``sim_backend=backend`` runs the GPU sim (``auto``: resolved as the envs resolve it,
     without its warning), checked without requiring a GPU."""
@@ -139,6 +154,12 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             f"{sorted(SUPPORTED_TASKS)}."
         )
     _positive_int(env.max_episode_steps, "env.max_episode_steps")
+    if env.get("obs_mode", "state") != "state":
+        raise ValueError(
+            f"env.obs_mode={env.obs_mode!r}: the SFT policy reads ManiSkill's flat state vector "
+            "(obs_mode=state); pixel observations need an encoder, which this recipe does not build."
+        )
+    _check_control_mode(env.control_mode)
     backend = str(env.get("sim_backend", "cpu"))
     if _picks_gpu_sim(backend):
         raise ValueError(
@@ -175,8 +196,7 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
     _positive_int(tr.steps, "train.steps", minimum=0)
     _positive_int(tr.batch_size, "train.batch_size")
     _positive_int(tr.log_every, "train.log_every")
-    if not float(tr.lr) > 0:
-        raise ValueError(f"train.lr must be > 0, got {tr.lr!r}.")
+    check_positive(cfg, "train.lr")
     if tr.lr_schedule not in ("cosine", "constant"):
         raise ValueError(
             f"train.lr_schedule must be 'cosine' or 'constant', got {tr.lr_schedule!r}."
@@ -418,6 +438,12 @@ def _evaluate(cfg: DictConfig, actor, env, episodes: int, label: str):
 
 
 def _atomic_save(actor, path: Path, extra: dict) -> None:
+    bad = [name for name, p in actor.named_parameters() if not torch.isfinite(p).all()]
+    if bad:  # a cache entry of NaN weights would be handed to every later run
+        raise FloatingPointError(
+            f"SFT: the trained weights are not finite ({len(bad)} tensors, e.g. {bad[0]}); not saved "
+            f"to {path}. Lower train.lr or set train.grad_clip."
+        )
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".actor-", suffix=".pt", dir=path.parent)
     os.close(fd)
@@ -532,6 +558,11 @@ def train_sft(
             t0 = time.perf_counter()
             batch = buffer.sample()
             loss = loss_fn(batch)["loss_flow"]
+            if not torch.isfinite(loss):
+                raise FloatingPointError(
+                    f"SFT: the flow-matching loss is {float(loss)} at step {step} (train.lr={cfg.train.lr}); "
+                    "nothing was saved. Lower train.lr or set train.grad_clip."
+                )
             optim.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.train.grad_clip is not None:
