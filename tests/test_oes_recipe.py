@@ -898,7 +898,7 @@ def test_several_tasks_run_one_after_another_with_one_table(tmp_path):
               "oes.max_episodes_without_fill=30", "env.num_envs=1", "eval.every=0",
               "eval.final_episodes=2", "logger.backend=none")
     bad = _cfg(tmp_path, *common, "tasks=[PushCube-v1,NoSuchTask-v1]")
-    with pytest.raises(ValueError, match="NoSuchTask-v1"):
+    with pytest.raises(ValueError, match="tasks: 'NoSuchTask-v1': .*NoSuchTask-v1"):
         run_online_es_tasks(bad, run_dir=tmp_path / "bad")
     assert not (tmp_path / "demos").exists()  # checked before the first task started
     with pytest.raises(ValueError, match="run_online_es_tasks"):

@@ -304,6 +304,7 @@ def test_default_configs_compose():
         ("ppo_maniskill", "ppo.chunks_per_iteration=7", "multiple of env.num_envs"),
         ("ppo_maniskill", "env.reward_mode=shaped", "env.reward_mode must be"),
         ("ppo_maniskill", "sde.sigma=0", "sde.sigma must be > 0"),
+        ("grpo_maniskill", "sde.sigma=inf", "sde.sigma must be > 0 and finite"),
         ("grpo_maniskill", "grpo.group_size=1", "group_size must be >= 2"),
         ("grpo_maniskill", "grpo.group_size=3", "must divide"),
         ("grpo_maniskill", "eval.policy=both", "eval.policy must be"),

@@ -1661,9 +1661,12 @@ def run_online_es_tasks(cfg: DictConfig, *, run_dir: str | Path) -> dict:
         raise ValueError("base_checkpoint is one policy for one task; it cannot be combined with tasks "
                          "(each task makes its own SFT baseline).")
     cfgs = {task: _task_config(cfg, task) for task in tasks}
-    for task_cfg in cfgs.values():
-        validate_oes_config(task_cfg)
-        validate_config(task_cfg.sft)
+    for task, task_cfg in cfgs.items():
+        try:
+            validate_oes_config(task_cfg)
+            validate_config(task_cfg.sft)
+        except ValueError as err:  # the task list set sft.env.env_id: say which entry
+            raise ValueError(f"tasks: {task!r}: {err}") from None
     run_dir = Path(run_dir)
     if cfg.oes.get("resume", False) is True:
         started = [t for t in tasks if (run_dir / t / STATE_FILE).is_file()]

@@ -291,8 +291,8 @@ def validate_rl_common(cfg: DictConfig) -> None:
     sde = cfg.sde
     sigma = sde.sigma
     values = list(sigma) if OmegaConf.is_list(sigma) else [sigma]
-    if not all(float(s) > 0 for s in values):
-        raise ValueError(f"sde.sigma must be > 0, got {sigma!r}.")
+    if not all(0 < float(s) < float("inf") for s in values):
+        raise ValueError(f"sde.sigma must be > 0 and finite, got {sigma!r}.")
     steps = int(cfg.sft.policy.num_steps)
     if len(values) not in (1, steps):
         raise ValueError(f"sde.sigma has {len(values)} values: give one, or one per denoising step "
