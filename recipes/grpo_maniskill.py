@@ -147,7 +147,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -
         bar, advance = budget_bar("GRPO", int(grpo.iterations), grpo.max_chunks, disable=not cfg.logger.progress)
         recorder.start_training()
     except BaseException:
-        env.close()
+        env.close(raise_if_closed=False)  # workers not started yet: nothing to close, keep the error
         raise
     try:
         for iteration in range(1, int(grpo.iterations) + 1):

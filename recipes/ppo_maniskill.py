@@ -104,7 +104,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) ->
                                   disable=not cfg.logger.progress)
         recorder.start_training()
     except BaseException:
-        env.close()
+        env.close(raise_if_closed=False)  # workers not started yet: nothing to close, keep the error
         raise
     try:
         for iteration, data in enumerate(collector, start=1):

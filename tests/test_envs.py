@@ -193,6 +193,9 @@ def test_num_workers_returns_a_parallel_env_as_gymenv_does():
         (("PushCub-v1",), {"num_workers": 2}, ValueError, "Unknown ManiSkill env id"),
         (("PushCube-v1",), {"num_workers": 2, "num_envs": 2}, ValueError, "num_envs=2 on ManiSkill's CPU sim"),
         (("PushCube-v1",), {"num_workers": 2, "obs_mode": "bogus"}, ValueError, "obs_mode"),
+        (("PushCube-v1",), {"num_workers": 2.0}, TypeError, "num_workers must be an int"),
+        (("PushCube-v1",), {"num_workers": 0}, ValueError, "num_workers must be >= 1"),
+        (("PushCube-v1",), {"num_workers": 2, "batch_size": [1]}, TypeError, "drop batch_size"),
     ],
 )
 def test_task_id_and_num_workers_bad_input_before_any_worker_starts(args, kwargs, error, match):

@@ -184,7 +184,7 @@ def pool_env():
                           scenes={"mode": "pool", "seed": 0, "num_scenes": 3},
                           max_episode_steps=HORIZON)
     yield actor, env
-    env.close()
+    env.close(raise_if_closed=False)  # a bad-input test may have closed it already
 
 
 def test_evaluate_counts_exactly_and_per_scene_sums(pool_env):
@@ -610,7 +610,7 @@ def cli_checkpoint(tmp_path, monkeypatch):
     (["--seed", str(2**64)], "--seed must be >= 0 and <= 2**64 - 1"),
     (["--scene-seed", "-5", "--scenes", "fixed"], "--scene-seed must be >= 0"),
     (["--scene-seed", str(2**31), "--scenes", "pool"], "--scene-seed must be >= 0 and <= 2**31 - 1"),
-    (["--scene-seed", str(2**31 - 10), "--scenes", "pool", "--num-scenes", "20"], "--scene-seed 2147483638 with"),
+    (["--scene-seed", str(2**31 - 10), "--scenes", "pool", "--num-scenes", "20"], "scene seed 2147483638 with 20 scenes (from --scene-seed / --num-scenes)"),
     (["--env-id", "NoSuchTask-v1"], "--env-id: Unknown ManiSkill env id 'NoSuchTask-v1'"),
     (["--sim-backend", "warp"], "--sim-backend: sim_backend must be"),
 ])

@@ -168,12 +168,14 @@ def test_non_finite_weights_stop_the_run_before_anything_saves_them(tmp_path, sf
     from torchrl_oes.online_es import STATE_FILE
     from torchrl_oes.sft import load_or_train_sft
 
-    step = torch.optim.Adam.step
+    step, calls = torch.optim.Adam.step, []
 
-    def poisoned_step(self, *args, **kwargs):  # an update that blows up (a huge lr, a bad batch)
+    def poisoned_step(self, *args, **kwargs):  # the second update blows up (a huge lr, a bad batch)
         out = step(self, *args, **kwargs)
-        with torch.no_grad():
-            self.param_groups[0]["params"][0].fill_(float("nan"))
+        calls.append(1)
+        if len(calls) == 2:
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].fill_(float("nan"))
         return out
 
     cfg = _cfg(tmp_path, "oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0",
@@ -181,12 +183,12 @@ def test_non_finite_weights_stop_the_run_before_anything_saves_them(tmp_path, sf
                "oes.step_check.z=null", "logger.backend=none", cache=sft_cache)
     load_or_train_sft(cfg.sft)  # the SFT baseline first (the poisoned step would stop its training instead)
     monkeypatch.setattr(torch.optim.Adam, "step", poisoned_step)
-    with pytest.raises(FloatingPointError, match="update 1 .*made the policy's weights non-finite"):
+    with pytest.raises(FloatingPointError, match="update 2 .*made the policy's weights non-finite.*after update 1"):
         run_online_es(cfg, run_dir=tmp_path / "run")
-    state = tmp_path / "run" / STATE_FILE
-    if state.exists():  # what was saved before the update holds finite weights
-        weights = torch.load(state, weights_only=False)["actor"]
-        assert all(torch.isfinite(v).all() for v in weights.values() if v.is_floating_point())
+    # the state saved after update 1 is kept, with finite weights (a resume goes on from there)
+    state = torch.load(tmp_path / "run" / STATE_FILE, weights_only=True)
+    assert state["updates"] == 1
+    assert all(torch.isfinite(v).all() for v in state["actor"].values() if v.is_floating_point())
 
 
 def test_recipe_runs_end_to_end(tmp_path, sft_cache, monkeypatch):

@@ -1001,7 +1001,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             scenes = scene_config(args.scenes, scene_seed=scene_seed, num_scenes=num_scenes, order=order)
         except ValueError as err:  # a pool running past the largest scene seed
-            parser.error(f"--scene-seed {scene_seed} with --num-scenes {num_scenes}: {err}")
+            given = [f for f, v in (("--scene-seed", args.scene_seed), ("--num-scenes", args.num_scenes)) if v is not None]
+            where = " / ".join(given) if given else f"the pool {path} was trained on"
+            parser.error(f"scene seed {scene_seed} with {num_scenes} scenes (from {where}): {err}")
     torch.set_num_threads(1)
     try:
         result = evaluate_policy(

@@ -1662,8 +1662,8 @@ def run_online_es_tasks(cfg: DictConfig, *, run_dir: str | Path) -> dict:
                          "(each task makes its own SFT baseline).")
     cfgs = {task: _task_config(cfg, task) for task in tasks}
     for task, task_cfg in cfgs.items():
+        validate_oes_config(task_cfg)
         try:
-            validate_oes_config(task_cfg)
             validate_config(task_cfg.sft)
         except ValueError as err:  # the task list set sft.env.env_id: say which entry
             raise ValueError(f"tasks: {task!r}: {err}") from None

@@ -78,9 +78,14 @@ def claim_run_dir(run_dir: Path, method: str, *, overwrite: bool = False) -> Non
     if not earlier:
         return
     if not overwrite:
+        held = method
+        try:  # the run it holds may be another method's
+            held = json.loads((Path(run_dir) / "summary.json").read_text()).get("method", method)
+        except (OSError, ValueError, AttributeError):
+            pass
         raise FileExistsError(
-            f"run_dir {run_dir} already holds a {method} run ({', '.join(earlier)}); a new run would "
-            "overwrite its checkpoint and summary and append to its logs. Choose another run_dir."
+            f"run_dir {run_dir} already holds a {held} run ({', '.join(earlier)}); a new {method} run "
+            "would overwrite its files and append to its logs. Choose another run_dir."
         )
     (Path(run_dir) / "summary.json").unlink(missing_ok=True)
 
@@ -166,7 +171,7 @@ def make_train_env(actor, sft_env_cfg: DictConfig, env_cfg: DictConfig, *, scene
         env = add_action_scaling(env, actor)
         env.set_seed(int(seed))
     except BaseException:  # a bad seed: the CPU workers must not outlive the error
-        env.close()
+        env.close(raise_if_closed=False)
         raise
     return env
 

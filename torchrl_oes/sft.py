@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 import time
@@ -184,11 +185,16 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             f"policy.dit.width={pol.dit.width} must be divisible by policy.dit.num_heads="
             f"{pol.dit.num_heads}."
         )
-    if "mlp_ratio" in net and not int(int(net.get("width", 1)) * float(net["mlp_ratio"])) >= 1:
-        raise ValueError(
-            f"policy.{pol.net}.mlp_ratio must be > 0 with int(width * mlp_ratio) >= 1, got "
-            f"{net['mlp_ratio']!r}."
-        )
+    if "mlp_ratio" in net:
+        try:
+            ratio = float(net["mlp_ratio"]) if not isinstance(net["mlp_ratio"], bool) else float("nan")
+        except (TypeError, ValueError):
+            ratio = float("nan")
+        if not (math.isfinite(ratio) and int(int(net.get("width", 1)) * ratio) >= 1):
+            raise ValueError(
+                f"policy.{pol.net}.mlp_ratio must be a finite number > 0 with int(width * mlp_ratio) "
+                f">= 1, got {net['mlp_ratio']!r}."
+            )
     if "time_embed_dim" in net and int(net["time_embed_dim"]) % 2:
         raise ValueError(f"policy.{pol.net}.time_embed_dim must be even (sine and cosine halves), got "
                          f"{net['time_embed_dim']!r}.")

@@ -63,7 +63,7 @@ train:
   weight_decay: 0.0            # Adam weight decay
   grad_clip: 1.0               # max gradient norm; null disables clipping
   seed: 0                      # seeds initialization, minibatches and the flow-matching noise
-  log_every: 50                # log train/loss_flow every this many steps
+  log_every: 50                # log loss/flow every this many steps
 
 eval:
   every: 500                   # periodic evaluation every this many steps; 0 disables it

@@ -775,13 +775,26 @@ class _ManiSkillEnvMeta(_EnvPostInit):
     ``ManiSkillEnv(env_id, worker_index=i, num_workers=N, ...)``."""
 
     def __call__(cls, *args, **kwargs):
-        num_workers = kwargs.get("num_workers", 1)
-        if "worker_index" in kwargs or isinstance(num_workers, bool) or not isinstance(num_workers, int):
-            return super().__call__(*args, **kwargs)  # a worker, or the wrapper's own error
-        if num_workers <= 1:
-            return super().__call__(*args, **kwargs)
+        if "worker_index" in kwargs or "num_workers" not in kwargs:
+            return super().__call__(*args, **kwargs)  # a worker placed by hand, or one env
         kwargs = dict(kwargs)
+        try:
+            if isinstance(kwargs["num_workers"], bool):
+                raise TypeError
+            num_workers = operator.index(kwargs["num_workers"])
+        except TypeError:
+            raise TypeError(f"num_workers must be an int >= 1, got {kwargs['num_workers']!r}.") from None
+        if num_workers < 1:
+            raise ValueError(f"num_workers must be >= 1, got {num_workers}.")
+        if num_workers == 1:
+            kwargs.pop("num_workers")
+            return super().__call__(*args, **kwargs)
         kwargs.pop("num_workers")
+        if "batch_size" in kwargs:
+            raise TypeError(
+                f"ManiSkillEnv(num_workers={num_workers}) sets each worker's batch size itself (the "
+                "ParallelEnv's is [num_workers] or [num_workers, num_envs]); drop batch_size."
+            )
         env_id = _env_id_arg(args, kwargs)
         return _worker_env(cls, env_id, num_workers, kwargs, parallel=True)
 

@@ -255,7 +255,7 @@ class DiTVelocityNet(nn.Module):
     ) -> None:
         super().__init__()
         mlp_ratio = float(mlp_ratio)
-        if not int(width * mlp_ratio) >= 1:
+        if not (math.isfinite(mlp_ratio) and int(width * mlp_ratio) >= 1):
             raise ValueError(
                 f"mlp_ratio={mlp_ratio} gives a hidden MLP width int(width * mlp_ratio) < 1 (width={width})."
             )
