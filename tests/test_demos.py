@@ -134,3 +134,38 @@ def test_unknown_env_id(tmp_path):
     with pytest.raises(ValueError, match="Supported tasks: .*PickCube-v1.*PushCube-v1.*StackCube-v1"):
         D.generate_demos("NoSuchTask-v0", 1, cache_dir=tmp_path)
     assert {"PickCube-v1", "PushCube-v1", "StackCube-v1"} <= set(D.SUPPORTED_TASKS)
+
+
+def test_a_damaged_cache_entry_is_not_handed_back(demos, cache_dir, monkeypatch):
+    # an entry whose data file was cut short or deleted (an interrupted copy) would load with zeros
+    path = cache_dir / D.cache_key(ENV_ID, 3, 0, CM, "state")
+    assert D._valid_cache(path) and json.loads((path / "meta.json").read_text())["files"]
+    data = next(f for f in sorted((path / "td").rglob("*.memmap")))
+    original = data.read_bytes()
+    try:
+        data.write_bytes(original[:8])
+        assert not D._valid_cache(path)
+        data.unlink()
+        assert not D._valid_cache(path)
+    finally:
+        data.write_bytes(original)
+    assert D._valid_cache(path)
+    # an entry written before the sizes were recorded still counts (no regeneration of old caches)
+    meta = json.loads((path / "meta.json").read_text())
+    old = {k: v for k, v in meta.items() if k != "files"}
+    (path / "meta.json").write_text(json.dumps(old))
+    try:
+        assert D._valid_cache(path)
+    finally:
+        (path / "meta.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"num_demos": 2.0}, TypeError, "num_demos must be an int"),
+    ({"num_demos": 2, "seed": "0"}, TypeError, "seed must be an int"),
+    ({"num_demos": 2, "max_attempts": 1}, ValueError, "max_attempts must be >= num_demos=2"),
+    ({"num_demos": 2, "obs_mode": None}, TypeError, "obs_mode must be a str"),
+])
+def test_bad_arguments_fail_before_planning(tmp_path, kwargs, error, match):
+    with pytest.raises(error, match=match):
+        D.generate_demos(ENV_ID, cache_dir=tmp_path, progress=False, **kwargs)

@@ -146,6 +146,20 @@ def test_pool_cycles_and_random_pool_is_seeded():
     assert draws(1) != draws(2)
 
 
+@pytest.mark.parametrize("kwargs, error, match", [
+    ({"seeds": [5, 6]}, ValueError, "lists a pool's seeds, but mode='random'"),
+    ({"mode": "fixed", "seeds": [5, 6]}, ValueError, "mode='fixed'"),
+    ({"mode": "pool", "seeds": "123"}, TypeError, "sequence of int seeds"),
+    ({"mode": "pool", "seeds": [1.9]}, TypeError, "sequence of int seeds"),
+    ({"mode": "pool", "num_scenes": 2.7}, TypeError, "num_scenes must be an int"),
+    ({"mode": "fixed", "seed": True}, TypeError, "seed must be an int"),
+])
+def test_scene_config_refuses_fields_it_would_drop_or_truncate(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        SceneConfig(**kwargs)
+    assert SceneConfig(mode="pool", seeds=[5, 6]).pool == [5, 6]
+
+
 def test_random_scenes_reproducible_from_seed():
     def first_obs(seed):
         e = ManiSkillEnv("PushCube-v1", scenes="random", **CPU)
@@ -245,7 +259,7 @@ def test_chunk_done_mid_chunk_no_action_runs_into_next_episode():
     assert truncated.tolist() == done.tolist()
     # after the reset the new episode counts from 0: 6 chunks = 2 episodes of 20 steps exactly
     assert int(base.elapsed_steps) == 20
-    assert td is not None
+    assert td["observation"].shape == rollout["observation"][:, 0].shape  # the reset's output
 
 
 def test_chunk_wrong_length_is_a_clear_error():

@@ -45,6 +45,7 @@ import glob
 import importlib
 import io
 import json
+import operator
 import os
 import shutil
 import sys
@@ -184,18 +185,46 @@ def load_demos(path: str | os.PathLike, *, in_memory: bool = True) -> Demos:
     """Load a cached demo set folder (as written by :func:`generate_demos`)."""
     path = Path(path)
     meta = json.loads((path / "meta.json").read_text())
+    meta.pop("files", None)  # the cache's own check of its files, not the demos' metadata
     td = TensorDict.load_memmap(str(path / "td"))
     if in_memory:
         td = td.to_tensordict()
     return Demos(data=td, meta=meta, path=path, from_cache=True)
 
 
+def _file_sizes(td_dir: Path) -> dict[str, int]:
+    """``{relative path: size}`` of every file of a memmapped tensordict folder."""
+    return {str(f.relative_to(td_dir)): f.stat().st_size for f in sorted(td_dir.rglob("*")) if f.is_file()}
+
+
 def _valid_cache(path: Path) -> bool:
+    """A complete entry of this format: its ``meta.json`` reads, and (entries written since
+    2026-12-24) every data file is there at the size it was written with (a file deleted or cut
+    short by an interrupted copy would otherwise load, its missing rows as zeros)."""
     try:
         meta = json.loads((path / "meta.json").read_text())
     except (OSError, ValueError):
         return False
-    return meta.get("format_version") == FORMAT_VERSION and (path / "td" / "meta.json").exists()
+    if meta.get("format_version") != FORMAT_VERSION or not (path / "td" / "meta.json").exists():
+        return False
+    files = meta.get("files")
+    if files is None:  # an entry written before the sizes were recorded
+        return True
+    try:
+        return _file_sizes(path / "td") == files
+    except OSError:
+        return False
+
+
+def _fsync_tree(root: Path) -> None:
+    """Flush every file under ``root`` to disk before the rename publishes it."""
+    for f in root.rglob("*"):
+        if f.is_file():
+            fd = os.open(f, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
 
 
 def _store(td: TensorDict, meta: dict, cache_dir: Path, key: str, overwrite: bool = False) -> Path:
@@ -208,11 +237,15 @@ def _store(td: TensorDict, meta: dict, cache_dir: Path, key: str, overwrite: boo
     try:
         tmp.mkdir()
         td.memmap(prefix=str(tmp / "td"))
-        (tmp / "meta.json").write_text(json.dumps(meta, indent=2))
+        (tmp / "meta.json").write_text(json.dumps({**meta, "files": _file_sizes(tmp / "td")}, indent=2))
+        _fsync_tree(tmp)
         if final.exists() and (overwrite or not _valid_cache(final)):
             # a stale (older format) or to-be-replaced entry: move it out of the way, then delete it
             trash = cache_dir / f".trash-{key}-{uuid.uuid4().hex[:8]}"
-            os.rename(final, trash)
+            try:
+                os.rename(final, trash)
+            except FileNotFoundError:  # a concurrent run moved it first
+                pass
             shutil.rmtree(trash, ignore_errors=True)
         try:
             os.rename(tmp, final)
@@ -440,8 +473,22 @@ def generate_demos(
     (``Demos.from_cache``). ``use_cache=False`` regenerates (and overwrites the entry).
     """
     _check_env_id(env_id)
+    for name, value in (("num_demos", num_demos), ("seed", seed), ("max_attempts", max_attempts)):
+        if value is None and name == "max_attempts":
+            continue
+        try:
+            if isinstance(value, bool):
+                raise TypeError
+            operator.index(value)
+        except TypeError:
+            raise TypeError(f"{name} must be an int, got {value!r}") from None
     if num_demos < 1:
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
+    if max_attempts is not None and max_attempts < num_demos:
+        raise ValueError(f"max_attempts must be >= num_demos={num_demos}, got {max_attempts}")
+    for name, value in (("control_mode", control_mode), ("obs_mode", obs_mode)):
+        if not isinstance(value, str):
+            raise TypeError(f"{name} must be a str, got {value!r}")
     max_attempts = 3 * num_demos if max_attempts is None else int(max_attempts)
     cache_dir = default_cache_dir() if cache_dir is None else Path(cache_dir).expanduser()
     key = cache_key(env_id, num_demos, seed, control_mode, obs_mode)

@@ -61,7 +61,8 @@ def provenance_differences(a: dict | None, b: dict | None) -> list[str]:
     """What differs between two :func:`provenance` records (``"numpy 1.26.4 vs 2.0.0"``, ...).
 
     An absent record (results written before 2026-12-17) gives ``["no provenance recorded"]``; a
-    field only one of the two records has is left out.
+    field of the stack (``cpu_capability``, ...) only one of the two records has is left out, while a
+    package only one of them lists is reported, ``None`` on the other side.
     """
     if not a or not b:
         return ["no provenance recorded"]

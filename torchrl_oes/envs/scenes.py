@@ -13,6 +13,8 @@ named by the seed that generates it, so ``scene_seed=s`` means "the scene ManiSk
 """
 from __future__ import annotations
 
+import numbers
+
 from dataclasses import dataclass, field
 from typing import Literal, Sequence
 
@@ -53,6 +55,20 @@ class SceneConfig:
             raise ValueError(
                 f"SceneConfig.order must be 'cycle' or 'random', got {self.order!r}."
             )
+        for name in ("seed", "num_scenes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+                raise TypeError(f"SceneConfig.{name} must be an int, got {value!r}.")
+        if self.seeds is not None:
+            if self.mode != "pool":
+                raise ValueError(
+                    f"SceneConfig.seeds={self.seeds!r} lists a pool's seeds, but mode={self.mode!r}: "
+                    "use mode='pool' (or drop seeds)."
+                )
+            if isinstance(self.seeds, (str, bytes)) or not all(
+                isinstance(v, numbers.Integral) and not isinstance(v, bool) for v in self.seeds
+            ):
+                raise TypeError(f"SceneConfig.seeds must be a sequence of int seeds, got {self.seeds!r}.")
         if self.mode == "fixed":
             self._pool = [int(self.seed)]
         elif self.mode == "pool":
