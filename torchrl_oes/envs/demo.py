@@ -34,16 +34,18 @@ def main(argv: list[str] | None = None) -> None:
     collector = Collector(
         env, RandomPolicy(env.action_spec), frames_per_batch=4 * args.num_envs, total_frames=args.frames
     )
-    start, episodes, successes = time.perf_counter(), 0, 0
-    for batch in tqdm(collector, desc="collecting", total=args.frames // (4 * args.num_envs)):
+    start, episodes, successes, chunks = time.perf_counter(), 0, 0, 0
+    for batch in tqdm(collector, desc="collecting", total=-(-args.frames // (4 * args.num_envs))):
+        chunks += batch.numel()
         done = batch["next", "done"].squeeze(-1)
         episodes += int(done.sum())
         successes += int(batch["next", "success"].squeeze(-1)[done].sum())
     elapsed = time.perf_counter() - start
     collector.shutdown()
-    steps = args.frames * args.chunk_size
-    print(f"{args.frames} chunks = {steps} env steps in {elapsed:.1f}s ({steps / elapsed:.0f} steps/s); "
-          f"{episodes} episodes ended, {successes} successful (random policy).")
+    steps = chunks * args.chunk_size  # at most: a chunk whose episode ends inside it runs fewer actions
+    print(f"{chunks} chunks = at most {steps} env steps in {elapsed:.1f}s (<= {steps / elapsed:.0f} steps/s; "
+          f"benchmarks/env_throughput.py counts them exactly); {episodes} episodes ended, {successes} "
+          "successful (random policy).")
     print("batch keys:", sorted(str(k) for k in batch.keys(True, True)))
 
 
