@@ -145,6 +145,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -
             recorder.eval_point(0, chunks=0, episodes_run=0)
         updates, episodes_run, successes_run, chunks_run, resets = 0, 0, 0, 0, 0
         bar, advance = budget_bar("GRPO", int(grpo.iterations), grpo.max_chunks, disable=not cfg.logger.progress)
+        recorder.keep_policy_at_points(actor, policy, sft_path)  # a crash later keeps the last point's policy
         recorder.start_training()
     except BaseException:
         env.close(raise_if_closed=False)  # workers not started yet: nothing to close, keep the error

@@ -102,6 +102,7 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) ->
         updates, episodes_run, successes_run, chunks = 0, 0, 0, 0
         bar, advance = budget_bar("PPO", int(ppo.iterations), ppo.max_chunks, chunks_per_iteration=frames,
                                   disable=not cfg.logger.progress)
+        recorder.keep_policy_at_points(actor, policy, sft_path)  # a crash later keeps the last point's policy
         recorder.start_training()
     except BaseException:
         env.close(raise_if_closed=False)  # workers not started yet: nothing to close, keep the error

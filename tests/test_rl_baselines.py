@@ -401,6 +401,27 @@ def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
     assert (tmp_path / "run" / "summary.json").read_text() == before
 
 
+def test_a_crash_after_a_curve_point_keeps_that_points_policy(caches, tmp_path, monkeypatch):
+    from torchrl_oes import rl
+
+    epochs, calls = rl.clipped_policy_epochs, []
+
+    def crashing_second_time(*args, **kwargs):  # the run dies in its second iteration
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("iteration 2 broke")
+        return epochs(*args, **kwargs)
+
+    monkeypatch.setattr(rl, "clipped_policy_epochs", crashing_second_time)
+    cfg = _cfg("ppo_maniskill", caches, "env.num_envs=2", "ppo.iterations=3", "ppo.chunks_per_iteration=10",
+               "ppo.epochs=1", "ppo.minibatch_size=10", "ppo.target_kl=null")
+    with pytest.raises(RuntimeError, match="iteration 2 broke"):
+        _recipe("ppo_maniskill").run_ppo(cfg, run_dir=tmp_path / "run")
+    saved = FlowMatchingActor.load_checkpoint(tmp_path / "run" / "ppo_actor.pt")
+    assert saved.checkpoint_extra["ppo_iterations"] == 1  # the policy of the curve point after iteration 1
+    assert not list((tmp_path / "run").glob(".*.tmp"))  # written whole, then moved into place
+
+
 @pytest.mark.parametrize("name", ["ppo_maniskill", "grpo_maniskill"])
 def test_a_failure_after_the_train_env_is_built_closes_it(caches, tmp_path, monkeypatch, name):
     from torchrl_oes import rl

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import json
+import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -472,6 +473,7 @@ class RunRecorder:
         self._eval_in_training = 0.0  # evaluation time after start_training (not training time)
         self.t_start = time.perf_counter()
         self.t_train, self._train_s = None, None  # _train_s: the clock frozen by stop_training
+        self._keep = None  # (actor, sde_policy, sft_path) saved at each curve point (keep_policy_at_points)
 
     # -- logging
     def log(self, metrics: Mapping[str, float], step: int) -> None:
@@ -537,6 +539,12 @@ class RunRecorder:
             return
         if curve_point_due(self.curve, update=update, chunks=chunks, eval_cfg=self.cfg.eval):
             self.eval_point(update, chunks=chunks, episodes_run=episodes_run)
+            if self._keep is not None:  # the policy of this point, so that a crash later loses no more
+                self.save_actor(*self._keep)
+
+    def keep_policy_at_points(self, actor, sde_policy, sft_path: Path) -> None:
+        """Save the actor (:meth:`save_actor`) at every curve point during training, not only at the end."""
+        self._keep = (actor, sde_policy, sft_path)
 
     # -- the end of the run
     def save_actor(self, actor, sde_policy, sft_path: Path) -> Path:
@@ -550,7 +558,8 @@ class RunRecorder:
         """
         key = self.method.lower()
         path = self.run_dir / f"{key}_actor.pt"
-        actor.save_checkpoint(path, extra={
+        tmp = path.with_name(f".{path.name}.tmp")  # written whole, then moved into place
+        actor.save_checkpoint(tmp, extra={
             **inherited_extra(actor),
             f"{key}_config": OmegaConf.to_container(self.cfg[key], resolve=True),
             "sde_config": OmegaConf.to_container(self.cfg.sde, resolve=True),
@@ -562,6 +571,7 @@ class RunRecorder:
             "train_scenes": dict(self.scenes),
             **({"eval_fixed_scene_seed": int(self.scenes["seed"])} if self.scenes["mode"] == "fixed" else {}),
         })
+        os.replace(tmp, path)
         return path
 
     @property
