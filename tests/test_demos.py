@@ -150,9 +150,16 @@ def test_a_damaged_cache_entry_is_not_handed_back(demos, cache_dir, monkeypatch)
     finally:
         data.write_bytes(original)
     assert D._valid_cache(path)
-    # an entry written before the sizes were recorded still counts (no regeneration of old caches)
+    # an entry made by another mani_skill / sapien / mplib / numpy is made again
     meta = json.loads((path / "meta.json").read_text())
-    old = {k: v for k, v in meta.items() if k != "files"}
+    assert meta["packages"] == D._stack_versions() and set(meta["packages"]) == set(D._DEMO_STACK)
+    (path / "meta.json").write_text(json.dumps({**meta, "packages": {**meta["packages"], "mplib": "0.0.0"}}))
+    try:
+        assert not D._valid_cache(path)
+    finally:
+        (path / "meta.json").write_text(json.dumps(meta))
+    # an entry written before the sizes were recorded still counts (no regeneration of old caches)
+    old = {k: v for k, v in meta.items() if k not in ("files", "packages")}
     (path / "meta.json").write_text(json.dumps(old))
     try:
         assert D._valid_cache(path)

@@ -197,15 +197,30 @@ def _file_sizes(td_dir: Path) -> dict[str, int]:
     return {str(f.relative_to(td_dir)): f.stat().st_size for f in sorted(td_dir.rglob("*")) if f.is_file()}
 
 
+# the packages that plan and simulate the demos: an entry made with other versions is made again
+_DEMO_STACK = ("mani_skill", "sapien", "mplib", "numpy")
+
+
+def _stack_versions() -> dict[str, str | None]:
+    from torchrl_oes.provenance import provenance
+
+    packages = provenance()["packages"]
+    return {name: packages.get(name) for name in _DEMO_STACK}
+
+
 def _valid_cache(path: Path) -> bool:
     """A complete entry of this format: its ``meta.json`` reads, and (entries written since
-    2026-12-24) every data file is there at the size it was written with (a file deleted or cut
-    short by an interrupted copy would otherwise load, its missing rows as zeros)."""
+    2026-12-24) it was made by the installed planning / simulation stack (``_DEMO_STACK``) and
+    every data file is there at the size it was written with (a file deleted or cut short by an
+    interrupted copy would otherwise load, its missing rows as zeros)."""
     try:
         meta = json.loads((path / "meta.json").read_text())
     except (OSError, ValueError):
         return False
     if meta.get("format_version") != FORMAT_VERSION or not (path / "td" / "meta.json").exists():
+        return False
+    recorded = meta.get("packages")  # entries written since 2026-12-24 record the stack that made them
+    if recorded is not None and recorded != _stack_versions():
         return False
     files = meta.get("files")
     if files is None:  # an entry written before the sizes were recorded
@@ -572,6 +587,7 @@ def generate_demos(
         planned_lengths=[stats.planned_lengths[s] for s, _ in kept],
         max_episode_length=max(lengths),
         num_steps=int(td.batch_size[0]),
+        packages=_stack_versions(),
         obs_dim=int(td["observation"].shape[-1]),
         action_dim=int(td["action"].shape[-1]),
         plan_time_s=round(stats.plan_time, 3),
