@@ -40,7 +40,7 @@ def validate_grpo_config(cfg: DictConfig) -> None:
         raise ValueError(f"grpo.group_size must be >= 2 (advantages are relative to the group), "
                          f"got {grpo.group_size}.")
     n, g = int(env.num_envs), int(grpo.group_size)
-    if n < 1 or (g * int(grpo.groups_per_iteration)) % n or (g % n and n % g):
+    if (g * int(grpo.groups_per_iteration)) % n or (g % n and n % g):
         raise ValueError(
             f"env.num_envs={env.num_envs} must divide group_size * groups_per_iteration = "
             f"{g * int(grpo.groups_per_iteration)}, and group_size={g} and num_envs must divide one "

@@ -32,7 +32,7 @@ def validate_ppo_config(cfg: DictConfig) -> None:
         value = ppo[name]
         if not (isinstance(value, int) and value >= 1):
             raise ValueError(f"ppo.{name} must be an int >= 1, got {value!r}.")
-    if int(env.num_envs) < 1 or ppo.chunks_per_iteration % int(env.num_envs):
+    if ppo.chunks_per_iteration % env.num_envs:
         raise ValueError(
             f"ppo.chunks_per_iteration={ppo.chunks_per_iteration} must be a multiple of "
             f"env.num_envs={env.num_envs} (>= 1)."

@@ -13,24 +13,24 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-__all__ = ["LOGGERS", "check_bool", "check_int", "check_positive", "check_run_settings"]
+__all__ = ["LOGGERS", "check_bool", "check_int", "check_positive", "check_run_settings", "scenes_from_cfg"]
 
 #: the TorchRL logger backends the recipes accept (``none`` / ``""``: no logger)
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "trackio", "none", "")
 
 
-def _get(cfg: DictConfig, key: str) -> Any:
-    return OmegaConf.select(cfg, key, default=None)
+_ABSENT = object()
 
 
-def check_int(cfg: DictConfig, key: str, minimum: int, *, optional: bool = False) -> None:
-    """``key`` holds an int (not a bool, not ``2.5``) ``>= minimum`` (or null with ``optional``)."""
+def _get(cfg: DictConfig, key: str, default: Any = None) -> Any:
+    return OmegaConf.select(cfg, key, default=default)
+
+
+def check_int(cfg: DictConfig, key: str, minimum: int) -> None:
+    """``key`` holds an int (not a bool, not ``2.5``) ``>= minimum``."""
     value = _get(cfg, key)
-    if optional and value is None:
-        return
     if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        null = "null or " if optional else ""
-        raise ValueError(f"{key} must be {null}an int >= {minimum}, got {value!r}.")
+        raise ValueError(f"{key} must be an int >= {minimum}, got {value!r}.")
 
 
 def check_positive(cfg: DictConfig, key: str) -> None:
@@ -50,22 +50,30 @@ def check_bool(cfg: DictConfig, key: str) -> None:
         raise ValueError(f"{key} must be true or false, got {value!r}.")
 
 
+def scenes_from_cfg(env_cfg: DictConfig) -> dict:
+    """The ``env.scenes`` section as a :class:`~torchrl_oes.envs.SceneConfig` dict (the recipes' scenes)."""
+    s = env_cfg.scenes
+    if s.mode == "fixed":
+        return {"mode": "fixed", "seed": int(s.seed)}
+    if s.mode == "pool":
+        return {"mode": "pool", "seed": int(s.seed), "num_scenes": int(s.num_scenes), "order": s.order}
+    if s.mode == "random":
+        return {"mode": "random"}
+    raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {s.mode!r}.")
+
+
 def _check_scenes(cfg: DictConfig) -> None:
     from torchrl_oes.envs.scenes import SceneConfig
 
-    scenes = cfg.env.scenes
-    mode = scenes.get("mode", None)
+    mode = cfg.env.scenes.get("mode", None)
     if mode not in ("fixed", "pool", "random"):
         raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {mode!r}.")
-    if mode == "random":
-        return
-    check_int(cfg, "env.scenes.seed", 0)
-    spec: dict[str, Any] = {"mode": mode, "seed": scenes.seed}
+    if mode != "random":
+        check_int(cfg, "env.scenes.seed", 0)
     if mode == "pool":
         check_int(cfg, "env.scenes.num_scenes", 1)
-        spec.update(num_scenes=scenes.num_scenes, order=scenes.get("order", "cycle"))
     try:
-        SceneConfig.from_any(spec)
+        SceneConfig.from_any(scenes_from_cfg(cfg.env))
     except (TypeError, ValueError) as err:  # SceneConfig names its own fields
         raise ValueError(f"env.scenes: {err}") from None
 
@@ -81,7 +89,7 @@ def check_run_settings(
     ``seeds`` (ints ``>= 0``), ``positives`` (finite numbers ``> 0``: learning rates) and ``bools``."""
     check_int(cfg, "env.num_envs", 1)
     check_int(cfg, "env.max_episode_steps", 1)
-    if _get(cfg, "eval.num_envs") is not None:
+    if _get(cfg, "eval.num_envs", _ABSENT) is not _ABSENT:  # null is refused, an absent key is not
         check_int(cfg, "eval.num_envs", 1)
     check_int(cfg, "eval.episodes", 1)
     check_int(cfg, "eval.final_episodes", 0)

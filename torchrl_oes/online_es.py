@@ -102,12 +102,6 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.omega_size must be an int >= 1, got {oes.omega_size!r}.")
     if oes.get("max_chunks", None) is not None and not _is_int(oes.max_chunks, 1):
         raise ValueError(f"oes.max_chunks must be null or an int >= 1, got {oes.max_chunks!r}.")
-    if not _is_int(oes.get("seed", 0), 0):
-        raise ValueError(f"oes.seed must be an int >= 0, got {oes.get('seed')!r}.")
-    if not _is_int(cfg.eval.get("num_envs", 1), 1):
-        raise ValueError(f"eval.num_envs must be an int >= 1, got {cfg.eval.get('num_envs')!r}.")
-    if not float(oes.sigma) > 0:
-        raise ValueError(f"oes.sigma must be > 0, got {oes.sigma!r}.")
     if oes.sigma_end is not None and not float(oes.sigma_end) > 0:
         raise ValueError(f"oes.sigma_end must be > 0 or null, got {oes.sigma_end!r}.")
     sigma_steps = oes.get("sigma_steps", None)
@@ -134,8 +128,6 @@ def validate_oes_config(cfg: DictConfig) -> None:
         raise ValueError(f"oes.target must be executed or perturbed, got {oes.target!r}.")
     if oes.get("lr_schedule", "constant") not in LR_SCHEDULES:
         raise ValueError(f"oes.lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {oes.lr_schedule!r}.")
-    if not float(oes.lr) > 0:
-        raise ValueError(f"oes.lr must be > 0, got {oes.lr!r}.")
     if not isinstance(oes.get("keep_best", False), bool):
         raise ValueError(f"oes.keep_best must be true or false, got {oes.get('keep_best')!r}.")
     if oes.get("judge_window", "finished") not in JUDGE_WINDOWS:
@@ -156,9 +148,7 @@ def validate_oes_config(cfg: DictConfig) -> None:
         PlateauRestart.check_settings(patience=oes.get("lr_patience", 3), gamma=oes.get("lr_gamma", 0.3),
                                       restore=oes.get("lr_restore_best", True), prefix="oes.",
                                       names=("lr_patience", "lr_gamma", "lr_restore_best"))
-    if cfg.env.scenes.mode not in ("fixed", "pool", "random"):
-        raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {cfg.env.scenes.mode!r}.")
-    if int(cfg.env.num_envs) < 1 or (oes.mirrored and int(cfg.env.num_envs) % 2):
+    if oes.mirrored and cfg.env.num_envs % 2:
         raise ValueError(
             f"env.num_envs={cfg.env.num_envs} must be >= 1 (and even with oes.mirrored=true)."
         )
@@ -169,8 +159,6 @@ def validate_oes_config(cfg: DictConfig) -> None:
         )
     if not isinstance(cfg.eval.get("clip_actions", True), bool):
         raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
-    if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
-        raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
     from torchrl_oes.evaluation import check_eval_schedule
 
     check_eval_schedule(cfg.eval)
@@ -702,12 +690,9 @@ def make_oes_loss(cfg: DictConfig, actor, perturbation):
 
 
 def _scenes(cfg: DictConfig) -> dict:
-    s = cfg.env.scenes
-    if s.mode == "fixed":
-        return {"mode": "fixed", "seed": int(s.seed)}
-    if s.mode == "pool":
-        return {"mode": "pool", "seed": int(s.seed), "num_scenes": int(s.num_scenes), "order": s.order}
-    return {"mode": "random"}
+    from torchrl_oes.config_checks import scenes_from_cfg
+
+    return scenes_from_cfg(cfg.env)
 
 
 def _make_sampler(cfg: DictConfig):

@@ -37,6 +37,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
+from torchrl_oes.config_checks import check_run_settings, scenes_from_cfg
 from torchrl_oes.evaluation import check_eval_schedule, curve_point_due, curve_scheduled, plot_success_curve
 from torchrl_oes.sft import inherited_extra
 
@@ -59,18 +60,6 @@ __all__ = [
 # --------------------------------------------------------------------------------------------- #
 # config -> objects
 # --------------------------------------------------------------------------------------------- #
-def scenes_from_cfg(env_cfg: DictConfig) -> dict:
-    """The ``env.scenes`` section as a :class:`~torchrl_oes.envs.SceneConfig` dict (as Online-ES)."""
-    s = env_cfg.scenes
-    if s.mode == "fixed":
-        return {"mode": "fixed", "seed": int(s.seed)}
-    if s.mode == "pool":
-        return {"mode": "pool", "seed": int(s.seed), "num_scenes": int(s.num_scenes), "order": s.order}
-    if s.mode == "random":
-        return {"mode": "random"}
-    raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {s.mode!r}.")
-
-
 def claim_run_dir(run_dir: Path, method: str, *, overwrite: bool = False) -> None:
     """Refuses a ``run_dir`` that holds a finished ``method`` run (``summary.json`` or its actor):
     a new run would overwrite its checkpoints and summary and append to its logs. ``overwrite``
@@ -284,16 +273,12 @@ REWARD_MODES = ("sparse", "dense", "normalized_dense")
 def validate_rl_common(cfg: DictConfig) -> None:
     """The checks the PPO and GRPO configs share: env reward / scenes, SDE noise, evaluation (the
     recipes call it first, before their own checks read ``env.num_envs``)."""
-    from torchrl_oes.config_checks import check_run_settings
-
     name = "ppo" if "ppo" in cfg else "grpo"
     lrs = (f"{name}.actor_lr", f"{name}.critic_lr") if name == "ppo" else (f"{name}.actor_lr",)
     check_run_settings(cfg, seeds=(f"{name}.seed",), positives=lrs)
     env = cfg.env
     if env.reward_mode not in REWARD_MODES:
         raise ValueError(f"env.reward_mode must be one of {REWARD_MODES}, got {env.reward_mode!r}.")
-    if env.scenes.mode not in ("fixed", "pool", "random"):
-        raise ValueError(f"env.scenes.mode must be fixed, pool or random, got {env.scenes.mode!r}.")
     sde = cfg.sde
     sigma = sde.sigma
     values = list(sigma) if OmegaConf.is_list(sigma) else [sigma]
@@ -313,12 +298,7 @@ def validate_rl_common(cfg: DictConfig) -> None:
         raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
     if not isinstance(cfg.eval.get("clip_actions", False), bool):
         raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
-    if int(cfg.eval.final_episodes) < 0 or int(cfg.eval.episodes) < 1:
-        raise ValueError("eval.episodes must be >= 1 and eval.final_episodes >= 0.")
-    if "num_envs" in cfg.eval and int(cfg.eval.num_envs) < 1:
-        raise ValueError(f"eval.num_envs must be >= 1, got {cfg.eval.num_envs!r}.")
     check_eval_schedule(cfg.eval)
-    name = "ppo" if "ppo" in cfg else "grpo"
     section = cfg.get(name, None)
     if section is not None:
         clip = section.get("grad_clip", None)
@@ -481,6 +461,11 @@ class RunRecorder:
             for name, value in metrics.items():
                 self.logger.log_scalar(name, float(value), step=step)
 
+    def _log_point(self, adapted, base, train_s: float, step: int) -> None:
+        """A curve point's logger entries: both policies' evaluation and the clocks."""
+        self.log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/"), "time/train_s": train_s,
+                  "time/eval_s": self.eval_time}, step)
+
     def record(self, row: dict, step: int, prefixed: Mapping[str, float]) -> None:
         """Keeps ``row`` in the summary's ``train_stats`` and logs ``prefixed`` metrics."""
         self.stats.append(row)
@@ -523,8 +508,7 @@ class RunRecorder:
             self._eval_in_training += elapsed
         point = {"update": update, "chunks": chunks, "episodes": episodes_run, "train_s": train_s,
                  "adapted": adapted.to_dict(episodes=False), "baseline": base.to_dict(episodes=False)}
-        self.log({**adapted.metrics("eval/"), **base.metrics("eval_baseline/"), "time/train_s": train_s,
-                  "time/eval_s": self.eval_time}, update)
+        self._log_point(adapted, base, train_s, update)
         self.curve.append(point)
         return point
 
@@ -595,8 +579,7 @@ class RunRecorder:
                                "train_s": train_s,
                                **{k: v.to_dict(episodes=False) for k, v in self.final.items()}})
             # the logger's last point of the curve, as Online-ES logs its final evaluation
-            self.log({**self.final["adapted"].metrics("eval/"), **self.final["baseline"].metrics("eval_baseline/"),
-                      "time/train_s": train_s, "time/eval_s": self.eval_time}, updates)
+            self._log_point(self.final["adapted"], self.final["baseline"], train_s, updates)
         sft_env = self.cfg.sft.env
         lines = [f"{self.method} on {sft_env.env_id} ({sft_env.control_mode}), scenes={self.scenes}, "
                  f"{updates} updates, {episodes_run} training episodes, {chunks} chunks",

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import os
 import tempfile
 import time
@@ -59,7 +58,6 @@ _CONFIG_FILE = Path(__file__).resolve().parents[1] / "recipes" / "config" / "sft
 _KEYED_SECTIONS = ("env", "demos", "policy", "train")
 _NETS = ("mlp", "dit")
 _SCENES = ("fixed", "pool", "random")
-_LOGGERS = LOGGERS  # the recipes' shared list
 
 
 # --------------------------------------------------------------------------------------------- #
@@ -186,11 +184,8 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             f"{pol.dit.num_heads}."
         )
     if "mlp_ratio" in net:
-        try:
-            ratio = float(net["mlp_ratio"]) if not isinstance(net["mlp_ratio"], bool) else float("nan")
-        except (TypeError, ValueError):
-            ratio = float("nan")
-        if not (math.isfinite(ratio) and int(int(net.get("width", 1)) * ratio) >= 1):
+        check_positive(cfg, f"policy.{pol.net}.mlp_ratio")
+        if not int(int(net.get("width", 1)) * float(net["mlp_ratio"])) >= 1:
             raise ValueError(
                 f"policy.{pol.net}.mlp_ratio must be a finite number > 0 with int(width * mlp_ratio) "
                 f">= 1, got {net['mlp_ratio']!r}."
@@ -233,8 +228,8 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
         except (TypeError, ValueError) as err:
             raise ValueError(f"eval scenes {name!r}: {err}") from None
     backend = "none" if cfg.logger.backend is None else str(cfg.logger.backend)
-    if backend not in _LOGGERS:
-        raise ValueError(f"logger.backend must be one of {list(_LOGGERS)}, got {backend!r}.")
+    if backend not in LOGGERS:
+        raise ValueError(f"logger.backend must be one of {list(LOGGERS)}, got {backend!r}.")
     return cfg
 
 
