@@ -45,7 +45,6 @@ import glob
 import importlib
 import io
 import json
-import operator
 import os
 import shutil
 import sys
@@ -59,6 +58,8 @@ from typing import Any, Callable, Sequence
 import numpy as np
 import torch
 from tensordict import TensorDict
+
+from torchrl_oes.envs.maniskill import _check_int
 
 __all__ = [
     "SUPPORTED_TASKS",
@@ -488,18 +489,9 @@ def generate_demos(
     (``Demos.from_cache``). ``use_cache=False`` regenerates (and overwrites the entry).
     """
     _check_env_id(env_id)
-    for name, value in (("num_demos", num_demos), ("seed", seed), ("max_attempts", max_attempts)):
-        if value is None and name == "max_attempts":
-            continue
-        try:
-            if isinstance(value, bool):
-                raise TypeError
-            operator.index(value)
-        except TypeError:
-            raise TypeError(f"{name} must be an int, got {value!r}") from None
-    if num_demos < 1:
-        raise ValueError(f"num_demos must be >= 1, got {num_demos}")
-    if max_attempts is not None and max_attempts < num_demos:
+    _check_int(num_demos, "num_demos", 1)
+    _check_int(seed, "seed")
+    if max_attempts is not None and _check_int(max_attempts, "max_attempts") < num_demos:
         raise ValueError(f"max_attempts must be >= num_demos={num_demos}, got {max_attempts}")
     for name, value in (("control_mode", control_mode), ("obs_mode", obs_mode)):
         if not isinstance(value, str):

@@ -124,16 +124,22 @@ def _check_wrappers(env: Any) -> None:
         layer = layer.env
 
 
-def _check_num_envs(num_envs: Any) -> int:
+def _check_int(value: Any, name: str, minimum: int | None = None) -> int:
+    """``value`` as an int (a numpy int too; not a bool, not ``2.0``), ``>= minimum`` when given."""
+    bound = "" if minimum is None else f" >= {minimum}"
     try:
-        if isinstance(num_envs, bool):
+        if isinstance(value, bool):
             raise TypeError
-        num_envs = operator.index(num_envs)
+        value = operator.index(value)
     except TypeError:
-        raise TypeError(f"num_envs must be an int >= 1, got {num_envs!r}.") from None
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be >= 1, got {num_envs}.")
-    return num_envs
+        raise TypeError(f"{name} must be an int{bound}, got {value!r}.") from None
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}.")
+    return value
+
+
+def _check_num_envs(num_envs: Any) -> int:
+    return _check_int(num_envs, "num_envs", 1)
 
 
 def _check_obs_mode(obs_mode: Any) -> None:
@@ -196,6 +202,34 @@ def _gym_make_kwargs(
             )
     make_kwargs.update(own)
     return make_kwargs
+
+
+def _checked_make_kwargs(
+    env_id: str,
+    *,
+    num_envs: Any = 1,
+    sim_backend: str = "auto",
+    gym_kwargs: Mapping | None = None,
+    **make_args,
+) -> dict:
+    """What :class:`ManiSkillEnv` checks before ``gymnasium.make`` (mani_skill installed, a registered
+    id, ``num_envs``, one env per process on the CPU sim, ``gym_kwargs`` and ``obs_mode``), and the
+    keyword arguments of that call (``sim_backend`` resolved). ``make_args``: ``obs_mode``,
+    ``control_mode``, ``reward_mode``, ``max_episode_steps``, ``render_mode``, ``from_pixels``,
+    ``pixels_only``."""
+    if not _has_maniskill:
+        raise ImportError("mani_skill is not installed: pip install mani-skill")
+    _check_env_id(env_id)
+    num_envs = _check_num_envs(num_envs)
+    sim_backend = _resolve_backend(sim_backend)
+    if sim_backend == "physx_cpu" and num_envs != 1:
+        raise ValueError(
+            f"num_envs={num_envs} on ManiSkill's CPU sim: the CPU sim runs one env per "
+            "process. Use ManiSkillEnv(..., num_workers=N) (a TorchRL ParallelEnv of N "
+            "single-env workers) or make_maniskill_env(..., num_envs=N) (ParallelEnv / "
+            "SerialEnv), or use sim_backend='physx_cuda' on a GPU."
+        )
+    return _gym_make_kwargs(gym_kwargs, num_envs=num_envs, sim_backend=sim_backend, **make_args)
 
 
 def _flat_bool(value: Any, n: int, device: torch.device) -> torch.Tensor:
@@ -778,18 +812,9 @@ class _ManiSkillEnvMeta(_EnvPostInit):
         if "worker_index" in kwargs or "num_workers" not in kwargs:
             return super().__call__(*args, **kwargs)  # a worker placed by hand, or one env
         kwargs = dict(kwargs)
-        try:
-            if isinstance(kwargs["num_workers"], bool):
-                raise TypeError
-            num_workers = operator.index(kwargs["num_workers"])
-        except TypeError:
-            raise TypeError(f"num_workers must be an int >= 1, got {kwargs['num_workers']!r}.") from None
-        if num_workers < 1:
-            raise ValueError(f"num_workers must be >= 1, got {num_workers}.")
+        num_workers = _check_int(kwargs.pop("num_workers"), "num_workers", 1)
         if num_workers == 1:
-            kwargs.pop("num_workers")
             return super().__call__(*args, **kwargs)
-        kwargs.pop("num_workers")
         if "batch_size" in kwargs:
             raise TypeError(
                 f"ManiSkillEnv(num_workers={num_workers}) sets each worker's batch size itself (the "
@@ -880,20 +905,11 @@ class ManiSkillEnv(ManiSkillWrapper, metaclass=_ManiSkillEnvMeta):
 
         named = {} if env_name is None else {"env_name": env_name}
         env_id = _env_id_arg(() if env_id is None else (env_id,), named)
-        _check_env_id(env_id)
-        num_envs = _check_num_envs(num_envs)
-        sim_backend = _resolve_backend(sim_backend)
-        if sim_backend == "physx_cpu" and num_envs != 1:
-            raise ValueError(
-                f"num_envs={num_envs} on ManiSkill's CPU sim: the CPU sim runs one env per "
-                "process. Use ManiSkillEnv(..., num_workers=N) (a TorchRL ParallelEnv of N "
-                "single-env workers) or make_maniskill_env(..., num_envs=N) (ParallelEnv / "
-                "SerialEnv), or use sim_backend='physx_cuda' on a GPU."
-            )
-        make_kwargs = _gym_make_kwargs(
-            gym_kwargs,
+        make_kwargs = _checked_make_kwargs(
+            env_id,
             num_envs=num_envs,
             sim_backend=sim_backend,
+            gym_kwargs=gym_kwargs,
             obs_mode=obs_mode,
             control_mode=control_mode,
             reward_mode=reward_mode,
@@ -993,6 +1009,11 @@ def _sim_device(sim_backend: str) -> torch.device:
     return torch.device("cuda" if _resolve_backend(sim_backend) == "physx_cuda" else "cpu")
 
 
+# the ManiSkillEnv arguments _checked_make_kwargs reads
+_CHECKED_ARGS = ("num_envs", "sim_backend", "gym_kwargs", "obs_mode", "control_mode", "reward_mode",
+                 "max_episode_steps", "render_mode", "from_pixels", "pixels_only")
+
+
 def _make_worker(
     cls: type, env_id: str, worker_index: int, num_workers: int, kwargs: dict
 ) -> ManiSkillEnv:
@@ -1015,26 +1036,8 @@ def _worker_env(
     workers start lazily, where an error surfaces late and from a subprocess)."""
     from torchrl.envs import ParallelEnv, SerialEnv
 
-    if not _has_maniskill:
-        raise ImportError("mani_skill is not installed: pip install mani-skill")
-    _check_env_id(env_id)
-    num_envs = _check_num_envs(kwargs.get("num_envs", 1))
-    backend = _resolve_backend(kwargs.get("sim_backend", "auto"))
-    if backend == "physx_cpu" and num_envs != 1:
-        raise ValueError(
-            f"num_envs={num_envs} on ManiSkill's CPU sim: the CPU sim runs one env per process; "
-            "give num_workers=N (or make_maniskill_env's num_envs=N) alone."
-        )
-    _gym_make_kwargs(
-        kwargs.get("gym_kwargs"),
-        num_envs=num_envs,
-        sim_backend=backend,
-        **{k: kwargs.get(k) for k in ("obs_mode", "control_mode", "reward_mode",
-                                      "max_episode_steps", "render_mode")},
-        from_pixels=kwargs.get("from_pixels", False),
-        pixels_only=kwargs.get("pixels_only", False),
-    )
-    kwargs = dict(kwargs, sim_backend=backend)
+    checked = {k: kwargs[k] for k in _CHECKED_ARGS if k in kwargs}
+    kwargs = dict(kwargs, sim_backend=_checked_make_kwargs(env_id, **checked)["sim_backend"])
     fns = [
         functools.partial(_make_worker, cls, env_id, i, num_workers, kwargs)
         for i in range(num_workers)
