@@ -6,10 +6,11 @@ from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.utils import NestedKey, expand_as_right, unravel_key
+from tensordict.utils import NestedKey, expand_as_right
 from torchrl.objectives.common import LossModule
 
 from torchrl_oes.modules.flow_matching import FlowMatchingActor
+from torchrl_oes.objectives._keys import map_observation_keys
 
 __all__ = ["FlowMatchingBCLoss"]
 
@@ -132,19 +133,7 @@ class FlowMatchingBCLoss(LossModule):
         ]
 
     def _observation_keys(self) -> list[NestedKey]:
-        keys = self.tensor_keys.observation
-        if keys is None:
-            return list(self.actor_network.in_keys)
-        if isinstance(keys, (str, tuple)):  # one (nested) key
-            keys = [keys]
-        keys = [unravel_key(k) for k in keys]
-        actor_keys = list(self.actor_network.in_keys)
-        if len(keys) != len(actor_keys):
-            raise ValueError(
-                f"FlowMatchingBCLoss: observation keys {keys} do not match the actor's in_keys "
-                f"{actor_keys} one to one."
-            )
-        return keys
+        return map_observation_keys(self.tensor_keys.observation, self.actor_network.in_keys, "FlowMatchingBCLoss")
 
     @property
     def in_keys(self) -> list[NestedKey]:

@@ -10,6 +10,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, expand_as_right, unravel_key
 from torchrl.objectives.common import LossModule
 
+from torchrl_oes.objectives._keys import map_observation_keys
+
 __all__ = ["OnlineESLoss"]
 
 _FEEDBACK_VALUES = {"failure_aware": (-1.0, 1.0), "success_only": (0.0, 1.0)}
@@ -226,18 +228,7 @@ class OnlineESLoss(LossModule):
         actor_keys = [
             unravel_key(k) for k in self.actor_network.in_keys if unravel_key(k) != noise_key
         ]
-        keys = self.tensor_keys.observation
-        if keys is None:
-            return [(k, k) for k in actor_keys]
-        if isinstance(keys, (str, tuple)):
-            keys = [keys]
-        keys = [unravel_key(k) for k in keys]
-        if len(keys) != len(actor_keys):
-            raise ValueError(
-                f"OnlineESLoss: observation keys {keys} do not match the actor's in_keys "
-                f"{actor_keys} one to one."
-            )
-        return list(zip(keys, actor_keys))
+        return list(zip(map_observation_keys(self.tensor_keys.observation, actor_keys, "OnlineESLoss"), actor_keys))
 
     @property
     def in_keys(self):
