@@ -722,11 +722,19 @@ def test_empty_buffer():
     assert not rb.can_sample()
     with pytest.raises(OmegaNotReady, match="empty"):
         rb.sample()
-    rb.extend(chunks([(0, 1, True), (1, 1, True)]))
-    with pytest.warns(UserWarning, match="emptied before any can_sample / sample saw its storage"):
-        rb.empty()  # the sampler never saw what was running: it says so
+    rb.extend(chunks([(0, 1, True), (1, 2, None)]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        rb.empty()  # the writer handed the storage over: the sampler knows what was running
+    assert sampler.forget_running() == 1
     with pytest.raises(OmegaNotReady, match="empty"):
         rb.sample()
+    # a sampler whose storage was never handed over (written outside a TorchRL writer) says so
+    blind = SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)
+    blind.extend(torch.arange(2))
+    with pytest.warns(UserWarning, match="emptied before any can_sample / sample saw its storage"):
+        blind._empty()
+
 
 
 def test_an_episode_running_at_an_empty_is_not_returned_without_its_start():
@@ -798,12 +806,16 @@ def test_iterating_the_buffer_yields_the_omegas_that_fill_then_stops():
     assert list(rb) == []
     rb.extend(chunks([(6, 1, True)]))
     assert [sorted(traj_summary(o)) for o in rb] == [[0, 6]]
-    # before any scan the sampler does not know the storage: the first sample says why it cannot fill
+    # no can_sample / sample before the loop: the writer handed the storage over at the extend,
+    # so the loop stops at once (the first draw used to raise OmegaNotReady)
     fresh = make_rb(SuccessRatioSampler(num_trajectories=2, success_fraction=1.0))
-    fresh.extend(chunks([(0, 1, True)]))
-    with pytest.raises(OmegaNotReady):
-        list(fresh)
-    assert list(fresh) == []  # that sample showed it the storage
+    fresh.extend(chunks([(0, 1, True), (1, 2, None)]))
+    assert list(fresh) == []
+    fresh.extend(chunks([(2, 1, True)]))
+    assert [sorted(traj_summary(o)) for o in fresh] == [[0, 2]]
+    # an empty buffer has had no write: its first draw says it is empty
+    with pytest.raises(OmegaNotReady, match="empty"):
+        list(make_rb(SuccessRatioSampler(num_trajectories=2, success_fraction=1.0)))
 
 
 def test_the_sampler_pickles_after_a_scan():

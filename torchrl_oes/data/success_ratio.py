@@ -381,6 +381,13 @@ class SuccessRatioSampler(Sampler):
     def add(self, index: int) -> None:
         self.extend(torch.as_tensor([int(index)]))
 
+    def mark_update(self, index, *, storage: Storage | None = None) -> None:
+        """TorchRL's writers call this after every write with the buffer's storage: kept (weakly)
+        so that ``ran_out`` (``for omega in rb``) and ``rb.empty()`` know the storage before the
+        first ``can_sample`` / ``sample``."""
+        if storage is not None and self._last_storage() is not storage:
+            self._storage_ref = weakref.ref(storage)
+
     # ------------------------------------------------------------------ storage scan
     def _read(self, storage: Storage, n: int) -> dict:
         keys = [self.traj_key, self.done_key, self.success_key]
@@ -936,8 +943,8 @@ class SuccessRatioSampler(Sampler):
     def ran_out(self) -> bool:
         """Whether Ω cannot be filled now from the storage the sampler last read (TorchRL's
         iteration protocol): ``for omega in rb`` yields Ω's while they can be filled, then stops.
-        ``False`` before any ``can_sample`` / ``sample`` has seen the storage (the first ``sample``
-        then says why it cannot fill, if it cannot)."""
+        The storage is known from the buffer's first write on (:meth:`mark_update`); ``False``
+        before it (an empty buffer: the first ``sample`` then says it is empty)."""
         storage = self._last_storage()
         if storage is None:
             return False
@@ -948,7 +955,8 @@ class SuccessRatioSampler(Sampler):
         return
 
     def _last_storage(self) -> Storage | None:
-        """The storage the last scan read (held weakly; ``None`` before any scan or once it is gone)."""
+        """The storage last written or read (held weakly; ``None`` before any write or scan, or once
+        it is gone)."""
         ref = getattr(self, "_storage_ref", None)
         return None if ref is None else ref()
 
