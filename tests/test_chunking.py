@@ -59,3 +59,31 @@ def test_a_cloned_chunked_action_reads_its_new_env_s_action_shape():
     td["action"] = torch.zeros(2, 4, 2)
     with pytest.raises(ValueError, match=r"\[\*batch, 4, 3\] here"):
         second.step(td)
+
+
+def test_the_shape_check_follows_the_env_object_not_its_id(monkeypatch):
+    """The remembered chunk shapes belong to one env object: a later env at a reused address (an
+    ``id()`` a garbage-collected env had, forced here for every object) reads its own."""
+    import pickle
+
+    import torchrl_oes.envs.chunking as chunking
+
+    monkeypatch.setattr(chunking, "id", lambda obj: 0, raising=False)  # every object "at one address"
+    transform = ChunkedAction(4)
+    first = TransformedEnv(ToyChunkEnv(batch_size=(2,), chunk_size=None, action_dim=2), transform)
+    td = first.reset()
+    td["action"] = torch.zeros(2, 4, 2)
+    first.step(td)  # shapes read from the first env
+    transform.reset_parent()  # moved, as it is, to an env with another action size
+    second = TransformedEnv(ToyChunkEnv(batch_size=(2,), chunk_size=None, action_dim=3), transform)
+    td = second.reset()
+    td["action"] = torch.zeros(2, 4, 3)
+    second.step(td)
+    td["action"] = torch.zeros(2, 4, 2)
+    with pytest.raises(ValueError, match=r"\[\*batch, 4, 3\] here"):
+        second.step(td)
+    # a pickled copy (what ParallelEnv workers get) reads its own env's shapes again
+    copy = pickle.loads(pickle.dumps(second))
+    td = copy.reset()
+    td["action"] = torch.zeros(2, 4, 3)
+    copy.step(td)

@@ -1,6 +1,8 @@
 """Execute action chunks with TorchRL's :class:`~torchrl.envs.transforms.MultiAction`."""
 from __future__ import annotations
 
+import weakref
+
 from tensordict import TensorDictBase
 from torchrl.data.tensor_specs import TensorSpec
 from torchrl.envs.transforms import MultiAction
@@ -53,18 +55,31 @@ class ChunkedAction(MultiAction):
         super().__init__(reward_aggregation=reward_aggregation, **kwargs)
         self.chunk_size = int(chunk_size)
         self._chunk_event_shapes: dict | None = None  # chunk key -> (H, *one action's event shape)
-        self._shapes_owner: int | None = None  # id() of the env they were read from
+        # the env they were read from, held weakly (an id() could be reused by a later env)
+        self._shapes_owner: weakref.ref | None = None
 
-    def _owner_id(self) -> int | None:
+    def _owner(self):
         try:
-            return id(self.container)
+            return self.container
         except AttributeError:  # not in an env yet
             return None
+
+    def _read_from_owner(self) -> bool:
+        """Whether the remembered chunk shapes were read from the env this transform is in now."""
+        owner = self._owner()
+        if self._shapes_owner is None:  # read outside an env (or a copy's, which reads again)
+            return owner is None
+        return owner is not None and self._shapes_owner() is owner
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state["_shapes_owner"] = None  # a weak reference: the copy reads its own env's shapes
+        return state
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
         # the chunk shapes of the env this transform is in (read once per env: a clone, or a
         # Compose moved to another env, reads its new parent's)
-        if self._chunk_event_shapes is None or self._shapes_owner != self._owner_id():
+        if self._chunk_event_shapes is None or not self._read_from_owner():
             self._event_shapes_from_parent()
         for key, event in self._chunk_event_shapes.items():
             chunk = tensordict.get(key, None)
@@ -83,7 +98,8 @@ class ChunkedAction(MultiAction):
     def _remember_shapes(self, action_spec, ndim: int) -> None:
         """The chunk shapes ``_inv_call`` checks, and the env they were read from."""
         self._chunk_event_shapes = self._event_shapes(action_spec, ndim)
-        self._shapes_owner = self._owner_id()
+        owner = self._owner()
+        self._shapes_owner = None if owner is None else weakref.ref(owner)
 
     def _keys(self, action_spec) -> list[tuple]:
         action_keys = self.in_keys_inv or list(action_spec.keys(True, True))
