@@ -30,6 +30,15 @@ DEVICES = [
 ]
 
 
+def _dev(device: str) -> torch.device:
+    """``device`` as tensors report it: ``"cuda"`` is ``cuda:0`` (the current device) on a tensor,
+    and ``torch.device("cuda") != torch.device("cuda:0")``."""
+    dev = torch.device(device)
+    if dev.type == "cuda" and dev.index is None:
+        dev = torch.device("cuda", torch.cuda.current_device())
+    return dev
+
+
 def _stack(device: str, *, mirrored: bool = False, sigma: float = 0.2):
     sim = FakeManiSkillEnv(N, action_dim=A, max_episode_steps=12, radius=0.3, device=device)
     env = TransformedEnv(ManiSkillWrapper(sim, scenes="fixed" if mirrored else "random"), ChunkedAction(H))
@@ -43,7 +52,7 @@ def _stack(device: str, *, mirrored: bool = False, sigma: float = 0.2):
 @pytest.mark.parametrize("device", DEVICES)
 def test_an_online_es_update_on_the_batched_env_path(device):
     env, perturbation, actor = _stack(device)
-    assert env.device == torch.device(device)
+    assert env.device == _dev(device)
     collector = Collector(env, actor, frames_per_batch=N * 3, total_frames=N * 3 * 20,
                           auto_register_policy_transforms=False)
     sampler = SuccessRatioSampler(num_trajectories=4, success_fraction=0.75, max_staleness=None)
@@ -53,14 +62,14 @@ def test_an_online_es_update_on_the_batched_env_path(device):
     before = [p.detach().clone() for p in actor.action_expert.parameters()]
     updates = 0
     for batch in collector:
-        assert batch["action"].device == torch.device(device)
-        assert batch["next", "action_executed"].device == torch.device(device)
+        assert batch["action"].device == _dev(device)
+        assert batch["next", "action_executed"].device == _dev(device)
         rb.extend(batch.reshape(-1))
         if rb.can_sample():
             omega = rb.sample()
-            assert omega.device == torch.device(device)
+            assert omega.device == _dev(device)
             out = loss_fn(omega)
-            assert out["loss_oes"].device == torch.device(device)
+            assert out["loss_oes"].device == _dev(device)
             assert torch.isfinite(out["loss_oes"])
             assert float(out["drift"]) < 1e-4  # the stored z regenerates the chunk that ran
             assert float(out["num_success"]) >= 3 and float(out["num_failure"]) <= 1
@@ -84,7 +93,7 @@ def test_mirrored_pairs_share_z_and_flip_eps_on_the_batched_env_path(device):
     env, _, actor = _stack(device, mirrored=True, sigma=0.1)
     with torch.no_grad():
         data = env.rollout(2, actor, break_when_any_done=False)
-    assert data["action"].device == torch.device(device)
+    assert data["action"].device == _dev(device)
     z, eps = data["flow_noise"], data["next", "action_noise"]
     torch.testing.assert_close(z[0::2], z[1::2])  # rows 2i and 2i + 1: one latent sequence
     torch.testing.assert_close(eps[0::2], -eps[1::2])  # and +eps / -eps
