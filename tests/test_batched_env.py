@@ -53,6 +53,32 @@ def test_rows_start_from_their_scene_and_partial_resets_restore_only_their_rows(
     torch.testing.assert_close(out["observation"][keep], before[keep])
 
 
+def test_a_random_scene_partial_reset_seeds_torch_not_maniskill():
+    """ManiSkill's reset(seed=...) builds 2 x num_envs numpy RandomStates (≈ 0.37 s at 1024 envs);
+    a partial reset of a batched env in "random" mode seeds torch's generators instead (forked:
+    the caller's stream is left as it was), so the draw stays reproducible from the scene seed."""
+    sim = FakeManiSkillEnv(4)
+    env = ManiSkillWrapper(sim, scenes="random")
+    env.set_seed(7)
+    td = env.reset()
+    assert sim.reset_calls[-1]["seed"] is not None  # a full reset seeds ManiSkill as before
+    td["action"] = env.action_spec.rand()
+    td = env.step(td)["next"]
+    mask = torch.zeros(4, 1, dtype=torch.bool)
+    mask[[1, 3]] = True
+    td["_reset"] = mask
+    torch.manual_seed(123)
+    caller = torch.get_rng_state()
+    out = env.reset(td)
+    assert sim.reset_calls[-1] == {"rows": [1, 3], "seed": None, "restored": False}
+    assert torch.equal(torch.get_rng_state(), caller)
+    seed = int(out["scene_seed"][1])
+    torch.manual_seed(seed)  # what ManiSkill's tasks draw from under manual_seed(seed)
+    for row in (1, 3):
+        pos, goal = 0.05 * torch.randn(2), 0.2 + 0.2 * torch.rand(2)
+        torch.testing.assert_close(out["observation"][row], torch.cat([pos, goal]))
+
+
 def test_a_chunk_stops_the_rows_whose_episode_ends_mid_chunk():
     sim = FakeManiSkillEnv(2, max_episode_steps=50, speed=0.1, radius=0.1)
     env = TransformedEnv(ManiSkillWrapper(sim, scenes="fixed"), ChunkedAction(8))

@@ -209,7 +209,7 @@ class FakeManiSkillEnv:
 
     As on ManiSkill's GPU sim: ``reset(seed=s, options={"env_idx": idx})`` resets only the rows
     ``idx`` (all rows without it) and draws their placements from one generator seeded by ``s``
-    (the batch's scenes come from the one seed); ``options["reset_to_env_states"] = {"env_states":
+    (the batch's scenes come from the one seed), without a seed from torch's global generator; ``options["reset_to_env_states"] = {"env_states":
     state}`` restores the rows ``idx`` to ``state`` (a :meth:`get_state_dict` slice); ``reset``
     and ``step`` return observations and infos of all rows. There is no auto-reset.
 
@@ -269,8 +269,9 @@ class FakeManiSkillEnv:
         idx = options.get("env_idx")
         idx = (torch.arange(self.num_envs, device=self.device) if idx is None
                else torch.as_tensor(idx, device=self.device).long().reshape(-1))
+        generator = None  # unseeded: torch's global generator, as ManiSkill's tasks draw then
         if seed is not None:
-            self._generator.manual_seed(int(seed))
+            generator = self._generator.manual_seed(int(seed))
         states = options.get("reset_to_env_states")
         if states is not None:
             actors = states["env_states"]["actors"]
@@ -281,8 +282,8 @@ class FakeManiSkillEnv:
         else:
             a = self.pos.shape[-1]
             for row in idx.tolist():  # row by row: the first row's scene does not depend on N
-                self.pos[row] = (0.05 * torch.randn(a, generator=self._generator)).to(self.device)
-                self.goal[row] = (0.2 + 0.2 * torch.rand(a, generator=self._generator)).to(self.device)
+                self.pos[row] = (0.05 * torch.randn(a, generator=generator)).to(self.device)
+                self.goal[row] = (0.2 + 0.2 * torch.rand(a, generator=generator)).to(self.device)
         self.elapsed_steps[idx] = 0
         self.reset_calls.append({"rows": idx.tolist(), "seed": seed, "restored": states is not None})
         return self._obs(), self.get_info()

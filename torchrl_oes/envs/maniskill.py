@@ -601,7 +601,18 @@ class ManiSkillWrapper(_EnvWrapper):
             # one seed per reset call: exact per-scene on a single env; on a batched env in
             # "random" mode it makes the draw reproducible (ManiSkill seeds a batch's placements
             # from one seed).
-            obs, _ = self._env.reset(seed=int(seeds[0]), options=options)
+            if full:
+                obs, _ = self._env.reset(seed=int(seeds[0]), options=options)
+                return obs
+            # a partial reset of a batched env ("random" mode): ManiSkill's reset(seed=...) builds
+            # 2 x num_envs numpy RandomStates (≈ 0.37 s at num_envs=1024, nearly every chunk when
+            # episodes end at their first success). The tasks draw their placements with torch, so
+            # seeding torch's generators (forked: the caller's streams are left as they were) for
+            # this reset keeps the draw reproducible without that cost.
+            devices = [self.device] if self.device.type == "cuda" else []
+            with torch.random.fork_rng(devices=devices):
+                torch.manual_seed(int(seeds[0]))
+                obs, _ = self._env.reset(options=options)
             return obs
         # state mode: capture the scenes first (this resets all rows, so do it before restoring)
         unique = [int(s) for s in torch.unique(seeds)]
