@@ -155,8 +155,10 @@ def test_seeded_scene_reset_is_refused_for_labelled_scenes_on_a_batched_env():
     for scenes in (3, {"mode": "pool", "num_scenes": 3}):
         with pytest.raises(ValueError, match="scene_reset='seed' with num_envs=4"):
             ManiSkillWrapper(FakeManiSkillEnv(4), scenes=scenes, scene_reset="seed")
-    ManiSkillWrapper(FakeManiSkillEnv(4), scenes="random", scene_reset="seed")  # one seed per call: fine
-    ManiSkillWrapper(FakeManiSkillEnv(1), scenes=3, scene_reset="seed")  # exact on a single env
+    env = ManiSkillWrapper(FakeManiSkillEnv(4), scenes="random", scene_reset="seed")  # one seed per call: fine
+    assert env._scene_reset == "seed" and env.reset()["scene_id"].eq(-1).all()
+    env = ManiSkillWrapper(FakeManiSkillEnv(1), scenes=3, scene_reset="seed")  # exact on a single env
+    assert env._scene_reset == "seed" and env.reset()["scene_id"].item() in (0, 1, 2)
 
 
 def test_state_restore_warns_once_for_a_task_it_was_not_checked_on():

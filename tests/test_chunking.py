@@ -34,7 +34,8 @@ def test_an_unchunked_action_is_refused_even_when_action_dim_equals_h():
     with pytest.raises(ValueError, match=r"\[\*batch, 4, 4\] here.*got \(2, 4, 3\)"):
         env.step(td)
     td["action"] = torch.zeros(2, 4, 4)
-    env.step(td)
+    out = env.step(td)
+    assert out["next", "observation"].shape[0] == 2 and out["next", "reward"].shape == (2, 1)
 
 
 def test_stack_rewards_is_honoured_and_a_conflict_refused():

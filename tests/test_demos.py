@@ -4,10 +4,7 @@ import json
 import pytest
 import torch
 
-pytest.importorskip("mani_skill")
-pytest.importorskip("mplib")
-
-from torchrl_oes import demos as D  # noqa: E402
+from torchrl_oes import demos as D
 
 ENV_ID = "PushCube-v1"
 CM = "pd_ee_delta_pos"

@@ -6,6 +6,7 @@ from __future__ import annotations
 import gymnasium as gym
 import pytest
 import torch
+from torchrl.data import Bounded, Unbounded
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_oes.envs import ManiSkillEnv, ManiSkillWrapper, make_maniskill_env
@@ -42,10 +43,15 @@ def test_specs_come_from_the_outermost_wrapper():
     plain = gym.make("PushCube-v1", **CPU)
     env = ManiSkillWrapper(plain)
     base = plain.unwrapped
-    assert env.action_spec == ms._space_to_spec(base.single_action_space, env.batch_size, env.device)
-    assert env.observation_spec["observation"] == ms._space_to_spec(
-        base.single_observation_space, env.batch_size, env.device
-    )
+    act, obs = base.single_action_space, base.single_observation_space
+    spec = env.action_spec
+    assert isinstance(spec, Bounded) and spec.shape == (1, *act.shape) and spec.dtype == torch.float32
+    torch.testing.assert_close(spec.space.low, torch.as_tensor(act.low).expand(1, *act.shape))
+    torch.testing.assert_close(spec.space.high, torch.as_tensor(act.high).expand(1, *act.shape))
+    obs_spec = env.observation_spec["observation"]
+    assert obs_spec.shape == (1, *obs.shape) and obs_spec.dtype == torch.float32
+    assert not torch.isfinite(torch.as_tensor(obs.low)).all()  # ManiSkill's state space is unbounded
+    assert isinstance(obs_spec, Unbounded)
     env.close()
 
 

@@ -326,10 +326,13 @@ def test_checkpoint_needs_encoder_and_custom_net(tmp_path):
             return -self.w * a_t
 
     actor = FlowMatchingActor(Custom(), obs_dim=OBS, action_dim=ACT, chunk_size=H)
+    with torch.no_grad():
+        actor.action_expert.w.fill_(3.0)  # trained away from Custom()'s initial 1.0
     actor.save_checkpoint(tmp_path / "c.pt")
     with pytest.raises(ValueError, match="custom velocity network"):
         FlowMatchingActor.load_checkpoint(tmp_path / "c.pt")
-    FlowMatchingActor.load_checkpoint(tmp_path / "c.pt", velocity_network=Custom())
+    loaded = FlowMatchingActor.load_checkpoint(tmp_path / "c.pt", velocity_network=Custom())
+    assert float(loaded.action_expert.w.detach()) == 3.0  # the saved weights, in the given network
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -375,7 +378,8 @@ def test_an_empty_batch_gives_empty_chunks(net):
     assert td["action"].shape == (0, H, ACT) and td["flow_noise"].shape == (0, H, ACT)
     assert actor.regenerate(td).shape == (0, H, ACT)
     data = TensorDict(observation=torch.randn(0, OBS), action=torch.zeros(0, H, ACT), batch_size=[0])
-    FlowMatchingBCLoss(actor)(data)  # no reshape error on zero rows
+    loss = FlowMatchingBCLoss(actor)(data)["loss_flow"]  # no reshape error on zero rows
+    assert loss.shape == () and torch.isnan(loss)  # the mean over no targets, as torch's mean gives
 
 
 # ----------------------------------------------------------------------------- BC loss

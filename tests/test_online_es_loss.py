@@ -10,6 +10,7 @@ from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.transforms import ActionScaling
 
 from torchrl_oes.data import SuccessRatioSampler
+from torchrl_oes.modules import make_flow_actor
 from torchrl_oes.objectives import OnlineESLoss
 from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
 from torchrl_oes.transforms import TrajectoryPerturbation
@@ -318,11 +319,15 @@ def test_nan_and_bad_feedback():
         OnlineESLoss(policy)(bad)
     bad = td.clone()
     bad["trajectory_weight"] = torch.ones(12)
-    OnlineESLoss(policy)(bad)  # one weight per trajectory: fine
+    unweighted = OnlineESLoss(policy)(td)["loss_oes"]
+    torch.testing.assert_close(OnlineESLoss(policy)(bad)["loss_oes"], unweighted)  # one weight per trajectory: fine
     bad["trajectory_weight"][0] = 2.0
     with pytest.raises(ValueError, match="weights 'trajectory_weight' differ between chunks of the same trajectory"):
         OnlineESLoss(policy)(bad)
-    OnlineESLoss(policy, average="chunks")(bad)  # per-chunk weights are well defined there
+    # per-chunk weights are well defined for a mean over chunks: chunk 0 counts twice
+    per_chunk = OnlineESLoss(policy, reduction="none")(td)["loss_oes"]
+    torch.testing.assert_close(OnlineESLoss(policy, average="chunks")(bad)["loss_oes"],
+                               (per_chunk.sum() + per_chunk[0]) / 13)
 
 
 def test_a_per_step_mask_is_refused_by_name():
@@ -336,9 +341,8 @@ def test_a_per_step_mask_is_refused_by_name():
 def test_the_actor_s_input_errors_name_the_renamed_data_keys():
     """The loss hands the actor its inputs under the actor's key names; an error the actor raises
     about them must also name the keys of the user's batch."""
-    modules = pytest.importorskip("torchrl_oes.modules")
     torch.manual_seed(0)
-    actor = modules.make_flow_actor(obs_dim=OBS, action_dim=A, chunk_size=H, hidden=16, num_steps=3)
+    actor = make_flow_actor(obs_dim=OBS, action_dim=A, chunk_size=H, hidden=16, num_steps=3)
     td = TensorDict({"observation": torch.randn(6, OBS)}, batch_size=[6])
     with torch.no_grad():
         actor(td)
@@ -374,10 +378,9 @@ def test_bad_construction():
 
 def test_flow_matching_actor_drop_in():
     """The project's FlowMatchingActor works as is (convert_to_functional + regenerate)."""
-    modules = pytest.importorskip("torchrl_oes.modules")
     torch.manual_seed(0)
     encoder = torch.nn.Linear(OBS, OBS)
-    actor = modules.make_flow_actor(
+    actor = make_flow_actor(
         obs_dim=OBS, action_dim=A, chunk_size=H, hidden=16, num_steps=3, encoder=encoder
     )
     td = TensorDict({"observation": torch.randn(6, OBS)}, batch_size=[6])

@@ -10,6 +10,7 @@ from torchrl.envs import Compose, ParallelEnv, SerialEnv, StepCounter, Transform
 from torchrl.envs.transforms import ActionScaling
 from torchrl.envs.utils import check_env_specs
 
+from torchrl_oes.envs import ChunkedAction
 from torchrl_oes.testing import ToyChunkEnv, ToyChunkPolicy
 from torchrl_oes.transforms import LinearSigma, StepwiseSigma, TrajectoryPerturbation
 
@@ -452,7 +453,6 @@ def test_dynamic_chunk_spec_errors():
 def test_with_chunked_action_in_the_stack():
     """Per-step base env chunked by ChunkedAction (the ManiSkill stack): the chunk is executed
     step by step by ChunkedAction's inverse, which replaces "next" -- the records must survive."""
-    envs = pytest.importorskip("torchrl_oes.envs")
     base = ToyChunkEnv(batch_size=(3,), chunk_size=None, action_dim=A, radius=1e-6, max_chunks=100)
     ran = []
     base_step = base._step
@@ -464,7 +464,7 @@ def test_with_chunked_action_in_the_stack():
     base._step = spy
     t = TrajectoryPerturbation(sigma=0.2, seed=0)
     env = TransformedEnv(
-        TransformedEnv(base, envs.ChunkedAction(H)), Compose(ActionScaling(loc=0.0, scale=0.5), t)
+        TransformedEnv(base, ChunkedAction(H)), Compose(ActionScaling(loc=0.0, scale=0.5), t)
     )
     check_env_specs(env)
     ran.clear()
@@ -479,11 +479,10 @@ def test_with_chunked_action_in_the_stack():
 def test_episode_ending_inside_a_chunk_keeps_its_own_records(batch_size):
     """ChunkedAction skips the outer step when every env is done inside the chunk: the last
     chunk's records must still be its own (not the previous chunk's)."""
-    envs = pytest.importorskip("torchrl_oes.envs")
     # per-step env truncated after H + 2 actions: the second chunk ends after 2 of its H actions
     base = ToyChunkEnv(batch_size=batch_size, chunk_size=None, action_dim=A, radius=1e-6, max_chunks=H + 2)
     t = TrajectoryPerturbation(sigma=0.2, seed=0)
-    env = TransformedEnv(TransformedEnv(base, envs.ChunkedAction(H)), Compose(ActionScaling(loc=0.0, scale=0.5), t))
+    env = TransformedEnv(TransformedEnv(base, ChunkedAction(H)), Compose(ActionScaling(loc=0.0, scale=0.5), t))
     policy = ToyChunkPolicy(A, H, A, generator=torch.Generator().manual_seed(0))
     data = env.rollout(5, policy, break_when_any_done=True)
     assert data.shape[-1] == 2 and data["next", "done"][..., -1, :].all()

@@ -41,17 +41,17 @@ def test_table_counts_runs_at_the_target_and_skips_small_points(tmp_path, capsys
     assert (tmp_path / "p.png").stat().st_size > 0
 
 
-def test_bad_arguments_are_named(tmp_path):
+def test_bad_arguments_are_named(tmp_path, capsys):
     mod = _module()
     a = _summary(tmp_path / "a.json", {4: (380, 400)})
-    with pytest.raises(SystemExit):
-        mod.main([a])  # no NAME=
-    with pytest.raises(SystemExit):
-        mod.main([f"a={a}", "--fresh", f"z={a}"])  # fresh for a run that is not given
-    with pytest.raises(SystemExit):
-        mod.main([f"a={a}", "--fresh", f"a@x={a}"])  # not an update count
-    with pytest.raises(SystemExit):
-        mod.main([f"a={a}", "--fresh", f"a@best={a}"])  # a kept no best policy
+    cases = [([a], "expected NAME=PATH"),  # no NAME=
+             ([f"a={a}", "--fresh", f"z={a}"], "--fresh names a run that is not given: 'z'"),
+             ([f"a={a}", "--fresh", f"a@x={a}"], "'a@x': expected NAME@UPDATES with an integer"),
+             ([f"a={a}", "--fresh", f"a@best={a}"], "run 'a' kept no best policy")]
+    for args, message in cases:
+        with pytest.raises(SystemExit):
+            mod.main(args)
+        assert message in capsys.readouterr().err, args
     (tmp_path / "x.json").write_text(json.dumps({"num_episodes": 3}))
     with pytest.raises(ValueError, match="not an Online-ES recipe summary"):
         mod.main([f"x={tmp_path / 'x.json'}"])
@@ -86,9 +86,12 @@ def test_online_mode_reads_each_accepted_policys_omega_and_names_the_kept_best(t
     (tmp_path / "c.json").write_text(json.dumps({"curve": []}))
     other = tmp_path / "f2.json"
     other.write_text(json.dumps(_res(900, 1000)))
+    capsys.readouterr()
     mod.main([f"a={tmp_path / 'a.json'}", "--online", "--fresh", f"a@best={fresh}", f"a@1={fresh}"])  # the same
+    assert "0.960 [" in capsys.readouterr().out  # its fresh rate, 960 / 1000, shown once for the policy
     with pytest.raises(SystemExit):  # a@best is update 1: two different evaluations of one policy
         mod.main([f"a={tmp_path / 'a.json'}", "--online", "--fresh", f"a@best={fresh}", f"a@1={other}"])
+    assert "already has a different evaluation (960 / 1000, this one 900 / 1000)" in capsys.readouterr().err
     with pytest.raises(ValueError, match="no 'train_stats'"):
         mod.main([f"c={tmp_path / 'c.json'}", "--online"])
 

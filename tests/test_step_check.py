@@ -297,19 +297,30 @@ def test_judge_window_cohort_judged_again_without_a_weight_change_is_unbiased():
     assert abs(successes / episodes - 0.6) < 0.03, (successes, episodes)
 
 
-def test_counting_only_short_windows_of_fresh_episodes_is_biased():
+def test_counting_only_short_windows_of_fresh_episodes_is_biased_and_the_cohort_is_not():
     # what rule="cohort" avoids: the episodes begun after a change that finished within 4 steps
-    envs = _RenewalEnvs(200, seed=1)
-    envs.batch()  # warm up: the episodes are mixed in age
+    # are all successes (a failure runs 8 steps); the cohort window, fed the same stream, waits
+    # for its episodes to finish and measures p = 0.6
+    envs, window = _RenewalEnvs(200, seed=1), JudgeWindow("cohort")
+    window.observe(envs.batch())  # warm up: the episodes are mixed in age
+    window.take()
+    window.policy_changed()
     started = set(envs.tid)
     counted = [0, 0]
     b = envs.batch(steps=4)
+    window.observe(b)
     for tid, d, ok in zip(b["collector", "traj_ids"].tolist(), b["next", "done"].reshape(-1).tolist(),
                           b["next", "success"].reshape(-1).tolist()):
         if d and tid not in started:
             counted[0] += 1
             counted[1] += int(ok)
-    assert counted[0] > 20 and counted[1] == counted[0]  # all successes (a failure runs 8 steps), not 0.6
+    assert counted[0] > 20 and counted[1] == counted[0]  # the naive count: all successes
+    for _ in range(20):
+        if window.judgeable():
+            break
+        window.observe(envs.batch())
+    episodes, successes = window.take()
+    assert episodes >= 100 and abs(successes / episodes - 0.6) < 0.1, (successes, episodes)
 
 
 def test_judge_window_cohort_is_fixed_when_it_closes_and_judged_when_it_has_finished():

@@ -100,28 +100,37 @@ def test_ratio_constraint_holds_over_random_fills():
             max_episodes_without_fill=None,
         )
         rb = make_rb(sampler, size=2000)
+        target = sampler.num_failures_target
+        # n · success_fraction successes, rounded half up; the rest may be failures, |S| > 2|F|
+        assert n - target == int(n * frac + 0.5) and n - target > 2 * target
+        # the finished, not yet sampled trajectories, counted here from what was written
+        free_s, free_f = set(), set()
         next_id = 0
         for _ in range(rng.randint(1, 4)):
             trajs = []
             for _ in range(rng.randint(0, 12)):
                 outcome = rng.choice([True, False, False, None])
                 trajs.append((next_id, rng.randint(1, 4), outcome))
+                {True: free_s, False: free_f}.get(outcome, set()).add(next_id)
                 next_id += 1
             if trajs:
                 rb.extend(chunks(trajs))
-            status = sampler.omega_status(rb.storage)
-            s, f = status["num_successes"], status["num_failures"]
-            expected = s >= n - min(sampler.num_failures_target, f)
-            assert rb.can_sample() == expected
-            while rb.can_sample():
-                omega = rb.sample()
-                summary = traj_summary(omega)
-                fb = [v[1][0] for v in summary.values()]
-                num_s, num_f = fb.count(1.0), fb.count(-1.0)
-                assert num_s + num_f == n == len(summary)
-                assert num_s > 2 * num_f
-                assert num_f <= sampler.num_failures_target
+            while True:
+                # Ω fills when the failures it may hold and the successes make n
+                expected = len(free_s) >= n - min(target, len(free_f))
+                assert rb.can_sample() == expected
+                if not expected:
+                    break
+                summary = traj_summary(rb.sample())
+                picked_s = {t for t, v in summary.items() if v[1][0] == 1.0}
+                picked_f = {t for t, v in summary.items() if v[1][0] == -1.0}
+                assert picked_s <= free_s and picked_f <= free_f  # finished, and not sampled before
+                assert len(picked_s) + len(picked_f) == n == len(summary)
+                assert len(picked_s) > 2 * len(picked_f)
+                assert len(picked_f) <= target
                 assert all(v[0] == list(range(len(v[0]))) for v in summary.values())
+                free_s -= picked_s
+                free_f -= picked_f
         with pytest.raises(OmegaNotReady):
             rb.sample()
 
@@ -628,7 +637,9 @@ def test_fill_resets_episode_counter():
     rb = make_rb(sampler)
     for start in range(0, 12, 3):
         rb.extend(chunks([(start, 1, False), (start + 1, 1, False), (start + 2, 1, True)]))
-        rb.sample()  # a success every 3 episodes: never times out
+        omega = rb.sample()  # a success every 3 episodes: never times out
+        assert list(traj_summary(omega)) == [start + 2]
+        assert sampler.omega_status(rb.storage)["episodes_since_fill"] == 0
 
 
 def test_a_broken_trajectory_stays_dropped_when_it_goes_on():
