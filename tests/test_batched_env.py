@@ -328,3 +328,35 @@ def test_judge_window_cohort_on_one_batched_env():
     collector.shutdown()
     assert len(judged) >= 3 and window.num_left_out > 0
     assert 0 < sum(s for _, s in judged) < sum(n for n, _ in judged)  # successes and failures both judged
+
+
+def test_the_replay_storage_holds_omega_and_the_running_episodes_not_n_times_omega():
+    """The Online-ES storage used to scale as num_envs x |Ω| (≈ 29 GB of GPU memory at 1024 envs,
+    |Ω| = 400); it holds 8 (|Ω| + 4) finished episodes and two running ones per env."""
+    import warnings
+
+    from torchrl_oes.online_es import replay_storage_size
+
+    # the CPU default (2 envs, 13 chunks an episode, |Ω| = 400): the size its runs were measured with
+    assert replay_storage_size(2, 13, 400) >= 2 * 13 * 404 * 4
+    assert replay_storage_size(1024, 13, 400) < 100_000  # rows, ≈ 0.1 GB; was 21.5 M
+    # a batched env of 64 rows fills Ω (|Ω| = 10) from a storage of that size without overwriting
+    # a chunk no scan has seen
+    H, N = 4, 64
+    sim = FakeManiSkillEnv(N, max_episode_steps=20, radius=0.5)
+    env = TransformedEnv(ManiSkillWrapper(sim, scenes="random"), ChunkedAction(H))
+    policy = ToyChunkPolicy(4, H, 2, generator=torch.Generator().manual_seed(0))
+    sampler = SuccessRatioSampler(num_trajectories=10, success_fraction=0.8, max_staleness=None)
+    size = replay_storage_size(N, 20 // H, 10)
+    rb = ReplayBuffer(storage=LazyTensorStorage(size), sampler=sampler, batch_size=10)
+    collector = Collector(env, policy, frames_per_batch=2 * N, total_frames=2 * N * 30)
+    fills = 0
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="SuccessRatioSampler: the storage overwrote")
+        for batch in collector:
+            rb.extend(batch.reshape(-1))
+            while rb.can_sample():
+                assert len(rb.sample()["collector", "traj_ids"].unique()) == 10
+                fills += 1
+    collector.shutdown()
+    assert len(rb) == size and fills >= 20  # it wrapped, and Ω kept filling

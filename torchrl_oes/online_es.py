@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
-__all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "JudgeWindow", "PlateauRestart", "SuccessStepCheck", "resume_mismatches", "run_online_es", "validate_oes_config"]
+__all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "JudgeWindow", "PlateauRestart", "SuccessStepCheck", "replay_storage_size", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
 #: the training state :func:`run_online_es` writes to its run dir after every
 #: ``oes.checkpoint_every`` updates, and reads back with ``oes.resume``
@@ -695,6 +695,17 @@ def _scenes(cfg: DictConfig) -> dict:
     return scenes_from_cfg(cfg.env)
 
 
+def replay_storage_size(num_envs: int, chunks_per_episode: int, omega_size: int) -> int:
+    """Rows (chunks) of the Online-ES replay storage: room for ``8 (|Ω| + 4)`` finished episodes
+    (Ω's successes gather among failures at a low success rate) and two running ones per env.
+
+    It used to be ``num_envs · 4 (|Ω| + 4)`` episodes: the same at ``num_envs=2`` (the CPU default,
+    whose runs never fill it), but 21.5 M rows at 1024 GPU envs, ≈ 29 GB that ``LazyTensorStorage``
+    allocates on the GPU at the first write.
+    """
+    return int(chunks_per_episode) * (8 * (int(omega_size) + 4) + 2 * int(num_envs))
+
+
 def _make_sampler(cfg: DictConfig):
     """The recipe's :class:`~torchrl_oes.data.SuccessRatioSampler` (Ω of ``oes.omega_size``)."""
     from torchrl_oes.data import SuccessRatioSampler
@@ -1044,7 +1055,7 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
             total_frames=-1, auto_register_policy_transforms=False,
         )
         sampler = _make_sampler(cfg)
-        storage_size = int(env_cfg.num_envs) * chunks_per_episode * (int(oes.omega_size) + 4) * 4
+        storage_size = replay_storage_size(int(env_cfg.num_envs), chunks_per_episode, int(oes.omega_size))
         rb = ReplayBuffer(storage=LazyTensorStorage(storage_size, device=device), sampler=sampler,
                           batch_size=int(oes.omega_size))
         loss_fn = make_oes_loss(cfg, actor, perturbation)
