@@ -10,9 +10,9 @@
 # 2-4. the GPU sim (physx_cuda): only where SAPIEN's PhysX GPU library is present (it is fetched
 #    from GitHub releases at first use, which a machine without the internet cannot do): the GPU
 #    tests (`pytest -m gpu`), batched-env throughput, GPU memory over eval-env create / close cycles.
-# Every step runs under its own timeout (590 s in all, inside one 600 s device command), even if an
-# earlier one failed; the log goes to $OUT (the device tool brings it back) or outputs/gpu_check/;
-# the exit status is the first failure's.
+# Every step runs under its own timeout (550 s in all, 580 s with the kills, inside one 600 s device
+# command), even if an earlier one failed; the log goes to $OUT (the device tool brings it back) or
+# outputs/gpu_check/; the exit status is the first failure's.
 set -uo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -27,7 +27,7 @@ step() {  # step NAME SECONDS CMD...: runs CMD under a timeout, remembers the fi
     shift 2
     echo "== $name (limit ${limit}s)"
     local t0=$SECONDS
-    timeout --kill-after=10 "$limit" "$@"
+    timeout --kill-after=5 "$limit" "$@"
     local rc=$?
     echo "== $name: exit $rc after $((SECONDS - t0))s"
     if [ "$rc" -ne 0 ] && [ "$status" -eq 0 ]; then status=$rc; fi
@@ -58,7 +58,7 @@ print(f'cuda available: {torch.cuda.is_available()}', torch.cuda.get_device_name
 raise SystemExit(0 if torch.cuda.is_available() else 1)"
 
 # 1. no simulator needed; -rs lists skips (with CUDA there must be none)
-step "1. the CUDA path on a stand-in batched env" 150 "$PY" -m pytest -q -rs -p no:cacheprovider -m cuda \
+step "1. the CUDA path on a stand-in batched env" 130 "$PY" -m pytest -q -rs -p no:cacheprovider -m cuda \
     tests/test_cuda_path.py
 
 ready=$("$PY" -c "
@@ -74,8 +74,8 @@ if [ "$ready" != "yes" ]; then
     [ "$status" -eq 0 ] && status=3
     exit $status
 fi
-step "2. the GPU-sim tests" 120 "$PY" -m pytest -q -rs -p no:cacheprovider -m gpu tests/
-step "3. batched-env throughput on the GPU sim" 120 "$PY" benchmarks/env_throughput.py --num-envs 1024 \
+step "2. the GPU-sim tests" 110 "$PY" -m pytest -q -rs -p no:cacheprovider -m gpu tests/
+step "3. batched-env throughput on the GPU sim" 110 "$PY" benchmarks/env_throughput.py --num-envs 1024 \
     --sim-backend physx_cuda --steps 100 --repeats 2
 # 4. the Online-ES loop builds a new eval env at each evaluation: GPU memory over 15 create / close cycles
 step "4. GPU memory over eval-env cycles" 80 "$PY" - <<'PYEOF'
