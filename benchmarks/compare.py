@@ -359,7 +359,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     first = run_config(args.methods[0], args, seed=args.seeds[0], scenes=args.scenes[0],
                        run_dir=out / "sft")
-    _, sft_path, _ = load_or_train_sft(first.sft, run_dir=out / "sft")
+    _, sft_path, _ = load_or_train_sft(first.sft, run_dir=out / "sft", overwrite=True)
     start = sft_fingerprint(sft_path)
     print(f"SFT checkpoint: {sft_path} (weights {start})", flush=True)
     runs: dict = {}

@@ -381,7 +381,7 @@ def main(argv: list[str] | None = None) -> dict:
         if cfg.get("base_checkpoint", None) is not None:  # the recipe's base_checkpoint: e.g. a run's oes_actor_1.pt
             actor, policy_path, _ = load_base_checkpoint(cfg.base_checkpoint, cfg)
         else:
-            actor, policy_path, _ = load_or_train_sft(cfg.sft, run_dir=out / "sft")
+            actor, policy_path, _ = load_or_train_sft(cfg.sft, run_dir=out / "sft", overwrite=True)
         torch.manual_seed(int(cfg.oes.seed))
         t_collect = time.perf_counter()
         trajs, perturbation = collect_trajectories(cfg, actor, args.trajectories, progress=args.progress)

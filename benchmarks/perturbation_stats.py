@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> dict:
         overrides.append(f"oes.sigma={args.sigma}")
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         cfg = compose(config_name="oes_maniskill", overrides=overrides)
-    actor, _, _ = load_or_train_sft(cfg.sft, run_dir=ROOT / "outputs" / "perturbation_stats" / "sft")
+    actor, _, _ = load_or_train_sft(cfg.sft, run_dir=ROOT / "outputs" / "perturbation_stats" / "sft", overwrite=True)
     torch.manual_seed(args.seed)
     env = make_maniskill_env(
         cfg.sft.env.env_id, num_envs=1, chunk_size=actor.chunk_size, parallel=False,

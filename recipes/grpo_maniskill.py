@@ -75,7 +75,8 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -
     G, num_envs = int(grpo.group_size), int(env_cfg.num_envs)
 
     # ---- 1. models: the SFT flow policy (cached) and its SDE sampler (same weights); no critic
-    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend,
+                                                 overwrite=True)
     reseed_after_sft(int(grpo.seed), sft_path)  # a baseline trained here just now reseeded torch
     policy = make_sde_actor(actor, cfg.sde).to(device)
 

@@ -66,7 +66,8 @@ def run_ppo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) ->
     torch.manual_seed(int(ppo.seed))
 
     # ---- 1. models: the SFT flow policy (cached), its SDE sampler (same weights), a critic
-    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+    actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend,
+                                                 overwrite=True)
     reseed_after_sft(int(ppo.seed), sft_path)  # a baseline trained here just now reseeded torch
     policy = make_sde_actor(actor, cfg.sde).to(device)
     critic = make_critic(actor, hidden=int(ppo.critic_hidden), depth=int(ppo.critic_depth)).to(device)

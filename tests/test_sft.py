@@ -133,6 +133,27 @@ def test_a_failing_final_evaluation_keeps_the_trained_policy(dirs, monkeypatch):
     assert sft.cache_path(sft.make_config(cfg)).is_file()  # the next call loads it instead of training
 
 
+def test_a_run_dir_holding_an_sft_run_is_refused_before_work(dirs, monkeypatch):
+    cfg = _tiny(dirs, "twice", train={"steps": 3}, eval={"every": 0, "final_episodes": 0})
+    sft.train_sft(cfg, overwrite=True)  # a first run (overwrite: the module's other tests may rerun)
+    first = FlowMatchingActor.load_checkpoint(dirs["runs"] / "twice" / "actor.pt")
+    real = demos_mod.generate_demos
+
+    def boom(*args, **kwargs):
+        raise AssertionError("demos were requested before the run_dir was checked")
+
+    monkeypatch.setattr(demos_mod, "generate_demos", boom)
+    with pytest.raises(FileExistsError, match=r"twice already holds an SFT run \(actor.pt\)"):
+        sft.train_sft(cfg)
+    with pytest.raises(FileExistsError, match="already holds an SFT run"):
+        sft.train_sft({**cfg, "run_dir": None}, run_dir=dirs["runs"] / "twice")
+    again = FlowMatchingActor.load_checkpoint(dirs["runs"] / "twice" / "actor.pt")
+    assert again.checkpoint_extra == first.checkpoint_extra  # nothing was written over
+    monkeypatch.setattr(demos_mod, "generate_demos", real)
+    sft.train_sft(cfg | {"train": {**cfg["train"], "steps": 4}}, overwrite=True)
+    assert FlowMatchingActor.load_checkpoint(dirs["runs"] / "twice" / "actor.pt").checkpoint_extra["train_steps"] == 4
+
+
 def test_non_finite_training_saves_nothing(dirs, monkeypatch):
     step = torch.optim.Adam.step
 

@@ -995,7 +995,8 @@ def run_online_es(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = Fal
         actor, sft_path, device = load_base_checkpoint(cfg.base_checkpoint, cfg)
         base_name = "base"
     else:
-        actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend)
+        actor, sft_path, device = load_sft_baseline(cfg.sft, run_dir=run_dir / "sft", sim_backend=env_cfg.sim_backend,
+                                                 overwrite=True)
         base_name = "SFT"
     # seed again after the SFT step, which consumes the global RNG only when it trains: the
     # adaptation then draws the same latents whether the SFT checkpoint came from the cache or not

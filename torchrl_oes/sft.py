@@ -457,7 +457,10 @@ def _atomic_save(actor, path: Path, extra: dict) -> None:
 
 
 def train_sft(
-    cfg: Mapping | DictConfig | None = None, *, run_dir: str | os.PathLike | None = None
+    cfg: Mapping | DictConfig | None = None,
+    *,
+    run_dir: str | os.PathLike | None = None,
+    overwrite: bool = False,
 ) -> tuple[Any, Path, dict]:
     """Runs the whole SFT pipeline (see the module docstring) and returns its products.
 
@@ -469,6 +472,8 @@ def train_sft(
     Keyword Args:
         run_dir: where logs and ``actor.pt`` go; defaults to ``cfg.run_dir``, Hydra's run dir, or
             ``./outputs/sft_maniskill/<time>``.
+        overwrite: replace the ``actor.pt`` of an earlier run in ``run_dir``. Defaults to
+            ``False``: such a run dir is refused (``FileExistsError``) before any work.
 
     Returns:
         ``(actor, checkpoint_path, eval_results)``: the trained
@@ -488,6 +493,11 @@ def train_sft(
     cfg = validate_config(cfg)
     t_start = time.perf_counter()
     run_dir = Path(run_dir or cfg.run_dir or _default_run_dir())
+    if not overwrite and (run_dir / "actor.pt").is_file():
+        raise FileExistsError(
+            f"run_dir {run_dir} already holds an SFT run (actor.pt); a new one would overwrite its "
+            "checkpoint and append to its logs. Choose another run_dir (or pass overwrite=True)."
+        )
     run_dir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
 
@@ -691,7 +701,10 @@ def load_sft_checkpoint(path: str | os.PathLike) -> tuple[Any, dict]:
 
 
 def load_or_train_sft(
-    cfg: Mapping | DictConfig | None = None, *, run_dir: str | os.PathLike | None = None
+    cfg: Mapping | DictConfig | None = None,
+    *,
+    run_dir: str | os.PathLike | None = None,
+    overwrite: bool = False,
 ) -> tuple[Any, Path, dict]:
     """The cached SFT checkpoint of ``cfg`` if there is one, else :func:`train_sft`.
 
@@ -699,7 +712,8 @@ def load_or_train_sft(
     nothing is trained or evaluated: the returned evaluation is the one stored with the
     checkpoint (from the run that produced it, whatever the current ``eval`` section says); the
     returned actor's ``checkpoint_extra["eval_fixed_scene_seed"]`` is the current config's.
-    ``cache.use=false`` always trains.
+    ``cache.use=false`` always trains. ``overwrite``: as :func:`train_sft`'s, when it trains (a
+    pipeline's own SFT folder, e.g. a recipe's ``<run_dir>/sft``, passes ``True``).
 
     Returns:
         ``(actor, checkpoint_path, eval_results)`` as :func:`train_sft`; on a hit the path is
@@ -715,7 +729,7 @@ def load_or_train_sft(
         else:
             if actor.checkpoint_extra.get("cache_key") == cache_key(cfg):
                 return _as_configured(actor, cfg), path, results
-    return train_sft(cfg, run_dir=run_dir)
+    return train_sft(cfg, run_dir=run_dir, overwrite=overwrite)
 
 
 def _as_configured(actor, cfg):
@@ -726,9 +740,9 @@ def _as_configured(actor, cfg):
     return actor
 
 
-def _sft_child(sft_yaml: str, run_dir: str | None) -> str:
+def _sft_child(sft_yaml: str, run_dir: str | None, overwrite: bool = False) -> str:
     """:func:`load_sft_baseline`'s child process: loads or trains the baseline, returns its path."""
-    _, path, _ = load_or_train_sft(OmegaConf.create(sft_yaml), run_dir=run_dir)
+    _, path, _ = load_or_train_sft(OmegaConf.create(sft_yaml), run_dir=run_dir, overwrite=overwrite)
     return str(path)
 
 
@@ -738,6 +752,7 @@ def load_sft_baseline(
     run_dir: str | os.PathLike | None = None,
     sim_backend: str = "cpu",
     isolate: bool | None = None,
+    overwrite: bool = False,
 ) -> tuple[Any, Path, torch.device]:
     """:func:`load_or_train_sft` for a job whose rollouts run on ``sim_backend``.
 
@@ -748,7 +763,7 @@ def load_sft_baseline(
     already used PhysX (haosulab/SAPIEN#157): with ``isolate`` (default: when the sim is
     ``physx_cuda``) the demos and the SFT
     baseline are made, or loaded, in a spawned child process and this one loads the checkpoint
-    the child wrote.
+    the child wrote. ``overwrite``: as :func:`train_sft`'s.
     """
     from torchrl_oes.envs.maniskill import _sim_device
 
@@ -761,9 +776,9 @@ def load_sft_baseline(
         cfg = validate_config(cfg)
         with multiprocessing.get_context("spawn").Pool(1) as pool:
             path = Path(pool.apply(_sft_child, (
-                OmegaConf.to_yaml(cfg, resolve=True), None if run_dir is None else str(run_dir))))
+                OmegaConf.to_yaml(cfg, resolve=True), None if run_dir is None else str(run_dir), overwrite)))
         # the child's copy was adjusted in the child: this one is read from the file
         actor = _as_configured(load_sft_checkpoint(path)[0], cfg)
     else:
-        actor, path, _ = load_or_train_sft(cfg, run_dir=run_dir)
+        actor, path, _ = load_or_train_sft(cfg, run_dir=run_dir, overwrite=overwrite)
     return actor.to(device), path, device
