@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from _scripts import load_script
+from _scripts import load_script, sft_overrides
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +119,7 @@ def test_tiny_run_measures_both_targets_and_mirrored_pairs(tmp_path, es_signal):
     result = es_signal.main([
         "--trajectories", "8", "--omega", "2", "--reps", "20", "--out", str(tmp_path / "out"),
         "--setting", "iid", "--setting", "mirrored", "oes.mirrored=true",
-        "--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}",
-        "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
-        "logger.backend=none", "logger.progress=false", "env.max_episode_steps=40",
+        "--sft", *sft_overrides(tmp_path),
     ])
     assert set(result["results"]) == {"iid", "mirrored"}
     for res in result["results"].values():
@@ -137,7 +135,7 @@ def test_tiny_run_measures_both_targets_and_mirrored_pairs(tmp_path, es_signal):
     assert grams["iid"]["executed"].shape == (8, 8) and grams["mirrored"]["groups"].tolist() == [0, 0, 1, 1, 2, 2, 3, 3]
 
 
-def test_the_es_baseline_setting_is_refused_before_any_work(tmp_path, es_signal):
+def test_the_es_baseline_setting_is_refused_before_any_work(tmp_path, es_signal, capsys):
     with pytest.raises(ValueError, match="would zero every per-trajectory gradient"):
         es_signal.main(["--trajectories", "4", "--omega", "2", "--out", str(tmp_path / "out"),
                         "--setting", "centered", "oes.feedback_baseline=mean",
@@ -148,15 +146,16 @@ def test_the_es_baseline_setting_is_refused_before_any_work(tmp_path, es_signal)
     # a control would not be applied (real outcomes only), and two settings of one name would merge
     with pytest.raises(ValueError, match="oes.control='random_outcome' is not applied here"):
         es_signal.main([*common, "--setting", "ctl", "oes.control=random_outcome"])
-    with pytest.raises(SystemExit):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
         es_signal.main([*common, "--setting", "a", "oes.sigma=0.02", "--setting", "a", "oes.sigma=0.05"])
+    assert exit_info.value.code == 2  # argparse's usage error
+    assert "--setting: each setting needs its own name, got ['a', 'a']" in capsys.readouterr().err
     assert not (tmp_path / "demos").exists()
 
 
 def test_base_checkpoint_is_the_measured_policy_and_targets_are_chosen(tmp_path, es_signal):
-    sft = ["--sft", f"demos.cache_dir={tmp_path / 'demos'}", f"cache.dir={tmp_path / 'sft'}",
-           "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
-           "logger.backend=none", "logger.progress=false", "env.max_episode_steps=40"]
+    sft = ["--sft", *sft_overrides(tmp_path)]
     first = es_signal.main(["--trajectories", "4", "--omega", "2", "--reps", "10", "--targets", "executed",
                             "--setting", "sft", "--out", str(tmp_path / "a"), *sft])["results"]["sft"]
     assert set(first["targets"]) == {"executed"}

@@ -2,23 +2,19 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from _scripts import ROOT, load_script
+from _scripts import CONFIG_DIR, ROOT, fake_clock, load_script, poison_adam, recipe_cfg, record_returns, sft_overrides
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from torchrl_oes.online_es import run_online_es, validate_oes_config
 
-CONFIG_DIR = str(ROOT / "recipes" / "config")
-
-
 # The runs below need a policy that succeeds now and then (Omega needs |S| > 2|F|), so they share
 # one small SFT baseline trained once per module; the config checks never train and get 4 demos.
-RUN_SFT = ("sft.demos.num_demos=8", "sft.train.steps=600")
+RUN_SFT = ("demos.num_demos=8", "train.steps=600")
 
 
 @pytest.fixture(scope="module")
@@ -27,17 +23,9 @@ def sft_cache(tmp_path_factory):
 
 
 def _cfg(tmp_path, *overrides, cache=None):
-    sft = RUN_SFT if cache is not None else ("sft.demos.num_demos=4", "sft.train.steps=150")
-    cache = tmp_path if cache is None else cache
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-        cfg = compose(config_name="oes_maniskill", overrides=[
-            f"sft.demos.cache_dir={cache / 'demos'}", f"sft.cache.dir={cache / 'sft'}",
-            *sft, "sft.eval.every=0",
-            "sft.eval.final_episodes=0", "sft.logger.backend=none", "sft.logger.progress=false",
-            "sft.env.max_episode_steps=90", "env.parallel=false", "eval.num_envs=1",
-            "logger.progress=false", *overrides,
-        ])
-    return cfg
+    if cache is None:
+        return recipe_cfg("oes_maniskill", tmp_path, *overrides, max_episode_steps=90)
+    return recipe_cfg("oes_maniskill", cache, *overrides, size=RUN_SFT, max_episode_steps=90)
 
 
 def test_default_config_composes_with_the_sft_section():
@@ -168,21 +156,11 @@ def test_non_finite_weights_stop_the_run_before_anything_saves_them(tmp_path, sf
     from torchrl_oes.online_es import STATE_FILE
     from torchrl_oes.sft import load_or_train_sft
 
-    step, calls = torch.optim.Adam.step, []
-
-    def poisoned_step(self, *args, **kwargs):  # the second update blows up (a huge lr, a bad batch)
-        out = step(self, *args, **kwargs)
-        calls.append(1)
-        if len(calls) == 2:
-            with torch.no_grad():
-                self.param_groups[0]["params"][0].fill_(float("nan"))
-        return out
-
     cfg = _cfg(tmp_path, "oes.num_updates=2", "oes.omega_size=1", "oes.success_fraction=1.0",
                "oes.max_episodes_without_fill=40", "env.num_envs=1", "eval.every=0", "eval.final_episodes=0",
                "oes.step_check.z=null", "logger.backend=none", cache=sft_cache)
     load_or_train_sft(cfg.sft)  # the SFT baseline first (the poisoned step would stop its training instead)
-    monkeypatch.setattr(torch.optim.Adam, "step", poisoned_step)
+    poison_adam(monkeypatch, first=2)  # the second update blows up
     with pytest.raises(FloatingPointError, match="update 2 .*made the policy's weights non-finite.*after update 1"):
         run_online_es(cfg, run_dir=tmp_path / "run")
     # the state saved after update 1 is kept, with finite weights (a resume goes on from there)
@@ -276,10 +254,27 @@ def test_resume_auto_does_not_overwrite_a_finished_run_without_a_state(tmp_path)
     assert (run / "summary.json").read_text() == "{}" and not (tmp_path / "demos").exists()
 
 
-def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache):
+def _clock_per_update(monkeypatch, seconds: float):
+    """online_es's clock, at a standstill but for ``seconds`` during each update (each OnlineESLoss call)."""
+    from torchrl_oes import online_es
+    from torchrl_oes.objectives.online_es import OnlineESLoss
+
+    clock = fake_clock(monkeypatch, online_es)
+    forward = OnlineESLoss.forward
+
+    def timed(self, tensordict):
+        clock.advance(seconds)
+        return forward(self, tensordict)
+
+    monkeypatch.setattr(OnlineESLoss, "forward", timed)
+    return clock
+
+
+def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache, monkeypatch):
     from torchrl_oes.online_es import STATE_FILE
     from torchrl_oes.transforms import LinearSigma
 
+    _clock_per_update(monkeypatch, 3.0)  # each update takes 3 s, nothing else takes any time
     run = tmp_path / "run"
     # auto with nothing to resume: a fresh run, which saves its state after its update
     first = run_online_es(_cfg(tmp_path, "oes.num_updates=1", "oes.resume=auto", *RESUME_RUN,
@@ -296,6 +291,7 @@ def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache)
     again = run_online_es(_cfg(tmp_path, "oes.num_updates=1", "oes.resume=true", *RESUME_RUN,
                                cache=sft_cache), run_dir=run)
     assert again["updates"] == 1 and again["resumed"] == [1] and again["episodes"] == first["episodes"]
+    assert first["time"]["train_s"] == again["time"]["train_s"] == 3.0  # the saved clock, nothing added
     # exactly (one Adam step moves each weight by ~lr = 1e-5: inside assert_close's default atol)
     torch.testing.assert_close(torch.load(run / "oes_actor.pt", weights_only=True)["state_dict"], saved["actor"], rtol=0, atol=0)
     for key in ("num_success_once", "num_chunk_steps"):
@@ -309,7 +305,7 @@ def test_an_interrupted_run_resumes_from_its_training_state(tmp_path, sft_cache)
     assert [p["update"] for p in second["curve"]] == [0, 1, 2, 3]
     assert second["curve"][:2] == first["curve"]
     assert second["episodes"] > first["episodes"] and second["chunks"] > first["chunks"]
-    assert second["time"]["train_s"] > first["time"]["train_s"]
+    assert second["time"]["train_s"] == 3 * 3.0  # the first segment's clock went on: 1 + 2 updates
     # the sigma schedule and Adam's moments went on from the saved ones instead of restarting
     schedule = LinearSigma(0.02, 0.01, 4)
     # (each row: the sigma its Omega ran at, and the one after its update)
@@ -704,9 +700,7 @@ def test_ablation_benchmark_runs_each_variant_with_one_baseline(tmp_path, sft_ca
         "--variants", "omega1", "success_only", "sigma_anneal", "random_outcome", "--updates", "2",
         "--final-episodes", "2", "--num-envs", "1", "--eval-num-envs", "1", "--window", "2",
         "--out", str(tmp_path / "out"),
-        "--sft", f"demos.cache_dir={sft_cache / 'demos'}", f"cache.dir={sft_cache / 'sft'}",
-        *(o.removeprefix("sft.") for o in RUN_SFT), "eval.every=0", "eval.final_episodes=0",
-        "logger.backend=none", "logger.progress=false", "env.max_episode_steps=90",
+        "--sft", *sft_overrides(sft_cache, size=RUN_SFT, max_episode_steps=90),
         "--oes", "env.parallel=false", "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=40",
     ]
@@ -986,9 +980,7 @@ def test_make_oes_env_closes_what_it_built_when_the_stack_fails(tmp_path, monkey
     from torchrl_oes.modules import make_flow_actor
     from torchrl_oes.online_es import make_oes_env
 
-    built = []
-    make = envs.make_maniskill_env
-    monkeypatch.setattr(envs, "make_maniskill_env", lambda *a, **k: built.append(make(*a, **k)) or built[-1])
+    built = record_returns(monkeypatch, envs, "make_maniskill_env")
     wrong = make_flow_actor(35, 3, 8, hidden=16, depth=1, num_steps=2)  # 3 actions, PushCube takes 4
     with pytest.raises(ValueError, match="action"):
         make_oes_env(_cfg(tmp_path, "env.num_envs=1"), wrong)
@@ -1083,10 +1075,42 @@ def test_mirrored_pairs_are_counted_with_their_discordance():
         _count_pairs(batch, ("next", "success"), 0, 0)
 
 
-def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
+def _record_batches(monkeypatch, *keys, alter=None):
+    """Every batch the run's collector hands over, as copies of ``keys`` taken before the run reads it
+    (after ``alter(batch)``, which may change it in place, when given)."""
+    import torchrl.collectors
+
+    batches = []
+
+    class Recording(torchrl.collectors.Collector):
+        def __iter__(self):
+            for batch in super().__iter__():
+                if alter is not None:
+                    alter(batch)
+                batches.append(batch.select(*keys).clone())
+                yield batch
+
+    monkeypatch.setattr(torchrl.collectors, "Collector", Recording)  # run_online_es imports it per call
+    return batches
+
+
+def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache, monkeypatch):
+    done_key, success_key = ("next", "done"), ("next", "success_once")  # mirrored: J of the first success
+    set_pairs = []  # the real outcomes of a pair's two episodes often agree: the first pair to finish is
+    # made to disagree and the second to agree (the first's second episode takes the opposite outcome,
+    # the second's the same), so that both counts are exercised; the later ones are left as they ran
+
+    def set_outcomes(batch):
+        done, success = batch[done_key], batch[success_key]  # [2 envs, T, 1], changed in place
+        for t in done[0, :, 0].nonzero().flatten().tolist():
+            if len(set_pairs) < 2:
+                success[1, t] = ~success[0, t] if not set_pairs else success[0, t]
+                set_pairs.append(t)
+
+    batches = _record_batches(monkeypatch, done_key, success_key, alter=set_outcomes)
     cfg = _cfg(
         tmp_path, "oes.mirrored=true", "env.num_envs=2", "oes.num_updates=1", "oes.omega_size=2",
-        "oes.success_fraction=1.0", "oes.max_episodes_without_fill=4", "eval.every=0",
+        "oes.success_fraction=1.0", "oes.max_episodes_without_fill=20", "eval.every=0",
         "eval.final_episodes=0", "logger.backend=none", cache=sft_cache,
     )
     summary = run_online_es(cfg, run_dir=tmp_path / "run")
@@ -1095,6 +1119,32 @@ def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
     from torchrl_oes.modules import FlowMatchingActor
 
     assert FlowMatchingActor.load_checkpoint(summary["checkpoint"]).mirror_noise is False
+    # the pairs, read off the collected episodes: env rows 2i and 2i + 1 end at the same step, and
+    # the pair is discordant when one of them succeeded and the other did not
+    pairs = discordant = chunks = 0
+    counted = {}  # chunks collected after each batch -> (pairs, discordant) so far
+    for batch in batches:
+        done = batch[done_key].reshape(batch.shape[0], -1)
+        success = batch[success_key].reshape(batch.shape[0], -1)
+        assert batch.shape[0] == 2
+        for t in range(done.shape[1]):
+            assert bool(done[0, t]) == bool(done[1, t]), "a mirrored pair ended at different steps"
+            if done[0, t]:
+                pairs += 1
+                discordant += int(bool(success[0, t]) != bool(success[1, t]))
+        chunks += batch.numel()
+        counted[chunks] = (pairs, discordant)
+    assert chunks == summary["chunks"] and len(set_pairs) == 2 and 1 <= discordant < pairs
+    assert (summary["pairs"], summary["discordant_pairs"]) == (pairs, discordant)
+    assert 2 * summary["pairs"] == summary["episodes"]  # every finished episode belongs to a pair
+    for row in summary["train_stats"]:  # the counts at the batch of each update
+        assert (row["pairs"], row["discordant_pairs"]) == counted[row["chunks"]]
+
+
+def test_a_fresh_run_into_a_used_run_dir_is_refused_unless_it_overwrites(tmp_path, sft_cache):
+    cfg = _cfg(tmp_path, "oes.num_updates=1", *QUIET_RUN, cache=sft_cache)
+    first = run_online_es(cfg, run_dir=tmp_path / "run")
+    assert first["updates"] == 1
     # a second fresh run in the same run_dir is refused before any work, the first run's files untouched
     before = {f.name: f.read_bytes() for f in (tmp_path / "run").iterdir() if f.is_file()}
     with pytest.raises(FileExistsError, match="already holds a run"):
@@ -1104,11 +1154,6 @@ def test_mirrored_run_reports_pair_agreement(tmp_path, sft_cache):
     (tmp_path / "run" / "summary.json").write_text("{}")
     again = run_online_es(cfg, run_dir=tmp_path / "run", overwrite=True)
     assert again["updates"] == 1 and json.loads((tmp_path / "run" / "summary.json").read_text())["updates"] == 1
-    # every finished episode belongs to a pair that finished with it
-    assert summary["pairs"] >= 1 and 2 * summary["pairs"] == summary["episodes"]
-    assert 0 <= summary["discordant_pairs"] <= summary["pairs"]
-    for row in summary["train_stats"]:
-        assert row["discordant_pairs"] <= row["pairs"] <= summary["pairs"]
 
 
 def test_the_maniskill_example_trains_as_the_recipe_does(tmp_path, sft_cache):
@@ -1157,9 +1202,8 @@ def test_staleness_benchmark_runs_each_rule_and_counts_the_omega_make_up(tmp_pat
     bench = load_script("benchmarks/staleness_rules.py")
     result = bench.main([
         "--updates", "3", "--num-envs", "2", "--out", str(tmp_path / "out"), "--oes",
-        f"sft.demos.cache_dir={sft_cache / 'demos'}", f"sft.cache.dir={sft_cache / 'sft'}", *RUN_SFT,
-        "sft.eval.every=0", "sft.eval.final_episodes=0", "sft.logger.backend=none", "sft.logger.progress=false",
-        "sft.env.max_episode_steps=90", "oes.omega_size=1", "oes.success_fraction=1.0",
+        *sft_overrides(sft_cache, prefix="sft.", size=RUN_SFT, max_episode_steps=90),
+        "oes.omega_size=1", "oes.success_fraction=1.0",
         "oes.max_episodes_without_fill=60",
     ])
     rules = {r["rule"]: r for r in result["results"]}
@@ -1188,10 +1232,9 @@ def test_the_recipe_refuses_a_resume_without_a_run_dir(tmp_path):
     import subprocess
     import sys
 
-    root = Path(__file__).resolve().parents[1]
-    cmd = [sys.executable, str(root / "recipes" / "oes_maniskill.py"), "oes.resume=auto",
+    cmd = [sys.executable, str(ROOT / "recipes" / "oes_maniskill.py"), "oes.resume=auto",
            f"hydra.run.dir={tmp_path / 'hydra'}", f"sft.demos.cache_dir={tmp_path / 'demos'}"]
-    bad = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=root,
+    bad = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT,
                          env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert bad.returncode != 0 and "oes.resume=auto needs run_dir=" in bad.stderr
     assert not (tmp_path / "demos").exists()  # before any work
@@ -1355,26 +1398,51 @@ def test_a_resumed_run_does_not_inherit_the_kept_best_same_as_last(tmp_path, sft
     assert "the same weights as the last policy" not in again["table"]
 
 
-def test_eval_time_counts_every_evaluation_and_the_budget_end_saves_the_state(tmp_path, sft_cache, monkeypatch):
+@pytest.fixture(scope="module")
+def quiet_chunks(sft_cache, tmp_path_factory):
+    """A QUIET_RUN of 3 updates: the chunks collected by each update, and the collector's batch size.
+
+    The chunk budgets below are read off it: a run of these settings (same seeds; evaluations draw on
+    RNGs of their own) makes the same updates at the same chunk counts, whatever the SFT policy is.
+    """
+    tmp = tmp_path_factory.mktemp("quiet_chunks")
+    with pytest.MonkeyPatch.context() as mp:
+        batches = _record_batches(mp, ("next", "done"))
+        summary = run_online_es(_cfg(tmp, "oes.num_updates=3", *QUIET_RUN, cache=sft_cache), run_dir=tmp / "run")
+    sizes = {b.numel() for b in batches}
+    assert summary["updates"] == 3 and len(sizes) == 1
+    return [r["chunks"] for r in summary["train_stats"]], sizes.pop()
+
+
+def test_eval_time_counts_every_evaluation_and_the_budget_end_saves_the_state(tmp_path, sft_cache, monkeypatch,
+                                                                             quiet_chunks):
     import torchrl_oes.evaluation as evaluation
     from torchrl_oes.online_es import STATE_FILE
 
+    clock = _clock_per_update(monkeypatch, 1.0)  # each update takes 1 s; each evaluation 100 s more
     real = evaluation.evaluate_policy
     state_at_eval = []  # the saved updates when each evaluation starts
 
-    def slow(*args, **kwargs):  # each evaluation takes a second more: evaluation time, not training
+    def slow(*args, **kwargs):
         path = tmp_path / "run" / STATE_FILE
         state_at_eval.append(torch.load(path, weights_only=True)["updates"] if path.is_file() else None)
-        time.sleep(1.0)
+        clock.advance(100.0)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(evaluation, "evaluate_policy", slow)
-    # no curve: only the final baseline and adapted evaluations; the chunk budget ends the run at its
-    # second update, not at a multiple of oes.checkpoint_every=4
-    summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=50", "oes.max_chunks=56",
-                                 "oes.checkpoint_every=4", "eval.final_episodes=1", "eval.reuse_baseline=false",
-                                 cache=sft_cache), run_dir=tmp_path / "run")
-    assert summary["time"]["eval_s"] >= 2.0 and summary["updates"] < 4
+    # the chunk budget ends the run in the batch of its second update, not at a multiple of
+    # oes.checkpoint_every=4; a point of the curve after update 1 is evaluated during training
+    # (update 0's and the final baseline and adapted evaluations before and after it)
+    chunks, _ = quiet_chunks
+    summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=50", f"oes.max_chunks={chunks[1]}",
+                                 "oes.checkpoint_every=4", "eval.every=1", "eval.episodes=1", "eval.final_episodes=1",
+                                 "eval.reuse_baseline=false", cache=sft_cache), run_dir=tmp_path / "run")
+    assert summary["updates"] == 2 and [p["update"] for p in summary["curve"]] == [0, 1, 2]
+    assert len(state_at_eval) == 6  # adapted and baseline at each of the 3 points
+    # every evaluation is evaluation time, wherever it ran; none of it is training time
+    assert summary["time"]["eval_s"] == 6 * 100.0
+    assert summary["time"]["train_s"] == 2 * 1.0
+    assert [p["train_s"] for p in summary["curve"]] == [0.0, 1.0, 2.0]
     # the final evaluations start from a state saved at the run's last update (a kill there loses nothing)
     assert state_at_eval[-2:] == [summary["updates"]] * 2
 
@@ -1406,25 +1474,36 @@ def test_the_final_evaluation_replaces_a_smaller_point_of_the_same_weights_only(
     assert len(curve) == 4 and old == [{"update": 4, "adapted": res(8, 0.75)}]
 
 
-def test_the_chunk_budgets_last_update_is_the_final_evaluations_point(tmp_path, sft_cache):
+def test_the_chunk_budgets_last_update_is_the_final_evaluations_point(tmp_path, sft_cache, monkeypatch, quiet_chunks):
     # the update that reaches oes.max_chunks ends the run: its point of the curve is the final
     # evaluation (eval.final_episodes), not an eval.episodes one run just before it
-    # (this SFT policy's second update comes at 56 chunks: the budget is reached in its batch)
-    summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=50", "oes.max_chunks=56", "eval.every=0",
-                                 "eval.every_chunks=30", "eval.episodes=1", "eval.final_episodes=2",
-                                 "eval.baseline=false", cache=sft_cache), run_dir=tmp_path / "run")
+    from torchrl_oes import evaluation
+
+    evaluated = record_returns(monkeypatch, evaluation, "evaluate_policy")  # run_online_es imports it per call
+    chunks, batch = quiet_chunks
+    budget = chunks[1]  # update 2 comes in the batch that reaches it
+    eval_args = ("oes.num_updates=50", "eval.every=0", "eval.episodes=1", "eval.final_episodes=2",
+                 "eval.baseline=false")
+    # eval.every_chunks=budget: update 2 is the first whose point is due
+    summary = run_online_es(_cfg(tmp_path, *QUIET_RUN, *eval_args, f"oes.max_chunks={budget}",
+                                 f"eval.every_chunks={budget}", cache=sft_cache), run_dir=tmp_path / "run")
     curve = summary["curve"]
-    assert summary["updates"] < 50 and summary["train_stats"][-1]["chunks"] >= 56  # the update in the last batch
-    assert [p["update"] for p in curve] == sorted({p["update"] for p in curve})  # one point per update
-    assert curve[-1]["update"] == summary["updates"] and curve[-1]["adapted"]["num_episodes"] == 2
-    assert all(p["adapted"]["num_episodes"] == 1 for p in curve[:-1])
-    # the budget crossed in a later batch than the last update (60 chunks: update 2 at 56): that
-    # update's point becomes the final evaluation's too
-    later = run_online_es(_cfg(tmp_path, *QUIET_RUN, "oes.num_updates=50", "oes.max_chunks=60", "eval.every=0",
-                               "eval.every_chunks=30", "eval.episodes=1", "eval.final_episodes=2",
-                               "eval.baseline=false", cache=sft_cache), run_dir=tmp_path / "later")
-    assert later["train_stats"][-1]["chunks"] < 60 <= later["chunks"]
-    assert [p["update"] for p in later["curve"]] == [0, later["updates"]]
+    assert summary["updates"] == 2 and summary["train_stats"][-1]["chunks"] == summary["chunks"] == budget
+    assert [p["update"] for p in curve] == [0, 2]
+    assert [p["adapted"]["num_episodes"] for p in curve] == [1, 2]
+    assert [r.num_episodes for r in evaluated] == [1, 2]  # no 1-episode evaluation at update 2
+    # the budget crossed in a later batch than the last update's: that update's point (due) is
+    # evaluated, then the final evaluation replaces it. The first update with a batch of no update
+    # after it: a budget of one chunk more than it had is crossed in that batch
+    last = next((u for u in (2, 1) if chunks[u] - chunks[u - 1] > batch), None)
+    assert last is not None, f"every update of {chunks} came in the batch after the last one ({batch} chunks)"
+    budget = chunks[last - 1] + 1
+    evaluated.clear()
+    later = run_online_es(_cfg(tmp_path, *QUIET_RUN, *eval_args, f"oes.max_chunks={budget}",
+                               f"eval.every_chunks={chunks[last - 1]}", cache=sft_cache), run_dir=tmp_path / "later")
+    assert later["updates"] == last and later["train_stats"][-1]["chunks"] < budget <= later["chunks"]
+    assert [p["update"] for p in later["curve"]] == [0, last]
+    assert [r.num_episodes for r in evaluated] == [1, 1, 2]
     assert later["curve"][-1]["adapted"]["num_episodes"] == 2
     assert later["curve"][-1]["adapted"]["success_once"] == later["final"]["adapted"]["success_once"]
 

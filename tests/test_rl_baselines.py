@@ -3,12 +3,11 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import pytest
 import torch
-from _scripts import ROOT, load_script
+from _scripts import CONFIG_DIR, fake_clock, load_script, recipe_cfg, record_returns, sft_overrides
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -37,9 +36,6 @@ from torchrl_oes.rl import (
     make_train_env,
     valid_steps,
 )
-
-CONFIG_DIR = str(ROOT / "recipes" / "config")
-
 
 def _recipe(name: str):
     return load_script(f"recipes/{name}.py")
@@ -277,15 +273,7 @@ def caches(tmp_path_factory):
 
 
 def _cfg(name, caches, *overrides):
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-        return compose(config_name=name, overrides=[
-            f"sft.demos.cache_dir={caches / 'demos'}", f"sft.cache.dir={caches / 'sft'}",
-            "sft.demos.num_demos=4", "sft.train.steps=150", "sft.eval.every=0",
-            "sft.eval.final_episodes=0", "sft.logger.backend=none", "sft.logger.progress=false",
-            "sft.env.max_episode_steps=40", "env.parallel=false", "eval.num_envs=1",
-            "logger.progress=false", "eval.every=1", "eval.episodes=1", "eval.final_episodes=2",
-            *overrides,
-        ])
+    return recipe_cfg(name, caches, "eval.every=1", "eval.episodes=1", "eval.final_episodes=2", *overrides)
 
 
 def test_default_configs_compose():
@@ -374,13 +362,21 @@ def _check_summary(summary, run, method):
 def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
     from torchrl_oes import rl
 
-    evaluate = rl.RunRecorder._evaluate
+    # the run's clock stands still but for 1 s per iteration's epochs and 100 s per evaluation
+    clock = fake_clock(monkeypatch, rl)
+    evaluate, epochs, evaluations = rl.RunRecorder._evaluate, rl.clipped_policy_epochs, []
 
-    def slow_evaluate(self, *args, **kwargs):  # evaluations that take long: none of it is training time
-        time.sleep(1.0)
+    def slow_evaluate(self, *args, **kwargs):
+        evaluations.append(args)
+        clock.advance(100.0)
         return evaluate(self, *args, **kwargs)
 
+    def timed_epochs(*args, **kwargs):  # run_ppo imports it per call
+        clock.advance(1.0)
+        return epochs(*args, **kwargs)
+
     monkeypatch.setattr(rl.RunRecorder, "_evaluate", slow_evaluate)
+    monkeypatch.setattr(rl, "clipped_policy_epochs", timed_epochs)
     cfg = _cfg("ppo_maniskill", caches, "env.num_envs=2", "env.reward_mode=normalized_dense",
                "ppo.iterations=2", "ppo.chunks_per_iteration=10", "ppo.epochs=2",
                "ppo.minibatch_size=5", "ppo.actor_lr=1e-4", "ppo.target_kl=null")
@@ -394,6 +390,9 @@ def test_ppo_recipe_runs(caches, tmp_path, monkeypatch):
     sft = torch.load(summary["sft_checkpoint"], weights_only=True)["state_dict"]
     tuned = torch.load(summary["checkpoint"], weights_only=True)["state_dict"]
     assert any(not torch.equal(sft[k], tuned[k]) for k in sft if "action_expert" in k)
+    # adapted and baseline at updates 0 and 1 and at the end: all of it evaluation time, none training time
+    assert len(evaluations) == 6 and summary["time"]["eval_s"] == 6 * 100.0
+    assert summary["time"]["train_s"] == 2 * 1.0 and [p["train_s"] for p in summary["curve"]] == [0.0, 1.0, 2.0]
     # a second run into the same run_dir is refused before any work: the finished run stays
     before = (tmp_path / "run" / "summary.json").read_text()
     with pytest.raises(FileExistsError, match="already holds a PPO run"):
@@ -426,16 +425,11 @@ def test_a_crash_after_a_curve_point_keeps_that_points_policy(caches, tmp_path, 
 def test_a_failure_after_the_train_env_is_built_closes_it(caches, tmp_path, monkeypatch, name):
     from torchrl_oes import rl
 
-    made, make = [], rl.make_train_env
-
-    def recording(*args, **kwargs):
-        made.append(make(*args, **kwargs))
-        return made[-1]
+    made = record_returns(monkeypatch, rl, "make_train_env")
 
     def broken(self, *args, **kwargs):
         raise RuntimeError("the first evaluation broke")
 
-    monkeypatch.setattr(rl, "make_train_env", recording)
     monkeypatch.setattr(rl.RunRecorder, "eval_point", broken)
     extra = ["ppo.iterations=1", "ppo.chunks_per_iteration=10"] if name.startswith("ppo") else ["grpo.iterations=1"]
     cfg = _cfg(name, caches, "env.num_envs=2", *extra)
@@ -522,9 +516,7 @@ def test_compare_benchmark_smoke(caches, tmp_path):
     result = compare.main([
         "--seeds", "0", "--scenes", "fixed", "--budget-chunks", "20", "--evals", "1",
         "--eval-episodes", "1", "--final-episodes", "1", "--num-envs", "1", "--out", str(tmp_path),
-        "--sft", f"demos.cache_dir={caches / 'demos'}", f"cache.dir={caches / 'sft'}",
-        "demos.num_demos=4", "train.steps=150", "eval.every=0", "eval.final_episodes=0",
-        "logger.backend=none", "logger.progress=false", "env.max_episode_steps=40",
+        "--sft", *sft_overrides(caches),
         "--oes", "oes.omega_size=1", "oes.success_fraction=1.0", "oes.max_episodes_without_fill=3",
         "--ppo", "ppo.chunks_per_iteration=10", "ppo.minibatch_size=5",
         "--grpo", "grpo.group_size=2", "grpo.groups_per_iteration=1",

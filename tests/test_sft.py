@@ -5,10 +5,10 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
+from _scripts import ROOT, poison_adam
 from tensordict import TensorDict
 
 import torchrl_oes.demos as demos_mod
@@ -17,7 +17,6 @@ from torchrl_oes.evaluation import EvalResult
 from torchrl_oes.modules import FlowMatchingActor
 
 torch.set_num_threads(1)
-ROOT = Path(__file__).resolve().parents[1]
 # the tiny configs use a 16-step horizon on purpose (fast); train_sft warns that demos are longer
 pytestmark = pytest.mark.filterwarnings("ignore:env.max_episode_steps")
 
@@ -155,15 +154,7 @@ def test_a_run_dir_holding_an_sft_run_is_refused_before_work(dirs, monkeypatch):
 
 
 def test_non_finite_training_saves_nothing(dirs, monkeypatch):
-    step = torch.optim.Adam.step
-
-    def poisoned_step(self, *args, **kwargs):  # a step that blows the weights up
-        out = step(self, *args, **kwargs)
-        with torch.no_grad():
-            self.param_groups[0]["params"][0].fill_(float("nan"))
-        return out
-
-    monkeypatch.setattr(torch.optim.Adam, "step", poisoned_step)
+    poison_adam(monkeypatch)  # every step blows the weights up
     cfg = _tiny(dirs, "nan", train={"steps": 5, "lr_schedule": "constant"}, eval={"every": 0})
     with pytest.raises(FloatingPointError, match="flow-matching loss is nan at step 2"):
         sft.train_sft(cfg)
