@@ -24,7 +24,6 @@ against their fresh evaluation — and each ``oes.lr_schedule=plateau`` restart 
 from __future__ import annotations
 
 import argparse
-import json
 
 from torchrl_oes.evaluation import load_result_json, wilson_interval
 
