@@ -13,7 +13,10 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-__all__ = ["LOGGERS", "check_bool", "check_int", "check_positive", "check_run_settings", "scenes_from_cfg"]
+__all__ = [
+    "LOGGERS", "check_bool", "check_int", "check_positive", "check_run_settings", "is_int", "require_int",
+    "scenes_from_cfg",
+]
 
 #: the TorchRL logger backends the recipes accept (``none`` / ``""``: no logger)
 LOGGERS = ("csv", "tensorboard", "wandb", "mlflow", "trackio", "none", "")
@@ -26,11 +29,20 @@ def _get(cfg: DictConfig, key: str, default: Any = None) -> Any:
     return OmegaConf.select(cfg, key, default=default)
 
 
+def is_int(value: Any, minimum: int) -> bool:
+    """Whether ``value`` is an int (not a bool, not ``2.5``) ``>= minimum``."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= minimum
+
+
+def require_int(value: Any, name: str, minimum: int) -> None:
+    """One ``ValueError`` naming ``name`` unless :func:`is_int`."""
+    if not is_int(value, minimum):
+        raise ValueError(f"{name} must be an int >= {minimum}, got {value!r}.")
+
+
 def check_int(cfg: DictConfig, key: str, minimum: int) -> None:
     """``key`` holds an int (not a bool, not ``2.5``) ``>= minimum``."""
-    value = _get(cfg, key)
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{key} must be an int >= {minimum}, got {value!r}.")
+    require_int(_get(cfg, key), key, minimum)
 
 
 def check_positive(cfg: DictConfig, key: str) -> None:

@@ -24,6 +24,8 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
+from torchrl_oes.config_checks import is_int
+
 __all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "JudgeWindow", "PlateauRestart", "SuccessStepCheck", "replay_storage_size", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
 #: the training state :func:`run_online_es` writes to its run dir after every
@@ -76,12 +78,7 @@ LR_SCHEDULES = ("constant", "cosine", "failure_rate", "step", "plateau")  # oes.
 
 def _update_counts(value) -> bool:
     """Whether ``value`` is a list of update counts (ints >= 1): oes.actor_checkpoints, oes.lr_milestones."""
-    return isinstance(value, (list, ListConfig)) and all(_is_int(u, 1) for u in value)
-
-
-def _is_int(value, low: int) -> bool:
-    """An int (not a bool) >= ``low``: the settings' integer checks."""
-    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+    return isinstance(value, (list, ListConfig)) and all(is_int(u, 1) for u in value)
 
 
 def validate_oes_config(cfg: DictConfig) -> None:
@@ -90,17 +87,15 @@ def validate_oes_config(cfg: DictConfig) -> None:
     if cfg.get("tasks"):
         raise ValueError(f"tasks={list(cfg.tasks)} is a multi-task config: run it with "
                          "run_online_es_tasks (the recipe does), not run_online_es.")
-    from torchrl_oes.config_checks import check_run_settings
+    from torchrl_oes.config_checks import check_int, check_run_settings
 
     check_run_settings(cfg, seeds=("oes.seed",), positives=("oes.lr", "oes.sigma"))
     base = cfg.get("base_checkpoint", None)
     if base is not None and not Path(str(base)).expanduser().is_file():
         raise FileNotFoundError(f"base_checkpoint: no such file: {base}")
-    if not _is_int(oes.num_updates, 1):
-        raise ValueError(f"oes.num_updates must be an int >= 1, got {oes.num_updates!r}.")
-    if not _is_int(oes.omega_size, 1):
-        raise ValueError(f"oes.omega_size must be an int >= 1, got {oes.omega_size!r}.")
-    if oes.get("max_chunks", None) is not None and not _is_int(oes.max_chunks, 1):
+    check_int(cfg, "oes.num_updates", 1)
+    check_int(cfg, "oes.omega_size", 1)
+    if oes.get("max_chunks", None) is not None and not is_int(oes.max_chunks, 1):
         raise ValueError(f"oes.max_chunks must be null or an int >= 1, got {oes.max_chunks!r}.")
     if oes.sigma_end is not None and not float(oes.sigma_end) > 0:
         raise ValueError(f"oes.sigma_end must be > 0 or null, got {oes.sigma_end!r}.")
@@ -461,7 +456,7 @@ class SuccessStepCheck:
             raise ValueError(f"{prefix}z must be >= 0, got {z!r}.")
         if not 0.0 < float(shrink) < 1.0:
             raise ValueError(f"{prefix}shrink must be in (0, 1), got {shrink!r}.")
-        if not _is_int(max_retries, 0):
+        if not is_int(max_retries, 0):
             raise ValueError(f"{prefix}max_retries must be an int >= 0, got {max_retries!r}.")
         if reference not in ("last", "best"):
             raise ValueError(f"{prefix}reference must be last or best, got {reference!r}.")
@@ -602,7 +597,7 @@ class PlateauRestart:
     def check_settings(*, patience, gamma, restore, prefix: str = "PlateauRestart: ",
                        names: tuple[str, str, str] = ("patience", "gamma", "restore")) -> None:
         """One clear error for a bad setting (``prefix`` + ``names``: what the caller calls them)."""
-        if not _is_int(patience, 1):
+        if not is_int(patience, 1):
             raise ValueError(f"{prefix}{names[0]} must be an int >= 1 (judged policies without a new best "
                              f"online success before the lr is lowered), got {patience!r}.")
         if not 0 < float(gamma) <= 1:

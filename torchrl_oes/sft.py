@@ -35,7 +35,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_oes.config_checks import LOGGERS, check_positive
+from torchrl_oes.config_checks import LOGGERS, check_positive, require_int
 
 __all__ = [
     "CACHE_FORMAT",
@@ -111,11 +111,6 @@ def _as_config(cfg: Mapping | DictConfig | None) -> DictConfig:
     return make_config(cfg)
 
 
-def _positive_int(value: Any, name: str, *, minimum: int = 1) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}.")
-
-
 def _check_control_mode(control_mode: Any) -> None:
     """The demos' tasks all run ManiSkill's Panda: its controllers, listed from the robot class
     (ManiSkill's own check asserts inside ``gym.make``, after demo planning has started)."""
@@ -152,7 +147,7 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             f"env.env_id={env.env_id!r} has no motion-planning demos; supported: "
             f"{sorted(SUPPORTED_TASKS)}."
         )
-    _positive_int(env.max_episode_steps, "env.max_episode_steps")
+    require_int(env.max_episode_steps, "env.max_episode_steps", 1)
     if env.get("obs_mode", "state") != "state":
         raise ValueError(
             f"env.obs_mode={env.obs_mode!r}: the SFT policy reads ManiSkill's flat state vector "
@@ -166,18 +161,18 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             "evaluates it on the CPU sim (the demos come from it too). Keep sft.env.sim_backend=cpu and "
             "put the Online-ES / PPO / GRPO rollouts on the GPU sim with env.sim_backend=physx_cuda."
         )
-    _positive_int(cfg.demos.num_demos, "demos.num_demos")
+    require_int(cfg.demos.num_demos, "demos.num_demos", 1)
     pol = cfg.policy
     if pol.net not in _NETS:
         raise ValueError(f"policy.net must be one of {list(_NETS)}, got {pol.net!r}.")
-    _positive_int(pol.chunk_size, "policy.chunk_size")
-    _positive_int(pol.num_steps, "policy.num_steps")
+    require_int(pol.chunk_size, "policy.chunk_size", 1)
+    require_int(pol.num_steps, "policy.num_steps", 1)
     if pol.integrator not in ("euler", "midpoint"):
         raise ValueError(f"policy.integrator must be 'euler' or 'midpoint', got {pol.integrator!r}.")
     net = pol.get(pol.net, None) or {}
     for key in ("hidden", "depth", "width", "num_heads", "time_embed_dim"):
         if key in net:
-            _positive_int(net[key], f"policy.{pol.net}.{key}")
+            require_int(net[key], f"policy.{pol.net}.{key}", 1)
     if pol.net == "dit" and pol.dit.width % pol.dit.num_heads:
         raise ValueError(
             f"policy.dit.width={pol.dit.width} must be divisible by policy.dit.num_heads="
@@ -194,9 +189,9 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
         raise ValueError(f"policy.{pol.net}.time_embed_dim must be even (sine and cosine halves), got "
                          f"{net['time_embed_dim']!r}.")
     tr = cfg.train
-    _positive_int(tr.steps, "train.steps", minimum=0)
-    _positive_int(tr.batch_size, "train.batch_size")
-    _positive_int(tr.log_every, "train.log_every")
+    require_int(tr.steps, "train.steps", 0)
+    require_int(tr.batch_size, "train.batch_size", 1)
+    require_int(tr.log_every, "train.log_every", 1)
     check_positive(cfg, "train.lr")
     if tr.lr_schedule not in ("cosine", "constant"):
         raise ValueError(
@@ -205,11 +200,11 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
     if tr.grad_clip is not None and not float(tr.grad_clip) > 0:
         raise ValueError(f"train.grad_clip must be > 0 or null, got {tr.grad_clip!r}.")
     ev = cfg.eval
-    _positive_int(ev.every, "eval.every", minimum=0)
+    require_int(ev.every, "eval.every", 0)
     if ev.every:
-        _positive_int(ev.episodes, "eval.episodes")
-    _positive_int(ev.final_episodes, "eval.final_episodes", minimum=0)
-    _positive_int(ev.num_envs, "eval.num_envs")
+        require_int(ev.episodes, "eval.episodes", 1)
+    require_int(ev.final_episodes, "eval.final_episodes", 0)
+    require_int(ev.num_envs, "eval.num_envs", 1)
     for name in [ev.scenes, *ev.final_scenes]:
         if name not in _SCENES:
             raise ValueError(f"eval scenes must be one of {list(_SCENES)}, got {name!r}.")
@@ -219,7 +214,7 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
         raise ValueError(
             f"eval.exploration must be 'random' or 'deterministic', got {ev.exploration!r}."
         )
-    _positive_int(ev.seed, "eval.seed", minimum=0)
+    require_int(ev.seed, "eval.seed", 0)
     used = {ev.scenes} if ev.every else set()
     used |= set(ev.final_scenes) if ev.final_episodes else set()
     for name in sorted(used):
@@ -320,7 +315,7 @@ def chunk_targets(
     from torchrl.envs.transforms import ActionChunkTransform
 
     demos = getattr(demos, "data", demos)  # a Demos object or its TensorDict
-    _positive_int(chunk_size, "chunk_size")
+    require_int(chunk_size, "chunk_size", 1)
     episode = demos["episode"].reshape(-1).long()
     step = demos["step"].reshape(-1).long()
     order = torch.argsort(episode * (int(step.max()) + 1) + step)
