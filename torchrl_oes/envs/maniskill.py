@@ -615,10 +615,9 @@ class ManiSkillWrapper(_EnvWrapper):
                 obs, _ = self._env.reset(options=options)
             return obs
         # state mode: capture the scenes first (this resets all rows, so do it before restoring)
-        unique = [int(s) for s in torch.unique(seeds)]
-        states = {s: self._scene_state(s) for s in unique}
-        per_row = [states[int(s)] for s in seeds]
-        stacked = _stack_states(per_row)
+        unique, inverse = torch.unique(seeds.reshape(-1).cpu(), return_inverse=True)
+        states = _stack_states([self._scene_state(int(s)) for s in unique])  # one row per scene
+        stacked = _gather_rows(states, inverse)  # each row's scene: one gather per key, not N slices
         options["reset_to_env_states"] = {"env_states": stacked}
         if full:
             options["env_idx"] = torch.arange(n, device=self.device)
@@ -794,6 +793,13 @@ class ManiSkillWrapper(_EnvWrapper):
             f"num_envs={self._num_rows}, device={self.device}, "
             f"scenes={self._scene_config.mode!r}, ignore_terminations={self._ignore_terminations})"
         )
+
+
+def _gather_rows(state: Any, idx: torch.Tensor) -> Any:
+    """``state``'s rows ``idx`` (a state dict's tensors sit on the sim's device)."""
+    if isinstance(state, Mapping):
+        return {k: _gather_rows(v, idx) for k, v in state.items()}
+    return state[idx.to(state.device)]
 
 
 def _stack_states(states: list) -> Any:
