@@ -109,3 +109,15 @@ def test_grpo_group_advantages_on_the_returns_device(device):
     out = group_normalized_advantages(returns, torch.tensor([0, 0, 1, 1]))
     assert out.device == returns.device
     torch.testing.assert_close(out.cpu(), torch.tensor([1.0, -1.0, 1.0, -1.0]), atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_an_evaluation_records_the_device_its_sim_ran_on(device):
+    """A scene seed is another scene on ManiSkill's GPU sim: results say which sim made them."""
+    from torchrl_oes.evaluation import evaluate_policy
+
+    env, perturbation, actor = _stack(device)
+    with perturbation.disabled():
+        res = evaluate_policy(actor, env, num_episodes=4, seed=0, progress=False)
+    assert res.num_episodes == 4 and res.sim_device == _dev(device).type
+    env.close()

@@ -76,7 +76,9 @@ def test_eval_result_aggregation_roundtrip():
     assert res.success_once_ci == wilson_interval(3, 5)
     assert [(s.scene_id, s.n, s.success_once) for s in res.per_scene] == [(0, 3, 2), (1, 2, 1)]
     again = EvalResult.from_dict(res.to_dict())
-    assert again.to_dict() == res.to_dict()
+    assert again.to_dict() == res.to_dict() and again.sim_device == "cpu"
+    on_gpu = EvalResult.from_dict(EvalResult.from_episodes(eps, sim_device="cuda").to_dict(episodes=False))
+    assert on_gpu.sim_device == "cuda"
     summary = EvalResult.from_dict(res.to_dict(episodes=False))
     assert summary.success_once == res.success_once and summary.episodes == []
     assert "success_once" in res.table() and res.metrics()["eval/success_once"] == 0.6
@@ -190,7 +192,7 @@ def pool_env():
 def test_evaluate_counts_exactly_and_per_scene_sums(pool_env):
     actor, env = pool_env
     res = evaluate_policy(actor, env, num_episodes=5, seed=0, progress=False)
-    assert res.num_episodes == 5 and len(res.episodes) == 5
+    assert res.num_episodes == 5 and len(res.episodes) == 5 and res.sim_device == "cpu"
     assert [e["index"] for e in res.episodes] == list(range(5))
     assert sum(s.n for s in res.per_scene) == 5
     assert sum(s.success_once for s in res.per_scene) == res.num_success_once
@@ -442,6 +444,12 @@ def test_paired_comparison_is_an_exact_mcnemar_test_over_the_same_episodes(tmp_p
         paired_comparison(ev(a), ev(b[:-1]))
     with pytest.raises(ValueError, match="no per-episode records"):
         paired_comparison({"episodes": []}, ev(b))
+    # a scene seed is another scene on ManiSkill's GPU sim: a CPU and a GPU evaluation do not pair
+    on_gpu = ev(b) | {"sim_device": "cuda"}
+    with pytest.raises(ValueError, match="a ran on the cpu sim, b on the cuda sim"):
+        paired_comparison(ev(a), on_gpu)
+    old = {k: v for k, v in ev(a).items() if k != "sim_device"}  # a file written before the field
+    assert paired_comparison(old, ev(b))["only_a"] == 8
 
     # the benchmark's table: a split too wide for float64 reads "<1e-300", never a p of 0
     tool = load_script("benchmarks/paired_compare.py")

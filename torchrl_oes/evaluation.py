@@ -123,6 +123,11 @@ def paired_comparison(a: dict, b: dict, key: str = "success_once") -> dict:
                              "(save it with episodes, e.g. the CLI's --json).")
         eps.append(sorted(episodes, key=lambda e: e["index"]))
     ea, eb = eps
+    devices = [res.get("sim_device", "cpu") for res in (a, b)]  # written before 2026-12-24: the CPU sim
+    if devices[0] != devices[1]:
+        raise ValueError(f"paired_comparison: evaluation a ran on the {devices[0]} sim, b on the "
+                         f"{devices[1]} sim; a scene seed places another scene on ManiSkill's GPU sim "
+                         "than on its CPU sim, so their episodes do not pair.")
     if len(ea) != len(eb) or any(x["scene_seed"] != y["scene_seed"] for x, y in zip(ea, eb)):
         raise ValueError("paired_comparison: the two evaluations did not run the same episodes "
                          "(episode counts or scene sequences differ): use the same env config, "
@@ -185,6 +190,9 @@ class EvalResult:
             episodes were assigned (row order at each reset).
         seed, exploration_type, num_envs, wall_time_s, num_chunk_steps (policy calls × envs,
             surplus rows included), label: run information.
+        sim_device: the device the env stepped on, ``"cpu"`` or ``"cuda"`` (ManiSkill's GPU sim:
+            its tasks draw placements with the CUDA generator, so a scene seed there is another
+            scene than on the CPU sim; :func:`paired_comparison` refuses to pair the two).
     """
 
     num_episodes: int
@@ -202,6 +210,7 @@ class EvalResult:
     wall_time_s: float = float("nan")
     num_chunk_steps: int = 0
     label: str = ""
+    sim_device: str = "cpu"
 
     @classmethod
     def from_episodes(cls, episodes: Sequence[Mapping], **info: Any) -> EvalResult:
@@ -249,6 +258,7 @@ class EvalResult:
             "wall_time_s": self.wall_time_s,
             "num_chunk_steps": self.num_chunk_steps,
             "label": self.label,
+            "sim_device": self.sim_device,
         }
         if episodes:
             d["episodes"] = [dict(e) for e in self.episodes]
@@ -258,7 +268,7 @@ class EvalResult:
     def from_dict(cls, d: Mapping) -> EvalResult:
         """Inverse of :meth:`to_dict` (recomputed from the episodes when they are present)."""
         info = {k: d[k] for k in ("seed", "exploration_type", "num_envs", "wall_time_s",
-                                  "num_chunk_steps", "label") if k in d}
+                                  "num_chunk_steps", "label", "sim_device") if k in d}
         if d.get("episodes"):
             return cls.from_episodes(d["episodes"], **info)
         return cls(
@@ -636,6 +646,7 @@ def evaluate_policy(
         wall_time_s=time.perf_counter() - start,
         num_chunk_steps=chunk_steps,
         label=label,
+        sim_device="cpu" if env.device is None else torch.device(env.device).type,
     )
 
 
