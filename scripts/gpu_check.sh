@@ -10,9 +10,10 @@
 # 2-4. the GPU sim (physx_cuda): only where SAPIEN's PhysX GPU library is present (it is fetched
 #    from GitHub releases at first use, which a machine without the internet cannot do): the GPU
 #    tests (`pytest -m gpu`), batched-env throughput, GPU memory over eval-env create / close cycles.
-# Every step runs under its own timeout (550 s in all, 580 s with the kills, inside one 600 s device
-# command), even if an earlier one failed; the log goes to $OUT (the device tool brings it back) or
-# outputs/gpu_check/; the exit status is the first failure's.
+# Every step runs under its own timeout, even if an earlier one failed: 520 s in all, 550 s with the
+# kills, 585 s with nvidia-smi's and the GPU-sim probe's (15 s, 20 s), inside one 600 s device
+# command; the log goes to $OUT (the device tool brings it back) or outputs/gpu_check/; the exit
+# status is the first failure's.
 set -uo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$ROOT"
@@ -49,7 +50,7 @@ if [ "$PY" != ".venv/bin/python" ] && compgen -G ".whl/*.whl" > /dev/null; then
 else
     export PYTHONPATH="$ROOT${PYTHONPATH:+:$PYTHONPATH}"
 fi
-nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
+timeout 15 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv || true
 step "0. versions and CUDA" 60 "$PY" -c "
 import sys, torch, tensordict, torchrl
 print(f'python {sys.version.split()[0]} at {sys.executable}; torch {torch.__version__}, '
@@ -58,10 +59,10 @@ print(f'cuda available: {torch.cuda.is_available()}', torch.cuda.get_device_name
 raise SystemExit(0 if torch.cuda.is_available() else 1)"
 
 # 1. no simulator needed; -rs lists skips (with CUDA there must be none)
-step "1. the CUDA path on a stand-in batched env" 130 "$PY" -m pytest -q -rs -p no:cacheprovider -m cuda \
+step "1. the CUDA path on a stand-in batched env" 110 "$PY" -m pytest -q -rs -p no:cacheprovider -m cuda \
     tests/test_cuda_path.py
 
-ready=$("$PY" -c "
+ready=$(timeout 20 "$PY" -c "
 try:
     from torchrl_oes.envs import physx_gpu_library
     path, ready = physx_gpu_library()
@@ -75,7 +76,7 @@ if [ "$ready" != "yes" ]; then
     exit $status
 fi
 step "2. the GPU-sim tests" 110 "$PY" -m pytest -q -rs -p no:cacheprovider -m gpu tests/
-step "3. batched-env throughput on the GPU sim" 110 "$PY" benchmarks/env_throughput.py --num-envs 1024 \
+step "3. batched-env throughput on the GPU sim" 100 "$PY" benchmarks/env_throughput.py --num-envs 1024 \
     --sim-backend physx_cuda --steps 100 --repeats 2
 # 4. the Online-ES loop builds a new eval env at each evaluation: GPU memory over 15 create / close cycles
 step "4. GPU memory over eval-env cycles" 80 "$PY" - <<'PYEOF'

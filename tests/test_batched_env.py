@@ -77,6 +77,19 @@ def test_a_random_scene_partial_reset_seeds_torch_not_maniskill():
     for row in (1, 3):
         pos, goal = 0.05 * torch.randn(2), 0.2 + 0.2 * torch.rand(2)
         torch.testing.assert_close(out["observation"][row], torch.cat([pos, goal]))
+    # the episode RandomState (ManiSkill's scene builders draw the robot's joint noise from it) is
+    # seeded as reset(seed=s) seeds it; with enhanced_determinism (every row's own RandomState) the
+    # reset is ManiSkill's seeded one
+    import numpy as np
+
+    sim._episode_rng = np.random.RandomState(0)
+    out = env.reset(out.set("_reset", mask))
+    assert sim.reset_calls[-1]["seed"] is None
+    expected = np.random.RandomState(int(out["scene_seed"][1])).normal(size=3)
+    np.testing.assert_allclose(sim._episode_rng.normal(size=3), expected)
+    sim._enhanced_determinism = True
+    out = env.reset(out.set("_reset", mask))
+    assert sim.reset_calls[-1] == {"rows": [1, 3], "seed": int(out["scene_seed"][1]), "restored": False}
 
 
 def test_a_chunk_stops_the_rows_whose_episode_ends_mid_chunk():

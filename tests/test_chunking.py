@@ -88,3 +88,12 @@ def test_the_shape_check_follows_the_env_object_not_its_id(monkeypatch):
     td = copy.reset()
     td["action"] = torch.zeros(2, 4, 3)
     copy.step(td)
+
+
+def test_a_chunked_action_outside_an_env_says_so():
+    from tensordict import TensorDict
+    from torchrl.envs import Compose
+
+    for transform in (ChunkedAction(4), Compose(ChunkedAction(4))):
+        with pytest.raises(RuntimeError, match="ChunkedAction executes chunks in an env"):
+            transform.inv(TensorDict(action=torch.zeros(2, 4, 2), batch_size=[2]))

@@ -121,3 +121,19 @@ def test_an_evaluation_records_the_device_its_sim_ran_on(device):
         res = evaluate_policy(actor, env, num_episodes=4, seed=0, progress=False)
     assert res.num_episodes == 4 and res.sim_device == _dev(device).type
     env.close()
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_the_sim_device_is_the_innermost_env_s(device):
+    """A CPU sim whose outputs are cast to ``device`` (or batched onto it) still ran on the CPU."""
+    from torchrl.envs import DeviceCastTransform, SerialEnv
+
+    from torchrl_oes.evaluation import _sim_device_type
+
+    sim = ManiSkillWrapper(FakeManiSkillEnv(2, action_dim=A), scenes="fixed")
+    cast = TransformedEnv(TransformedEnv(sim, ChunkedAction(H)), DeviceCastTransform(device, "cpu"))
+    assert cast.device.type == _dev(device).type and _sim_device_type(cast) == "cpu"
+    workers = SerialEnv(2, lambda: ManiSkillWrapper(FakeManiSkillEnv(1, action_dim=A), scenes="fixed"),
+                        device=device)
+    assert _sim_device_type(TransformedEnv(workers, ChunkedAction(H))) == "cpu"
+    workers.close(raise_if_closed=False)

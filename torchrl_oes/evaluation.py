@@ -646,8 +646,24 @@ def evaluate_policy(
         wall_time_s=time.perf_counter() - start,
         num_chunk_steps=chunk_steps,
         label=label,
-        sim_device="cpu" if env.device is None else torch.device(env.device).type,
+        sim_device=_sim_device_type(env),
     )
+
+
+def _sim_device_type(env: EnvBase) -> str:
+    """The device the simulator steps on: the innermost env's (a ``DeviceCastTransform``, or a
+    ``ParallelEnv(device="cuda")`` over CPU-sim workers, only moves its outputs)."""
+    from torchrl.envs.batched_envs import BatchedEnvBase
+
+    inner = env
+    while isinstance(inner, TransformedEnv):
+        inner = inner.base_env
+    if isinstance(inner, BatchedEnvBase):
+        meta = inner.meta_data
+        device = (meta[0] if isinstance(meta, list) else meta).device
+    else:
+        device = inner.device
+    return "cpu" if device is None else torch.device(device).type
 
 
 @contextlib.contextmanager

@@ -694,9 +694,9 @@ def replay_storage_size(num_envs: int, chunks_per_episode: int, omega_size: int)
     """Rows (chunks) of the Online-ES replay storage: room for ``8 (|Ω| + 4)`` finished episodes
     (Ω's successes gather among failures at a low success rate) and two running ones per env.
 
-    It used to be ``num_envs · 4 (|Ω| + 4)`` episodes: the same at ``num_envs=2`` (the CPU default,
-    whose runs never fill it), but 21.5 M rows at 1024 GPU envs, ≈ 29 GB that ``LazyTensorStorage``
-    allocates on the GPU at the first write.
+    It used to be ``num_envs · 4 (|Ω| + 4)`` episodes: 4 episodes fewer at ``num_envs=2`` (the CPU
+    default: its recorded runs never filled either), but 21.5 M rows at 1024 GPU envs, ≈ 29 GB that
+    ``LazyTensorStorage`` allocates on the GPU at the first write.
     """
     return int(chunks_per_episode) * (8 * (int(omega_size) + 4) + 2 * int(num_envs))
 

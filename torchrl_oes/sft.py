@@ -467,8 +467,9 @@ def train_sft(
     Keyword Args:
         run_dir: where logs and ``actor.pt`` go; defaults to ``cfg.run_dir``, Hydra's run dir, or
             ``./outputs/sft_maniskill/<time>``.
-        overwrite: replace the ``actor.pt`` of an earlier run in ``run_dir``. Defaults to
-            ``False``: such a run dir is refused (``FileExistsError``) before any work.
+        overwrite: write over the ``actor.pt`` of an earlier run in ``run_dir`` (its logs are
+            appended to). Defaults to ``False``: such a run dir is refused (``FileExistsError``)
+            before any work.
 
     Returns:
         ``(actor, checkpoint_path, eval_results)``: the trained
@@ -491,7 +492,8 @@ def train_sft(
     if not overwrite and (run_dir / "actor.pt").is_file():
         raise FileExistsError(
             f"run_dir {run_dir} already holds an SFT run (actor.pt); a new one would overwrite its "
-            "checkpoint and append to its logs. Choose another run_dir (or pass overwrite=True)."
+            "checkpoint and append to its logs. Choose another run_dir (or remove its actor.pt; "
+            "in Python: train_sft(..., overwrite=True))."
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}

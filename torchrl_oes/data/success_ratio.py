@@ -943,8 +943,9 @@ class SuccessRatioSampler(Sampler):
     def ran_out(self) -> bool:
         """Whether Ω cannot be filled now from the storage the sampler last read (TorchRL's
         iteration protocol): ``for omega in rb`` yields Ω's while they can be filled, then stops.
-        The storage is known from the buffer's first write on (:meth:`mark_update`); ``False``
-        before it (an empty buffer: the first ``sample`` then says it is empty)."""
+        The storage is known from the buffer's first write on (:meth:`mark_update`): an emptied
+        buffer then yields nothing. ``False`` before any write (a buffer never written to: its
+        first ``sample`` says it is empty)."""
         storage = self._last_storage()
         if storage is None:
             return False

@@ -61,7 +61,7 @@ class ChunkedAction(MultiAction):
     def _owner(self):
         try:
             return self.container
-        except AttributeError:  # not in an env yet
+        except (AttributeError, ValueError):  # not in an env yet (a Compose that is not in one)
             return None
 
     def _read_from_owner(self) -> bool:
@@ -92,7 +92,15 @@ class ChunkedAction(MultiAction):
         return super()._inv_call(tensordict)
 
     def _event_shapes_from_parent(self) -> None:
-        parent = self.parent
+        try:
+            parent = self.parent
+        except ValueError:  # TorchRL's error for a Compose that is not in an env
+            parent = None
+        if parent is None:
+            raise RuntimeError(
+                "ChunkedAction executes chunks in an env: put it in a TransformedEnv "
+                "(TransformedEnv(env, ChunkedAction(H))) before stepping."
+            )
         self._remember_shapes(parent.full_action_spec, len(parent.batch_size))
 
     def _remember_shapes(self, action_spec, ndim: int) -> None:

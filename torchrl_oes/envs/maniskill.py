@@ -606,18 +606,32 @@ class ManiSkillWrapper(_EnvWrapper):
                 return obs
             # a partial reset of a batched env ("random" mode): ManiSkill's reset(seed=...) builds
             # 2 x num_envs numpy RandomStates (≈ 0.37 s at num_envs=1024, nearly every chunk when
-            # episodes end at their first success). The tasks draw their placements with torch, so
-            # seeding torch's generators (forked: the caller's streams are left as they were) for
-            # this reset keeps the draw reproducible without that cost.
-            devices = [self.device] if self.device.type == "cuda" else []
-            with torch.random.fork_rng(devices=devices):
-                torch.manual_seed(int(seeds[0]))
+            # episodes end at their first success). What such a reset draws from is seeded here
+            # instead, as reset(seed=s) seeds it: the tasks' torch draws (the generators of the CPU
+            # and of the sim's GPU, forked: the caller's streams are left as they were) and the
+            # episode RandomState the scene builders draw the robot's initial joint noise from.
+            # ManiSkill's enhanced_determinism draws from every row's own RandomState: seeded reset.
+            unwrapped = self._env.unwrapped
+            episode_rng = getattr(unwrapped, "_episode_rng", None)
+            if getattr(unwrapped, "_enhanced_determinism", False) or (
+                episode_rng is not None and not hasattr(episode_rng, "seed")
+            ):
+                obs, _ = self._env.reset(seed=int(seeds[0]), options=options)
+                return obs
+            seed = int(seeds[0])
+            if episode_rng is not None:
+                episode_rng.seed(seed)
+            cuda = [self.device] if self.device.type == "cuda" else []
+            with torch.random.fork_rng(devices=cuda):
+                torch.default_generator.manual_seed(seed)
+                for device in cuda:  # only the generators fork_rng restores
+                    torch.cuda.default_generators[device.index].manual_seed(seed)
                 obs, _ = self._env.reset(options=options)
             return obs
         # state mode: capture the scenes first (this resets all rows, so do it before restoring)
         unique, inverse = torch.unique(seeds.reshape(-1).cpu(), return_inverse=True)
         states = _stack_states([self._scene_state(int(s)) for s in unique])  # one row per scene
-        stacked = _gather_rows(states, inverse)  # each row's scene: one gather per key, not N slices
+        stacked = _gather_rows(states, inverse.to(self.device))  # each row's scene: one gather per key
         options["reset_to_env_states"] = {"env_states": stacked}
         if full:
             options["env_idx"] = torch.arange(n, device=self.device)
@@ -799,7 +813,7 @@ def _gather_rows(state: Any, idx: torch.Tensor) -> Any:
     """``state``'s rows ``idx`` (a state dict's tensors sit on the sim's device)."""
     if isinstance(state, Mapping):
         return {k: _gather_rows(v, idx) for k, v in state.items()}
-    return state[idx.to(state.device)]
+    return state[idx if idx.device == state.device else idx.to(state.device)]
 
 
 def _stack_states(states: list) -> Any:
