@@ -22,8 +22,9 @@ grep -qx '/.whl/' .git/info/exclude 2>/dev/null || echo '/.whl/' >> .git/info/ex
 rm -rf .whl && mkdir -p .whl
 PY=${PY:-python3}
 # omegaconf: torchrl_oes.sft / .rl import it (the CUDA checks reach them through the GRPO advantages);
-# PyYAML, its other need, is in the device image
-for name in tensordict torchrl pyvers hoptorch gymnasium farama-notifications omegaconf; do
+# PyYAML, its other need, is in the device image. hydra-core: the recipe tests import it at module
+# level, so gpu_check's step 2 (`pytest -m gpu tests/`) could not even collect without it
+for name in tensordict torchrl pyvers hoptorch gymnasium farama-notifications omegaconf hydra-core; do
     $PY -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
         --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_17_x86_64 \
         --platform manylinux2014_x86_64 --platform manylinux1_x86_64 --platform any -d .whl "$(pin "$name")"
