@@ -14,7 +14,11 @@ GRPO (`DeepSeekMath <https://arxiv.org/abs/2402.03300>`_) for an action-chunk po
 episode is ``(R - mean_group) / std_group`` of the episode returns. TorchRL's ``ClipPPOLoss``
 reads a precomputed ``"advantage"`` entry and then needs no critic, so it is used as is
 (``normalize_advantage=False``: the group normalization is the only one). The loss averages over
-chunks (token-level, as DAPO), and there is no KL term to the reference policy (β = 0).
+chunks (token-level, as DAPO, not each episode over its own length as DeepSeekMath): training
+episodes end at their first success, so a failed episode (it runs to the time limit) has more chunks
+and weighs more than a success of the same |advantage|. Groups whose returns are all equal have
+advantage 0 and still fill minibatch slots (no dynamic sampling). There is no KL term to the
+reference policy (β = 0).
 """
 from __future__ import annotations
 
@@ -98,7 +102,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -
                               normalize_advantage=False)
         optim = make_optimizer(policy.parameters(), [], grpo)
         params = [p for group in optim.param_groups for p in group["params"]]
-        max_chunks = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
+        episode_chunks = -(-int(env_cfg.max_episode_steps) // actor.chunk_size)
         rounds = G * int(grpo.groups_per_iteration) // num_envs  # one episode per env row per round
 
         def collect_groups(reset_index: int) -> tuple[TensorDict, dict]:
@@ -108,7 +112,7 @@ def run_grpo(cfg: DictConfig, *, run_dir: str | Path, overwrite: bool = False) -
                 # RANDOM as a TorchRL collector would: a caller's DETERMINISTIC context would give
                 # every episode of a group the same chunks (all advantages 0)
                 with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-                    data = env.rollout(max_chunks + 1, policy, break_when_any_done=False,
+                    data = env.rollout(episode_chunks + 1, policy, break_when_any_done=False,
                                        break_when_all_done=True, auto_reset=True)
                 valid = valid_steps(data)
                 if not data["next", "done"][:, -1].all():

@@ -2,8 +2,9 @@
 
 The baselines fine-tune the *same* flow policy as Online-ES, from the same SFT checkpoint, on
 the same chunked ManiSkill env stack, and are evaluated with the same function and seeds (the
-deterministic-ODE policy ``FlowMatchingActor`` with the fine-tuned weights, against the frozen SFT
-baseline, with :func:`~torchrl_oes.evaluation.evaluate_policy`). One difference in execution:
+ODE policy ``FlowMatchingActor`` with the fine-tuned weights and its latent z sampled, as Online-ES
+is evaluated, against the frozen SFT baseline, with :func:`~torchrl_oes.evaluation.evaluate_policy`;
+what they train is the SDE sampler around it, whose per-step noise the evaluation leaves out). One difference in execution:
 Online-ES evaluates its chunks clipped to ``[-1, 1]`` (normalized), as its rollout env executes
 ``clip(τ + ε)``; the baselines evaluate them as they are trained, within the simulator's bounds
 only, unless ``eval.clip_actions=true``. What differs otherwise is the update:

@@ -67,7 +67,10 @@ class FlowChainDistribution(d.Distribution):
     previous state, the object is the chain's density *at that chain* (what PPO's ratio needs),
     not a sampler. :meth:`log_prob` therefore takes that chain (it checks the conditioning
     states ``A_0 .. A_{K-1}`` are the stored ones); chains are sampled by
-    :meth:`FlowSDEActor.forward`.
+    :meth:`FlowSDEActor.forward`. The density covers the whole chunk, also the actions an episode
+    that ends inside the chunk never ran: collection and update score the same thing, so PPO's ratio
+    stays consistent, at the price of some ratio variance (the velocity net mixes the whole chunk,
+    so the unexecuted part can't be masked out of the chain).
 
     Args:
         chain (torch.Tensor): the stored chain ``[*B, K+1, H, A]`` the means were computed along.
