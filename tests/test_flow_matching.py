@@ -493,3 +493,37 @@ def test_bc_loss_gradients_reach_only_the_action_expert():
     assert trainable and all(v.grad is not None for v in trainable)
     assert encoder.weight.grad is None and not loss_fn.actor_network_params["encoder", "weight"].requires_grad
     assert not math.isnan(loss_fn(td)["loss_flow"].item())
+
+
+@pytest.mark.parametrize("net", ["mlp", "dit"])
+def test_regenerate_under_autocast_is_the_chunk_forward_made_without_it(net):
+    """An AMP training step (torch.autocast) regenerates the collector's chunk exactly: both run with
+    autocast off, so the drift Online-ES relies on stays 0 (bf16 matmuls differed by ~0.01-0.04)."""
+    encoder = nn.Linear(OBS, OBS)  # a matmul before the velocity net too
+    kwargs = dict(hidden=32, depth=1) if net == "mlp" else dict(width=32, num_heads=2, depth=1)
+    actor = make_flow_actor(OBS, ACT, H, net=net, num_steps=3, encoder=encoder, **kwargs)
+    td = _td(5)
+    with torch.no_grad():
+        actor(td)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        again = actor.regenerate(td)
+        assert torch.is_autocast_enabled("cpu")  # left as it was for the caller's other ops
+    assert again.dtype == td["action"].dtype and torch.equal(again, td["action"])
+    amp = _td(5)
+    with torch.autocast("cpu", dtype=torch.bfloat16), torch.no_grad():
+        actor(amp)  # a collector under autocast: the same chunk as without it
+    assert amp["action"].dtype == torch.float32 and torch.equal(actor.regenerate(amp), amp["action"])
+
+
+def test_the_time_embedding_keeps_its_time_signal_in_low_precision():
+    from torchrl_oes.modules.flow_matching import sinusoidal_time_embedding as timestep_embedding
+
+    t = torch.rand(64)
+    ref = timestep_embedding(t, 32)
+    for dtype in (torch.bfloat16, torch.float16):
+        low = timestep_embedding(t.to(dtype), 32)
+        assert low.dtype == dtype
+        # t itself rounds to dtype (t * 1000 then differs by up to ~4 in bf16): compare against the
+        # float32 embedding of the rounded t; computed in t's dtype it was off by up to 0.88 (bf16)
+        torch.testing.assert_close(low.float(), timestep_embedding(t.to(dtype).float(), 32), atol=1e-2, rtol=0)
+    torch.testing.assert_close(ref, timestep_embedding(t.double(), 32).float())

@@ -13,9 +13,10 @@ gradients. This is the contract the Online-ES loss relies on (see ``docs/design.
 """
 from __future__ import annotations
 
+import contextlib
 import inspect
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -72,13 +73,26 @@ def sinusoidal_time_embedding(
     if dim % 2:
         raise ValueError(f"time embedding dim must be even, got {dim}.")
     half = dim // 2
+    # computed in float32 whatever t's dtype (t * 1000 and its high frequencies lose the time signal
+    # in bfloat16 / float16), then returned in t's floating dtype
+    out_dtype = t.dtype if t.is_floating_point() else torch.get_default_dtype()
     freqs = torch.exp(
         -math.log(max_period)
-        * torch.arange(half, dtype=t.dtype, device=t.device)
+        * torch.arange(half, dtype=torch.float32, device=t.device)
         / half
     )
-    args = (t * scale).unsqueeze(-1) * freqs
-    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    args = (t.float() * scale).unsqueeze(-1) * freqs
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1).to(out_dtype)
+
+
+@contextlib.contextmanager
+def _autocast_off(device_type: str) -> Iterator[None]:
+    """``torch.autocast`` switched off for ``device_type`` when it is on (a no-op otherwise)."""
+    if device_type in ("cpu", "cuda") and torch.is_autocast_enabled(device_type):
+        with torch.autocast(device_type=device_type, enabled=False):
+            yield
+    else:
+        yield
 
 
 class MLPVelocityNet(nn.Module):
@@ -653,9 +667,10 @@ class FlowMatchingActor(TensorDictModuleBase):
         Returns:
             ``tensordict``, updated in place.
         """
-        features, batch_shape = self.observation_features(self.read_observation(tensordict))
-        z = self.sample_noise(batch_shape, device=features.device, generator=generator)
-        chunk = self._chunk_from_noise(z, features, batch_shape)
+        with _autocast_off(self.action_loc.device.type):
+            features, batch_shape = self.observation_features(self.read_observation(tensordict))
+            z = self.sample_noise(batch_shape, device=features.device, generator=generator)
+            chunk = self._chunk_from_noise(z, features, batch_shape)
         tensordict.set(self.action_key, chunk)
         tensordict.set(self.noise_key, z)
         return tensordict
@@ -666,7 +681,10 @@ class FlowMatchingActor(TensorDictModuleBase):
         """Recomputes the chunk ``π_θ(o, z)`` from the observation and the stored ``z``, with gradients.
 
         Bit-identical to what :meth:`forward` wrote for the same batch and parameters (same
-        code path). Results for a row computed inside batches of different sizes agree to
+        code path; both run with ``torch.autocast`` off, so an AMP training step regenerates the
+        chunk a collector made without it, in the parameters' dtype). A custom velocity network
+        must be deterministic for this: an active ``nn.Dropout`` (train mode) would draw anew (the
+        MLP and DiT nets have none; only the encoder is held in eval mode). Results for a row computed inside batches of different sizes agree to
         float rounding only (matmul kernels may change with the batch size).
 
         Args:
@@ -677,6 +695,10 @@ class FlowMatchingActor(TensorDictModuleBase):
         Returns:
             the chunk, ``[*B, H, action_dim]``, normalized action space.
         """
+        with _autocast_off(self.action_loc.device.type):
+            return self._regenerate(tensordict, noise)
+
+    def _regenerate(self, tensordict: TensorDictBase, noise: torch.Tensor | None) -> torch.Tensor:
         features, batch_shape = self.observation_features(self.read_observation(tensordict))
         name = "the noise argument"
         if noise is None:

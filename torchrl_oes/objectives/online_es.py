@@ -36,7 +36,12 @@ class OnlineESLoss(LossModule):
     **Which τ̂.** ``executed_action`` defaults to ``("next", "action_executed")``, written by
     :class:`~torchrl_oes.transforms.TrajectoryPerturbation`: the chunk that actually ran (after the
     optional refit and the clipping to the action bounds). ``J`` is the feedback of that motion,
-    so its difference to ``τ`` is the perturbation that was evaluated.
+    so its difference to ``τ`` is the perturbation that was evaluated. Clipping biases it at the
+    bounds: for ``τ`` at a bound, ``E[clip(τ + ε) − τ] = ∓σ/√(2π) ≈ ∓0.4σ``, first order in ``σ``
+    while the ES signal ``E[J ε]`` is second order, so a J-weighted batch pulls saturated entries
+    (a gripper dimension the demos hold at ±1) inward. ``set_keys(executed_action=("next",
+    "action_perturbed"))`` regresses onto the unclipped ``τ + ε`` instead (the recipe's default,
+    ``oes.target=perturbed``).
 
     **Normalization.** Per chunk, ``‖·‖²`` is summed over the ``H × A`` entries
     (``chunk_reduction="sum"``, the squared norm of the paper; ``"mean"`` averages them instead).
