@@ -14,7 +14,8 @@
 # success_once [95% Wilson]; fixed = scene seed 1000, random = fresh scenes):
 #   demos  steps  lr      fixed                      random                     n/setting
 #   20     1000   cosine  0.50 [0.40, 0.60]          0.49 [0.39, 0.59]          100
-#   20     2000   cosine  0.730 [0.665, 0.787]       0.605 [0.536, 0.670]       200  <- default
+#   20     2000   cosine  0.675 [0.607, 0.736]       0.610 [0.541, 0.675]       200  <- default (2026-12-24,
+#                         this install: docs/results/sft_default/; an earlier install gave 0.730 / 0.605)
 #   20     2000   cosine  0.71 [0.62, 0.79]          0.61 [0.51, 0.70]          100  (train.seed=1)
 #   20     3000   cosine  0.89 [0.81, 0.94]          0.67 [0.57, 0.75]          100
 #   40     6000   cosine  0.89 [0.81, 0.94]          0.69 [0.59, 0.77]          100
