@@ -75,7 +75,9 @@ if [ "$ready" != "yes" ]; then
     [ "$status" -eq 0 ] && status=3
     exit $status
 fi
-step "2. the GPU-sim tests" 110 "$PY" -m pytest -q -rs -p no:cacheprovider -m gpu tests/
+# only the files that hold `gpu` tests: collecting every file would need what the others import (mplib for
+# the demo tests), and one collection error stops pytest before any test runs
+step "2. the GPU-sim tests" 110 "$PY" -m pytest -q -rs -p no:cacheprovider -m gpu $(grep -l "mark.gpu" tests/test_*.py)
 step "3. batched-env throughput on the GPU sim" 100 "$PY" benchmarks/env_throughput.py --num-envs 1024 \
     --sim-backend physx_cuda --steps 100 --repeats 2
 # 4. the Online-ES loop builds a new eval env at each evaluation: GPU memory over 15 create / close cycles
