@@ -353,6 +353,9 @@ def test_the_replay_storage_holds_omega_and_the_running_episodes_not_n_times_ome
     # the CPU default (2 envs, 13 chunks an episode, |Ω| = 400): the size its runs were measured with
     assert replay_storage_size(2, 13, 400) >= 2 * 13 * 404 * 4
     assert replay_storage_size(1024, 13, 400) < 100_000  # rows, ≈ 0.1 GB; was 21.5 M
+    for bad in ((2.5, 13, 400), (2, 0, 400), (2, 13, True)):
+        with pytest.raises(ValueError, match="replay_storage_size: .* must be an int >= 1"):
+            replay_storage_size(*bad)
     # a batched env of 64 rows fills Ω (|Ω| = 10) from a storage of that size without overwriting
     # a chunk no scan has seen
     H, N = 4, 64

@@ -146,6 +146,8 @@ def test_a_run_dir_holding_an_sft_run_is_refused_before_work(dirs, monkeypatch):
         sft.train_sft(cfg)
     with pytest.raises(FileExistsError, match="already holds an SFT run"):
         sft.train_sft({**cfg, "run_dir": None}, run_dir=dirs["runs"] / "twice")
+    with pytest.raises(TypeError, match="overwrite must be True or False, got 'yes'"):
+        sft.train_sft(cfg, overwrite="yes")
     again = FlowMatchingActor.load_checkpoint(dirs["runs"] / "twice" / "actor.pt")
     assert again.checkpoint_extra == first.checkpoint_extra  # nothing was written over
     monkeypatch.setattr(demos_mod, "generate_demos", real)

@@ -698,7 +698,11 @@ def replay_storage_size(num_envs: int, chunks_per_episode: int, omega_size: int)
     default: its recorded runs never filled either), but 21.5 M rows at 1024 GPU envs, ≈ 29 GB that
     ``LazyTensorStorage`` allocates on the GPU at the first write.
     """
-    return int(chunks_per_episode) * (8 * (int(omega_size) + 4) + 2 * int(num_envs))
+    from torchrl_oes.config_checks import require_int
+
+    for value, name in ((num_envs, "num_envs"), (chunks_per_episode, "chunks_per_episode"), (omega_size, "omega_size")):
+        require_int(value, f"replay_storage_size: {name}", 1)
+    return chunks_per_episode * (8 * (omega_size + 4) + 2 * num_envs)
 
 
 def _make_sampler(cfg: DictConfig):

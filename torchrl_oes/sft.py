@@ -486,6 +486,8 @@ def train_sft(
     from torchrl_oes.modules import fit_normalization
     from torchrl_oes.objectives import FlowMatchingBCLoss
 
+    if not isinstance(overwrite, bool):
+        raise TypeError(f"train_sft: overwrite must be True or False, got {overwrite!r}.")
     cfg = validate_config(cfg)
     t_start = time.perf_counter()
     run_dir = Path(run_dir or cfg.run_dir or _default_run_dir())
