@@ -601,8 +601,9 @@ class ManiSkillWrapper(_EnvWrapper):
             # one seed per reset call: exact per-scene on a single env; on a batched env in
             # "random" mode it makes the draw reproducible (ManiSkill seeds a batch's placements
             # from one seed).
+            seed = int(seeds[0])
             if full:
-                obs, _ = self._env.reset(seed=int(seeds[0]), options=options)
+                obs, _ = self._env.reset(seed=seed, options=options)
                 return obs
             # a partial reset of a batched env ("random" mode): ManiSkill's reset(seed=...) builds
             # 2 x num_envs numpy RandomStates (≈ 0.37 s at num_envs=1024, nearly every chunk when
@@ -616,9 +617,8 @@ class ManiSkillWrapper(_EnvWrapper):
             if getattr(unwrapped, "_enhanced_determinism", False) or (
                 episode_rng is not None and not hasattr(episode_rng, "seed")
             ):
-                obs, _ = self._env.reset(seed=int(seeds[0]), options=options)
+                obs, _ = self._env.reset(seed=seed, options=options)
                 return obs
-            seed = int(seeds[0])
             if episode_rng is not None:
                 episode_rng.seed(seed)
             cuda = [self.device] if self.device.type == "cuda" else []
@@ -813,7 +813,7 @@ def _gather_rows(state: Any, idx: torch.Tensor) -> Any:
     """``state``'s rows ``idx`` (a state dict's tensors sit on the sim's device)."""
     if isinstance(state, Mapping):
         return {k: _gather_rows(v, idx) for k, v in state.items()}
-    return state[idx if idx.device == state.device else idx.to(state.device)]
+    return state[idx.to(state.device)]  # a no-op move when they share a device
 
 
 def _stack_states(states: list) -> Any:
@@ -930,8 +930,6 @@ class ManiSkillEnv(ManiSkillWrapper, metaclass=_ManiSkillEnvMeta):
         gym_kwargs: dict | None = None,
         **kwargs,
     ) -> None:
-        if not _has_maniskill:
-            raise ImportError("mani_skill is not installed: pip install mani-skill")
         import gymnasium as gym
 
         named = {} if env_name is None else {"env_name": env_name}
