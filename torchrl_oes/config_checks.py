@@ -14,7 +14,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 __all__ = [
-    "LOGGERS", "check_bool", "check_int", "check_positive", "check_run_settings", "is_int", "require_int",
+    "LOGGERS", "check_bool", "check_int", "check_logger", "check_positive", "check_run_settings", "is_int", "require_int",
     "scenes_from_cfg",
 ]
 
@@ -60,6 +60,13 @@ def check_bool(cfg: DictConfig, key: str) -> None:
     value = _get(cfg, key)
     if not isinstance(value, bool):
         raise ValueError(f"{key} must be true or false, got {value!r}.")
+
+
+def check_logger(cfg: DictConfig, key: str = "logger.backend") -> None:
+    """``key`` names one of :data:`LOGGERS` (or is null: no logger)."""
+    backend = _get(cfg, key)
+    if backend not in (*LOGGERS, None):
+        raise ValueError(f"{key} must be one of {[b for b in LOGGERS if b]}, got {backend!r}.")
 
 
 def scenes_from_cfg(env_cfg: DictConfig) -> dict:
@@ -113,7 +120,5 @@ def check_run_settings(
     for key in bools:
         if _get(cfg, key) is not None:
             check_bool(cfg, key)
-    backend = _get(cfg, "logger.backend")
-    if backend not in (*LOGGERS, None):
-        raise ValueError(f"logger.backend must be one of {[b for b in LOGGERS if b]}, got {backend!r}.")
+    check_logger(cfg)
     _check_scenes(cfg)

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf, open_dict
 
-from torchrl_oes.config_checks import is_int
+from torchrl_oes.config_checks import check_bool, check_int, check_run_settings, is_int, require_int, scenes_from_cfg
 
 __all__ = ["BEST_ACTOR_FILE", "STATE_FILE", "JudgeWindow", "PlateauRestart", "SuccessStepCheck", "replay_storage_size", "resume_mismatches", "run_online_es", "validate_oes_config"]
 
@@ -87,8 +87,6 @@ def validate_oes_config(cfg: DictConfig) -> None:
     if cfg.get("tasks"):
         raise ValueError(f"tasks={list(cfg.tasks)} is a multi-task config: run it with "
                          "run_online_es_tasks (the recipe does), not run_online_es.")
-    from torchrl_oes.config_checks import check_int, check_run_settings
-
     check_run_settings(cfg, seeds=("oes.seed",), positives=("oes.lr", "oes.sigma"))
     base = cfg.get("base_checkpoint", None)
     if base is not None and not Path(str(base)).expanduser().is_file():
@@ -152,8 +150,8 @@ def validate_oes_config(cfg: DictConfig) -> None:
             "oes.mirrored=true needs env.scenes.mode=fixed: a mirrored pair must share its scene, "
             "and the per-worker scene draws of pools / random scenes are not paired yet."
         )
-    if not isinstance(cfg.eval.get("clip_actions", True), bool):
-        raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
+    if "clip_actions" in cfg.eval:  # absent: the default; null is refused
+        check_bool(cfg, "eval.clip_actions")
     from torchrl_oes.evaluation import check_eval_schedule
 
     check_eval_schedule(cfg.eval)
@@ -685,8 +683,6 @@ def make_oes_loss(cfg: DictConfig, actor, perturbation):
 
 
 def _scenes(cfg: DictConfig) -> dict:
-    from torchrl_oes.config_checks import scenes_from_cfg
-
     return scenes_from_cfg(cfg.env)
 
 
@@ -698,8 +694,6 @@ def replay_storage_size(num_envs: int, chunks_per_episode: int, omega_size: int)
     default: its recorded runs never filled either), but 21.5 M rows at 1024 GPU envs, ≈ 29 GB that
     ``LazyTensorStorage`` allocates on the GPU at the first write.
     """
-    from torchrl_oes.config_checks import require_int
-
     for value, name in ((num_envs, "num_envs"), (chunks_per_episode, "chunks_per_episode"), (omega_size, "omega_size")):
         require_int(value, f"replay_storage_size: {name}", 1)
     return chunks_per_episode * (8 * (omega_size + 4) + 2 * num_envs)

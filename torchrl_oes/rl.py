@@ -4,8 +4,8 @@ The baselines fine-tune the *same* flow policy as Online-ES, from the same SFT c
 the same chunked ManiSkill env stack, and are evaluated with the same function and seeds (the
 ODE policy ``FlowMatchingActor`` with the fine-tuned weights and its latent z sampled, as Online-ES
 is evaluated, against the frozen SFT baseline, with :func:`~torchrl_oes.evaluation.evaluate_policy`;
-what they train is the SDE sampler around it, whose per-step noise the evaluation leaves out). One difference in execution:
-Online-ES evaluates its chunks clipped to ``[-1, 1]`` (normalized), as its rollout env executes
+what they train is the SDE sampler around it, whose per-step noise the evaluation leaves out).
+One difference in execution: Online-ES evaluates its chunks clipped to ``[-1, 1]`` (normalized), as its rollout env executes
 ``clip(τ + ε)``; the baselines evaluate them as they are trained, within the simulator's bounds
 only, unless ``eval.clip_actions=true``. What differs otherwise is the update:
 a likelihood for the flow policy (:class:`~torchrl_oes.modules.FlowSDEActor`) and TorchRL's
@@ -38,7 +38,7 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from torchrl_oes.config_checks import check_run_settings, scenes_from_cfg
+from torchrl_oes.config_checks import check_bool, check_run_settings, scenes_from_cfg
 from torchrl_oes.evaluation import check_eval_schedule, curve_point_due, curve_scheduled, plot_success_curve
 from torchrl_oes.sft import inherited_extra
 
@@ -297,8 +297,8 @@ def validate_rl_common(cfg: DictConfig) -> None:
                          f"[{sde.sigma_min}, {sde.sigma_max}] (it would be clamped).")
     if cfg.eval.policy not in ("ode", "sde"):
         raise ValueError(f"eval.policy must be ode or sde, got {cfg.eval.policy!r}.")
-    if not isinstance(cfg.eval.get("clip_actions", False), bool):
-        raise ValueError(f"eval.clip_actions must be true or false, got {cfg.eval.clip_actions!r}.")
+    if "clip_actions" in cfg.eval:  # absent: the default; null is refused
+        check_bool(cfg, "eval.clip_actions")
     check_eval_schedule(cfg.eval)
     section = cfg.get(name, None)
     if section is not None:

@@ -35,7 +35,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
-from torchrl_oes.config_checks import LOGGERS, check_positive, require_int
+from torchrl_oes.config_checks import check_logger, check_positive, require_int
 
 __all__ = [
     "CACHE_FORMAT",
@@ -222,9 +222,7 @@ def validate_config(cfg: Mapping | DictConfig) -> DictConfig:
             _scenes(cfg, name)
         except (TypeError, ValueError) as err:
             raise ValueError(f"eval scenes {name!r}: {err}") from None
-    backend = "none" if cfg.logger.backend is None else str(cfg.logger.backend)
-    if backend not in LOGGERS:
-        raise ValueError(f"logger.backend must be one of {list(LOGGERS)}, got {backend!r}.")
+    check_logger(cfg)
     return cfg
 
 
