@@ -209,9 +209,10 @@ class FakeManiSkillEnv:
 
     As on ManiSkill's GPU sim: ``reset(seed=s, options={"env_idx": idx})`` resets only the rows
     ``idx`` (all rows without it) and draws their placements from one generator seeded by ``s``
-    (the batch's scenes come from the one seed; without a seed: from torch's global generator); ``options["reset_to_env_states"] = {"env_states":
-    state}`` restores the rows ``idx`` to ``state`` (a :meth:`get_state_dict` slice); ``reset``
-    and ``step`` return observations and infos of all rows. There is no auto-reset.
+    (the batch's scenes come from the one seed; without a seed: from torch's global generator);
+    ``options["reset_to_env_states"] = {"env_states": state}`` restores the rows ``idx`` to
+    ``state`` (a :meth:`get_state_dict` slice); ``reset`` and ``step`` return observations and
+    infos of all rows. There is no auto-reset.
 
     Args:
         num_envs (int): ``N``. Defaults to ``8``.

@@ -684,8 +684,9 @@ class FlowMatchingActor(TensorDictModuleBase):
         code path; both run with ``torch.autocast`` off, so an AMP training step regenerates the
         chunk a collector made without it, in the parameters' dtype). A custom velocity network
         must be deterministic for this: an active ``nn.Dropout`` (train mode) would draw anew (the
-        MLP and DiT nets have none; only the encoder is held in eval mode). Results for a row computed inside batches of different sizes agree to
-        float rounding only (matmul kernels may change with the batch size).
+        MLP and DiT nets have none; only the encoder is held in eval mode). Results for a row
+        computed inside batches of different sizes agree to float rounding only (matmul kernels may
+        change with the batch size).
 
         Args:
             tensordict (TensorDictBase): with the ``in_keys`` entries and, unless ``noise`` is
